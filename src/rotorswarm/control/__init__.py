@@ -1,0 +1,54 @@
+"""Controllers. Every controller implements :class:`~rotorswarm.control.base.Controller`."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, VehicleModel
+from rotorswarm.control.geotrack import GeoTrack
+from rotorswarm.control.pid import CascadedPID
+from rotorswarm.errors import ConfigError
+
+CONTROLLERS: dict[str, type[Controller]] = {
+    "geotrack": GeoTrack,
+    "pid": CascadedPID,
+}
+
+CONTROLLER_DESCRIPTIONS = {
+    "geotrack": "geometric tracking on SE(3), thesis 2.2.3 (Lee et al. 2010)",
+    "pid": "cascaded small-angle PID, thesis 2.2.2 (Michael et al. 2010)",
+}
+
+
+def make_controller(
+    name: str, model: VehicleModel, n: int = 1, params: dict[str, Any] | None = None, rate_hz: float = 100.0
+) -> Controller:
+    """Instantiate a registered controller by name; unknown names and parameters are refused."""
+    if name not in CONTROLLERS:
+        raise ConfigError(
+            "controller", f"unknown controller {name!r}; available: {', '.join(sorted(CONTROLLERS))}"
+        )
+    cls = CONTROLLERS[name]
+    params = dict(params or {})
+    allowed = {f.name for f in dataclasses.fields(cls) if f.init} - {"model", "n", "rate_hz"}
+    for key in params:
+        if key not in allowed:
+            raise ConfigError(
+                f"controller_params.{key}",
+                f"not a parameter of {name} (allowed: {', '.join(sorted(allowed))})",
+            )
+    return cls(model=model, n=n, rate_hz=rate_hz, **params)
+
+
+__all__ = [
+    "CONTROLLERS",
+    "CascadedPID",
+    "Command",
+    "Controller",
+    "GeoTrack",
+    "Reference",
+    "StateEstimate",
+    "VehicleModel",
+    "make_controller",
+]

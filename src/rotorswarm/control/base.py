@@ -1,0 +1,125 @@
+"""The one controller interface that every rotorswarm controller implements.
+
+A controller maps the estimated state and a reference to a collective thrust ``T`` (N, along body z)
+and a body torque ``τ`` (N m); an :class:`~rotorswarm.vehicle.allocation.Allocator` turns those into
+rotor speeds. Everything is batched over N vehicles: vectors are ``(N, 3)``, matrices ``(N, 3, 3)``.
+Controllers hold their own *model* of the vehicle (nominal mass and inertia), which may differ from
+the plant.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from rotorswarm.errors import ConfigError
+from rotorswarm.vehicle.airframe import Airframe
+
+
+@dataclass
+class StateEstimate:
+    """What a controller knows about N vehicles (world frame, body angular velocity)."""
+
+    position: np.ndarray  # (N, 3)
+    velocity: np.ndarray  # (N, 3)
+    attitude: np.ndarray  # (N, 3, 3)
+    angular_velocity: np.ndarray  # (N, 3), body frame
+    acceleration: np.ndarray | None = None  # (N, 3), world frame, gravity removed
+
+    @property
+    def n(self) -> int:
+        return self.position.shape[0]
+
+
+@dataclass
+class Reference:
+    """A flat-output reference for N vehicles: position and its derivatives up to snap, and yaw."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+    snap: np.ndarray
+    yaw: np.ndarray
+    yaw_rate: np.ndarray
+    yaw_acceleration: np.ndarray
+
+    @staticmethod
+    def hold(position: np.ndarray, yaw: np.ndarray | float = 0.0) -> Reference:
+        p = np.atleast_2d(np.asarray(position, float))
+        n = p.shape[0]
+        z = np.zeros((n, 3))
+        zy = np.zeros(n)
+        return Reference(
+            p, z, z.copy(), z.copy(), z.copy(), np.broadcast_to(yaw, (n,)).astype(float), zy, zy.copy()
+        )
+
+
+@dataclass
+class Command:
+    """Collective thrust ``(N,)`` in N and body torque ``(N, 3)`` in N m."""
+
+    thrust: np.ndarray
+    torque: np.ndarray
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """The controller's (nominal) model: mass and inertia, possibly wrong."""
+
+    mass: float
+    inertia: np.ndarray
+    gravity: float = 9.81
+
+    @staticmethod
+    def of(airframe: Airframe, mass: float | None = None, inertia: np.ndarray | None = None) -> VehicleModel:
+        return VehicleModel(
+            mass=float(airframe.mass if mass is None else mass),
+            inertia=np.asarray(airframe.inertia if inertia is None else inertia, float),
+        )
+
+
+def positive_gain(name: str, value: np.ndarray | float, size: int = 3) -> np.ndarray:
+    """Broadcast a gain to ``size`` values and reject any that is not finite and positive."""
+    arr = np.broadcast_to(np.asarray(value, dtype=float), (size,)).copy()
+    if not np.isfinite(arr).all() or (arr <= 0).any():
+        raise ConfigError(name, f"gains must be finite and > 0, got {arr.tolist()}")
+    return arr
+
+
+@dataclass
+class Controller(ABC):
+    """Base class: a controller for N vehicles that runs at ``rate_hz``."""
+
+    model: VehicleModel
+    n: int = 1
+    rate_hz: float = 100.0
+    telemetry: dict[str, np.ndarray] = field(default_factory=dict, init=False)
+    nonfinite_count: int = field(default=0, init=False)
+
+    name: ClassVar[str] = "controller"
+
+    def reset(self) -> None:
+        """Forget internal state (integrators, filters)."""
+        self.telemetry = {}
+
+    @abstractmethod
+    def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
+        """Compute the command for the estimate ``est`` and reference ``ref`` at time ``t``."""
+
+    def safe_update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
+        """:meth:`update`, but a non-finite output becomes a hover-thrust, zero-torque command.
+
+        A controller never emits a NaN; the number of replaced commands is counted.
+        """
+        cmd = self.update(t, est, ref)
+        bad = ~(np.isfinite(cmd.thrust) & np.isfinite(cmd.torque).all(axis=1))
+        if bad.any():
+            self.nonfinite_count += int(bad.sum())
+            thrust = np.where(bad, self.model.mass * self.model.gravity, cmd.thrust)
+            torque = np.where(bad[:, None], 0.0, cmd.torque)
+            cmd = Command(thrust, torque)
+        return cmd

@@ -1,0 +1,84 @@
+"""GeoTrack: geometric tracking control on SE(3), thesis 2.2.3, (2.15)–(2.25) (Lee et al. 2010).
+
+Written for the z-up world frame of this package, where gravity is ``−g e3``:
+
+    e_x = x − x_d,  e_v = v − ẋ_d                                   (2.15)
+    f   = −k_x e_x − k_v e_v + m g e3 + m ẍ_d                       (2.16), (2.18)
+    T   = f · R e3                                                  (2.16)
+    R_d = [b1d, b3d × b1d, b3d],  b3d = f/‖f‖, heading from ψ_d      (2.17)–(2.19)
+    e_R = ½ vee(R_dᵀR − RᵀR_d),  e_Ω = Ω − RᵀR_d Ω_d                (2.22), (2.23)
+    M   = −k_R e_R − k_Ω e_Ω + Ω × JΩ − J(hat(Ω) RᵀR_d Ω_d − RᵀR_d Ω̇_d)   (2.25)
+
+(The printed (2.16)/(2.18) carry ``−m ẍ_d``, the z-down convention of Lee et al.; in z up the
+feedforward enters with ``+``.) Ω_d and Ω̇_d are analytic: ḟ uses the estimated acceleration and
+the reference jerk, f̈ the reference snap with the tracking error's second derivative neglected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
+from rotorswarm.geometry import E3, attitude_from_thrust_and_yaw, cross, hat, vee
+
+
+@dataclass
+class GeoTrack(Controller):
+    """Geometric tracking controller. Gains are per axis; defaults scale with the model."""
+
+    kx: np.ndarray | float | None = None
+    kv: np.ndarray | float | None = None
+    kR: np.ndarray | float | None = None
+    kW: np.ndarray | float | None = None
+    min_thrust_fraction: float = 0.05
+    name: ClassVar[str] = "geotrack"
+    _Kx: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        m = self.model.mass
+        Jd = np.diag(self.model.inertia)
+        self._Kx = positive_gain("geotrack.kx", m * 8.0 if self.kx is None else self.kx)
+        self._Kv = positive_gain("geotrack.kv", m * 5.0 if self.kv is None else self.kv)
+        self._KR = positive_gain("geotrack.kR", Jd * 120.0 if self.kR is None else self.kR)
+        self._KW = positive_gain("geotrack.kW", Jd * 18.0 if self.kW is None else self.kW)
+
+    def desired_force(self, est: StateEstimate, ref: Reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``f`` of (2.16)/(2.18) and its first two time derivatives."""
+        m, g = self.model.mass, self.model.gravity
+        ex = est.position - ref.position
+        ev = est.velocity - ref.velocity
+        acc = ref.acceleration if est.acceleration is None else est.acceleration
+        ea = acc - ref.acceleration
+        f = -self._Kx * ex - self._Kv * ev + m * g * E3 + m * ref.acceleration
+        df = -self._Kx * ev - self._Kv * ea + m * ref.jerk
+        ddf = -self._Kx * ea + m * ref.snap
+        return f, df, ddf
+
+    def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
+        J = self.model.inertia
+        f, df, ddf = self.desired_force(est, ref)
+        # Never ask for a thrust direction pointing down: keep a minimum upward component.
+        fmin = self.min_thrust_fraction * self.model.mass * self.model.gravity
+        f[:, 2] = np.maximum(f[:, 2], fmin)
+        R = est.attitude
+        Rd, Wd, dWd = attitude_from_thrust_and_yaw(f, df, ddf, ref.yaw, ref.yaw_rate, ref.yaw_acceleration)
+        thrust = np.einsum("ni,ni->n", f, R[:, :, 2])
+        thrust = np.maximum(thrust, 0.0)
+        Rt = np.swapaxes(R, 1, 2)
+        RtRd = Rt @ Rd
+        eR = 0.5 * vee(np.swapaxes(Rd, 1, 2) @ R - Rt @ Rd)
+        W = est.angular_velocity
+        Wd_b = np.einsum("nij,nj->ni", RtRd, Wd)
+        eW = W - Wd_b
+        JW = W @ J.T
+        torque = (
+            -self._KR * eR
+            - self._KW * eW
+            + cross(W, JW)
+            - (np.einsum("nij,nj->ni", hat(W), Wd_b) - np.einsum("nij,nj->ni", RtRd, dWd)) @ J.T
+        )
+        self.telemetry = {"attitude_ref": Rd, "e_R": eR, "e_W": eW}
+        return Command(thrust, torque)

@@ -1,0 +1,318 @@
+"""Scenarios: a vehicle, a controller, disturbances, sensing, a reference and a duration, in TOML.
+
+A scenario file is validated completely before anything flies; every error names its field. The
+built-in scenarios live in ``rotorswarm/scenarios/*.toml``; copy one to start your own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rotorswarm.config import Table, load_toml
+from rotorswarm.control import make_controller
+from rotorswarm.control.base import VehicleModel
+from rotorswarm.disturbance.battery import Battery
+from rotorswarm.disturbance.mismatch import ModelMismatch
+from rotorswarm.disturbance.wind import ConstantWind, DrydenTurbulence, Gust, WindField
+from rotorswarm.disturbance.wrench import ScheduledWrench, WrenchStep
+from rotorswarm.errors import ConfigError
+from rotorswarm.geometry import euler_to_rotation
+from rotorswarm.sensing.attitude import ComplementaryFilter
+from rotorswarm.sensing.estimator import Estimator
+from rotorswarm.sensing.imu import IMU
+from rotorswarm.sensing.mocap import MotionCapture, VelocityFilter
+from rotorswarm.sim.runner import Disturbances, Simulation
+from rotorswarm.trajectory import Circle, Hover, Waypoints
+from rotorswarm.vehicle.airframe import Airframe, load_airframe
+from rotorswarm.vehicle.allocation import Allocator
+from rotorswarm.vehicle.dynamics import Multirotors, PlantParameters, make_state
+
+TOP_FIELDS = {
+    "name",
+    "description",
+    "airframe",
+    "controller",
+    "controller_params",
+    "duration_s",
+    "seed",
+    "initial",
+    "rates",
+    "reference",
+    "sensing",
+    "disturbances",
+    "metrics",
+}
+
+
+@dataclass
+class Scenario:
+    """A parsed, validated scenario. ``table`` keeps the raw data for writing it back out."""
+
+    name: str
+    description: str
+    airframe: Airframe
+    controller: str
+    controller_params: dict[str, Any]
+    duration: float
+    seed: int
+    table: dict[str, Any]
+    source: str | None = None
+    metrics: dict[str, float] = field(default_factory=dict)
+
+    def with_controller(self, name: str) -> Scenario:
+        from dataclasses import replace
+
+        params = self.controller_params if name == self.controller else {}
+        return replace(self, controller=name, controller_params=params)
+
+
+def builtin_scenario_dir() -> Path:
+    return Path(str(resources.files("rotorswarm") / "scenarios"))
+
+
+def list_scenarios() -> list[str]:
+    return sorted(p.stem for p in builtin_scenario_dir().glob("*.toml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a built-in scenario by name or a scenario file by path, and validate all of it."""
+    p = Path(name_or_path)
+    if p.suffix != ".toml":
+        cand = builtin_scenario_dir() / f"{name_or_path}.toml"
+        if not cand.exists():
+            raise ConfigError(
+                "scenario", f"unknown scenario {str(name_or_path)!r}; built-in: {', '.join(list_scenarios())}"
+            )
+        p = cand
+    return scenario_from_table(load_toml(p), source=p.name)
+
+
+def scenario_from_table(data: dict[str, Any], source: str | None = None) -> Scenario:
+    t = Table(data, "", source)
+    t.check_unknown(TOP_FIELDS)
+    try:
+        airframe = load_airframe(t.string("airframe"))
+    except ConfigError as exc:
+        raise ConfigError("airframe", str(exc), source) from None
+    sc = Scenario(
+        name=t.string("name"),
+        description=t.string("description", ""),
+        airframe=airframe,
+        controller=t.string("controller"),
+        controller_params=dict(t.raw("controller_params", {})),
+        duration=t.number("duration_s", positive=True),
+        seed=int(t.number("seed", 0, nonnegative=True)),
+        table=data,
+        source=source,
+        metrics={k: float(v) for k, v in t.raw("metrics", {}).items()},
+    )
+    # Build once now so that every field is checked before anything flies.
+    build_simulation(sc)
+    return sc
+
+
+def _reference(t: Table):
+    kind = t.string("type", choices=("hover", "circle", "waypoints"))
+    if kind == "hover":
+        t.check_unknown({"type", "position_m", "yaw_deg"})
+        return Hover(t.vector("position_m"), np.deg2rad(t.number("yaw_deg", 0.0)))
+    if kind == "circle":
+        t.check_unknown({"type", "center_m", "radius_m", "speed_m_s", "ramp_s", "yaw_deg"})
+        return Circle(
+            t.vector("center_m"),
+            t.number("radius_m", positive=True),
+            t.number("speed_m_s", positive=True),
+            np.deg2rad(t.number("yaw_deg", 0.0)),
+            t.number("ramp_s", 0.0, nonnegative=True),
+        )
+    t.check_unknown({"type", "points_m", "hold_s", "transition_s", "yaw_deg", "start_s"})
+    pts = t.raw("points_m")
+    if not isinstance(pts, list) or not pts:
+        raise t.error("points_m", "must be a non-empty list of [x, y, z]")
+    arr = np.array(
+        [Table({"p": q}, t._name(f"points_m[{i}]"), t.source).vector("p") for i, q in enumerate(pts)]
+    )
+    return Waypoints(
+        arr,
+        t.number("hold_s", positive=True),
+        t.number("transition_s", 0.0, nonnegative=True),
+        np.deg2rad(t.number("yaw_deg", 0.0)),
+        t.number("start_s", 0.0, nonnegative=True),
+    )
+
+
+def _mismatch(t: Table, af: Airframe) -> ModelMismatch:
+    t.check_unknown(
+        {"nominal_mass_kg", "nominal_inertia_kg_m2", "inertia_scale", "com_offset_m", "thrust_tilt_deg"}
+    )
+    J = None
+    if t.has("nominal_inertia_kg_m2"):
+        J = np.diag(t.vector("nominal_inertia_kg_m2", positive=True))
+    elif t.has("inertia_scale"):
+        J = np.diag(np.diag(af.inertia) * t.vector("inertia_scale", positive=True))
+    return ModelMismatch(
+        nominal_mass=t.number("nominal_mass_kg", positive=True) if t.has("nominal_mass_kg") else None,
+        nominal_inertia=J,
+        com_offset_m=t.vector("com_offset_m", default=[0.0, 0.0, 0.0]),
+        thrust_tilt_deg=t.vector("thrust_tilt_deg", 2, default=[0.0, 0.0]),
+    )
+
+
+def _disturbances(t: Table, n: int, rng: np.random.Generator, dt_dist: float) -> Disturbances:
+    t.check_unknown({"mismatch", "wind", "gusts", "dryden", "wrench", "battery", "rate_hz"})
+    wind_t = t.table("wind", {})
+    wind_t.check_unknown({"velocity_m_s"})
+    gusts = []
+    for g in t.tables("gusts"):
+        g.check_unknown({"t_on_s", "t_off_s", "velocity_m_s", "ramp_s"})
+        gusts.append(
+            Gust(
+                g.number("t_on_s", nonnegative=True),
+                g.number("t_off_s", positive=True),
+                g.vector("velocity_m_s"),
+                g.number("ramp_s", 0.5, nonnegative=True),
+            )
+        )
+    turb = None
+    if t.has("dryden"):
+        d = t.table("dryden")
+        d.check_unknown({"sigma_m_s", "length_m", "mean_speed_m_s", "direction"})
+        turb = DrydenTurbulence(
+            d.vector("sigma_m_s"),
+            d.vector("length_m", positive=True),
+            d.number("mean_speed_m_s", positive=True),
+            dt_dist,
+            d.vector("direction", default=[1.0, 0.0, 0.0]),
+            n=n,
+            rng=rng,
+        )
+    steps = []
+    for w in t.tables("wrench"):
+        w.check_unknown({"t_on_s", "t_off_s", "force_N", "torque_Nm"})
+        steps.append(
+            WrenchStep(
+                w.number("t_on_s", nonnegative=True),
+                w.number("t_off_s", float("inf")),
+                w.vector("force_N", default=[0.0, 0.0, 0.0]),
+                w.vector("torque_Nm", default=[0.0, 0.0, 0.0]),
+            )
+        )
+    b = t.table("battery", {})
+    b.check_unknown({"efficiency_full", "efficiency_empty", "n_trials", "trial", "drain_per_s"})
+    battery = Battery(
+        b.number("efficiency_full", 1.0),
+        b.number("efficiency_empty", 1.0),
+        int(b.number("n_trials", 1, positive=True)),
+        int(b.number("trial", 0, nonnegative=True)),
+        b.number("drain_per_s", 0.0, nonnegative=True),
+    )
+    return Disturbances(
+        wind=WindField(
+            ConstantWind(wind_t.vector("velocity_m_s", default=[0.0, 0.0, 0.0])), tuple(gusts), turb, n
+        ),
+        wrench=ScheduledWrench(tuple(steps)),
+        battery=battery,
+        rate_hz=t.number("rate_hz", 100.0, positive=True),
+    )
+
+
+def _estimator(t: Table, n: int, rng: np.random.Generator, g: float) -> Estimator | None:
+    t.check_unknown({"mode", "mocap", "imu", "attitude_filter", "velocity_cutoff_hz", "accel_cutoff_hz"})
+    mode = t.string("mode", "perfect", choices=("perfect", "realistic"))
+    if mode == "perfect":
+        return None
+    mc = t.table("mocap", {})
+    mc.check_unknown({"rate_hz", "latency_s", "position_noise_m", "attitude_noise_deg"})
+    mocap = MotionCapture(
+        n,
+        mc.number("rate_hz", 120.0, positive=True),
+        mc.number("latency_s", 0.008, nonnegative=True),
+        mc.number("position_noise_m", 0.0005, nonnegative=True),
+        np.deg2rad(mc.number("attitude_noise_deg", 0.1, nonnegative=True)),
+        rng,
+    )
+    it = t.table("imu", {})
+    keys = (
+        "gyro_noise_density",
+        "gyro_bias_init",
+        "gyro_bias_walk",
+        "accel_noise_density",
+        "accel_bias_init",
+        "accel_bias_walk",
+    )
+    it.check_unknown({"rate_hz", *keys})
+    defaults = IMU.__dataclass_fields__
+    imu = IMU(
+        n,
+        it.number("rate_hz", 120.0, positive=True),
+        **{k: it.number(k, defaults[k].default, nonnegative=True) for k in keys},
+        gravity=g,
+        rng=rng,
+    )
+    af = t.table("attitude_filter", {})
+    af.check_unknown({"k_p", "k_i"})
+    return Estimator(
+        mocap,
+        imu,
+        VelocityFilter(n, t.number("velocity_cutoff_hz", 20.0, positive=True)),
+        ComplementaryFilter(
+            n, af.number("k_p", 5.0, nonnegative=True), af.number("k_i", 0.5, nonnegative=True)
+        ),
+        accel_cutoff_hz=t.number("accel_cutoff_hz", 15.0, positive=True),
+        gravity=g,
+    )
+
+
+def build_simulation(sc: Scenario, seed: int | None = None) -> Simulation:
+    """Assemble plant, controller, allocator, sensing, disturbances and reference for a scenario."""
+    t = Table(sc.table, "", sc.source)
+    rng = np.random.default_rng(sc.seed if seed is None else seed)
+    af = sc.airframe
+    rates = t.table("rates", {})
+    rates.check_unknown({"physics_hz", "control_hz", "log_hz"})
+    physics_hz = rates.number("physics_hz", 1000.0, positive=True)
+    control_hz = rates.number("control_hz", 100.0, positive=True)
+    if control_hz > physics_hz:
+        raise rates.error("control_hz", f"must not exceed physics_hz ({physics_hz:g})")
+    dist_t = t.table("disturbances", {})
+    mm = _mismatch(dist_t.table("mismatch", {}), af)
+    dist = _disturbances(dist_t, 1, rng, 1.0 / dist_t.number("rate_hz", 100.0, positive=True))
+    init = t.table("initial", {})
+    init.check_unknown({"position_m", "velocity_m_s", "attitude_rpy_deg", "angular_velocity_rad_s"})
+    rpy = np.deg2rad(init.vector("attitude_rpy_deg", default=[0.0, 0.0, 0.0]))
+    params = PlantParameters.from_airframes(
+        af,
+        1,
+        com_offset=mm.com_offset_m,
+        thrust_tilt=mm.thrust_tilt_rad,
+        efficiency=dist.battery.efficiency(0.0),
+    )
+    state = make_state(
+        1,
+        af.n_rotors,
+        position=init.vector("position_m", default=[0.0, 0.0, 1.0]),
+        velocity=init.vector("velocity_m_s", default=[0.0, 0.0, 0.0]),
+        attitude=euler_to_rotation(*rpy),
+        angular_velocity=init.vector("angular_velocity_rad_s", default=[0.0, 0.0, 0.0]),
+        rotor_speed=af.hover_speed(),
+    )
+    plant = Multirotors(params, state, dt=1.0 / physics_hz)
+    model = VehicleModel.of(af, mm.nominal_mass, mm.nominal_inertia)
+    controller = make_controller(sc.controller, model, 1, sc.controller_params, control_hz)
+    nominal_af = af.with_mass(model.mass).with_inertia(model.inertia)
+    estimator = _estimator(t.table("sensing", {}), 1, rng, params.gravity)
+    reference = _reference(t.table("reference"))
+    return Simulation(
+        plant,
+        controller,
+        Allocator(nominal_af),
+        reference,
+        estimator,
+        dist,
+        log_rate_hz=rates.number("log_hz", 100.0, positive=True),
+    )

@@ -1,0 +1,149 @@
+"""Reference trajectories: position, its derivatives up to snap, and yaw, at any time.
+
+Each trajectory is a callable ``traj(t) -> Reference`` for one vehicle (batch of 1) and reports the
+times at which a new waypoint was given (``switch_times``), which the RMSE windows of the thesis use.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rotorswarm.control.base import Reference
+from rotorswarm.errors import ConfigError
+
+
+def _ref(p, v, a, j, s, yaw=0.0, dyaw=0.0, ddyaw=0.0) -> Reference:
+    rows = [np.asarray(q, float).reshape(1, 3) for q in (p, v, a, j, s)]
+    return Reference(*rows, np.array([yaw], float), np.array([dyaw], float), np.array([ddyaw], float))
+
+
+@dataclass(frozen=True)
+class Hover:
+    """Hold a position and heading."""
+
+    position: np.ndarray
+    yaw: float = 0.0
+
+    def __call__(self, t: float) -> Reference:
+        z = np.zeros(3)
+        return _ref(self.position, z, z, z, z, self.yaw)
+
+    def switch_times(self) -> list[float]:
+        return [0.0]
+
+
+@dataclass(frozen=True)
+class Circle:
+    """Horizontal circle of ``radius`` (m) about ``center`` at constant ``speed`` (m/s).
+
+    ``ramp_s`` brings the angular rate up smoothly from zero (a C⁴ blend), so the reference starts at
+    rest on the circle instead of with a step in velocity.
+    """
+
+    center: np.ndarray
+    radius: float
+    speed: float
+    yaw: float = 0.0
+    ramp_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.radius > 0:
+            raise ConfigError("reference.radius_m", f"must be > 0, got {self.radius}")
+        if not self.speed > 0:
+            raise ConfigError("reference.speed_m_s", f"must be > 0, got {self.speed}")
+
+    def _phase(self, t: float) -> tuple[float, float, float, float, float]:
+        """Angle θ(t) and its first four derivatives."""
+        w = self.speed / self.radius
+        T = self.ramp_s
+        if T <= 0 or t >= T:
+            th0 = 0.0 if T <= 0 else w * T * _smooth_integral(1.0)
+            return th0 + w * (t - max(T, 0.0)), w, 0.0, 0.0, 0.0
+        u = t / T
+        s0, s1, s2, s3 = _smoothstep_derivs(u)
+        return w * T * _smooth_integral(u), w * s0, w * s1 / T, w * s2 / T**2, w * s3 / T**3
+
+    def __call__(self, t: float) -> Reference:
+        th, d1, d2, d3, d4 = self._phase(t)
+        r = self.radius
+        c, s = math.cos(th), math.sin(th)
+        # Derivatives of (r cos θ, r sin θ) by Faà di Bruno, written out to fourth order.
+        u = np.array([c, s, 0.0])
+        up = np.array([-s, c, 0.0])
+        p = self.center + r * u
+        v = r * d1 * up
+        a = r * (d2 * up - d1**2 * u)
+        j = r * ((d3 - d1**3) * up - 3 * d1 * d2 * u)
+        sn = r * ((d4 - 6 * d1**2 * d2) * up + (d1**4 - 4 * d1 * d3 - 3 * d2**2) * u)
+        return _ref(p, v, a, j, sn, self.yaw)
+
+    def switch_times(self) -> list[float]:
+        return [0.0]
+
+
+def _smoothstep_derivs(u: float) -> tuple[float, float, float, float]:
+    """s(u) = 35u⁴ − 84u⁵ + 70u⁶ − 20u⁷ (flat to third order at both ends) and s', s'', s'''."""
+    s0 = 35 * u**4 - 84 * u**5 + 70 * u**6 - 20 * u**7
+    s1 = 140 * u**3 - 420 * u**4 + 420 * u**5 - 140 * u**6
+    s2 = 420 * u**2 - 1680 * u**3 + 2100 * u**4 - 840 * u**5
+    s3 = 840 * u - 5040 * u**2 + 8400 * u**3 - 4200 * u**4
+    return s0, s1, s2, s3
+
+
+def _smooth_integral(u: float) -> float:
+    """∫₀ᵘ s(τ) dτ for the smoothstep above."""
+    return 7 * u**5 - 14 * u**6 + 10 * u**7 - 2.5 * u**8
+
+
+@dataclass(frozen=True)
+class Waypoints:
+    """Fly through waypoints held for ``hold_s`` each.
+
+    With ``transition_s > 0`` each move is a smooth rest-to-rest segment (the smoothstep above, whose
+    velocity, acceleration and jerk vanish at both ends); with ``transition_s = 0`` the reference steps.
+    """
+
+    points: np.ndarray
+    hold_s: float
+    transition_s: float = 0.0
+    yaw: float = 0.0
+    start_s: float = 0.0
+    _points: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        pts = np.atleast_2d(np.asarray(self.points, float))
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 1:
+            raise ConfigError("reference.points", "must be a list of [x, y, z] waypoints")
+        if not np.isfinite(pts).all():
+            raise ConfigError("reference.points", "waypoints must be finite")
+        if not self.hold_s > 0:
+            raise ConfigError("reference.hold_s", f"must be > 0, got {self.hold_s}")
+        if not 0 <= self.transition_s <= self.hold_s:
+            raise ConfigError("reference.transition_s", "must lie in [0, hold_s]")
+        object.__setattr__(self, "_points", pts)
+
+    def __call__(self, t: float) -> Reference:
+        pts = self._points
+        k = int(np.floor((t - self.start_s) / self.hold_s)) if t >= self.start_s else -1
+        if k < 0:
+            z = np.zeros(3)
+            return _ref(pts[0], z, z, z, z, self.yaw)
+        k = min(k, len(pts) - 1)
+        target = pts[k]
+        prev = pts[k - 1] if k > 0 else pts[0]
+        tau = t - self.start_s - k * self.hold_s
+        T = self.transition_s
+        z = np.zeros(3)
+        if T <= 0 or tau >= T or k == 0:
+            return _ref(target, z, z, z, z, self.yaw)
+        u = tau / T
+        d = target - prev
+        s0, s1, s2, s3 = _smoothstep_derivs(u)
+        s4 = 840 - 10080 * u + 25200 * u**2 - 16800 * u**3
+        return _ref(prev + d * s0, d * s1 / T, d * s2 / T**2, d * s3 / T**3, d * s4 / T**4, self.yaw)
+
+    def switch_times(self) -> list[float]:
+        return [self.start_s + k * self.hold_s for k in range(len(self._points))]

@@ -1,0 +1,588 @@
+"""Batched rigid-body dynamics of N multirotors, (2.1) in the Newton–Euler form (3.1).
+
+For each vehicle (about its centre of mass, world frame z up, body frame z up):
+
+    ẋ = v                                                     (3.1a)
+    m v̇ = −m g e3 + R Σ_i F_i d_i + f_drag + b_F               (3.1b)
+    Ṙ = R Q(ω)                                                 (3.1c)
+    J ω̇ = −ω × Jω + Σ_i (p_i × F_i d_i + s_i c_Q,i Ω_i² d_i) + b_τ   (3.1d)
+    Ω̇_i = (clip(η_i Ω_cmd,i, 0, Ω_max) − Ω_i) / τ_m            (first-order motor lag)
+
+with rotor thrust ``F_i = c_T Ω_i²`` along the unit axis ``d_i`` (body z unless the airframe is
+built crooked), rotor arm ``p_i`` measured from the centre of mass, motor efficiency ``η_i ≤ 1``
+(the open-loop motors of a draining battery spin below their command), drag from the air-relative
+velocity, external force ``b_F`` in the world frame and torque ``b_τ`` in the body frame.
+
+The state of all vehicles is one ``(N, 18 + M)`` array: position, velocity, R (row-major), ω, Ω.
+Integration is classical RK4 at a fixed step (default 1 ms) with R re-orthonormalised after each
+step; inputs and disturbances are held constant across a call (zero-order hold).
+"""
+
+from __future__ import annotations
+
+import types
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from rotorswarm.errors import ConfigError
+from rotorswarm.vehicle.airframe import Airframe
+
+GRAVITY = 9.81
+IX, IV, IR, IW, IM = 0, 3, 6, 15, 18
+
+
+@dataclass(frozen=True)
+class PlantParameters:
+    """Physical parameters of N vehicles as arrays (the truth, not the controller's model)."""
+
+    mass: np.ndarray  # (N,)
+    inertia: np.ndarray  # (N, 3, 3)
+    inertia_inv: np.ndarray  # (N, 3, 3)
+    arms: np.ndarray  # (N, M, 3) rotor hub positions relative to the centre of mass
+    axes: np.ndarray  # (N, M, 3) unit thrust axes in the body frame
+    c_T: np.ndarray  # (N, M)
+    c_Q_signed: np.ndarray  # (N, M) spin * c_Q
+    motor_tau: np.ndarray  # (N, M)
+    omega_max: np.ndarray  # (N, M)
+    efficiency: np.ndarray  # (N, M)
+    drag_linear: np.ndarray  # (N, 3) body-frame linear drag
+    drag_quadratic: np.ndarray  # (N,)
+    gravity: float = GRAVITY
+
+    @property
+    def n(self) -> int:
+        return len(self.mass)
+
+    @property
+    def n_rotors(self) -> int:
+        return self.c_T.shape[1]
+
+    @staticmethod
+    def from_airframes(
+        airframes: list[Airframe] | Airframe,
+        n: int | None = None,
+        com_offset: np.ndarray | None = None,
+        thrust_tilt: np.ndarray | None = None,
+        efficiency: np.ndarray | float = 1.0,
+        gravity: float = GRAVITY,
+    ) -> PlantParameters:
+        """Stack airframes (all with the same rotor count) into plant parameters.
+
+        ``com_offset`` (N, 3): centre of mass relative to the geometric centre, body frame (m).
+        ``thrust_tilt`` (N, 2): roll and pitch (rad) by which every rotor axis leans in the body frame.
+        ``efficiency``: scalar or (N,) or (N, M) ratio of actual to commanded rotor speed.
+        """
+        if isinstance(airframes, Airframe):
+            airframes = [airframes] * (n or 1)
+        n = len(airframes)
+        m_rot = {af.n_rotors for af in airframes}
+        if len(m_rot) != 1:
+            raise ConfigError("airframes", f"a batch must share one rotor count, got {sorted(m_rot)}")
+        M = m_rot.pop()
+        com = np.zeros((n, 3)) if com_offset is None else np.broadcast_to(com_offset, (n, 3)).astype(float)
+        tilt = np.zeros((n, 2)) if thrust_tilt is None else np.broadcast_to(thrust_tilt, (n, 2)).astype(float)
+        arms = np.stack([af.rotor_positions for af in airframes]) - com[:, None, :]
+        # Axis = Ry(pitch) Rx(roll) e3 in the body frame.
+        r, p = tilt[:, 0], tilt[:, 1]
+        axis = np.stack([np.sin(p) * np.cos(r), -np.sin(r), np.cos(p) * np.cos(r)], axis=1)
+        axes = np.repeat(axis[:, None, :], M, axis=1)
+        eff = np.broadcast_to(
+            np.asarray(efficiency, float).reshape(-1, 1)
+            if np.ndim(efficiency) == 1
+            else np.asarray(efficiency, float),
+            (n, M),
+        ).copy()
+        if (eff <= 0).any() or (eff > 1.5).any():
+            raise ConfigError("efficiency", "motor efficiency must lie in (0, 1.5]")
+        J = np.stack([af.inertia for af in airframes])
+        return PlantParameters(
+            mass=np.array([af.mass for af in airframes]),
+            inertia=J,
+            inertia_inv=np.linalg.inv(J),
+            arms=arms,
+            axes=axes,
+            c_T=np.stack([af.c_T for af in airframes]),
+            c_Q_signed=np.stack([af.c_Q * af.spins for af in airframes]),
+            motor_tau=np.stack([np.full(M, af.motor.time_constant) for af in airframes]),
+            omega_max=np.stack([np.full(M, af.motor.omega_max) for af in airframes]),
+            efficiency=eff,
+            drag_linear=np.stack([af.drag_linear for af in airframes]),
+            drag_quadratic=np.array([af.drag_quadratic for af in airframes]),
+            gravity=gravity,
+        )
+
+
+def make_state(
+    n: int,
+    n_rotors: int,
+    position: np.ndarray | None = None,
+    velocity: np.ndarray | None = None,
+    attitude: np.ndarray | None = None,
+    angular_velocity: np.ndarray | None = None,
+    rotor_speed: np.ndarray | float = 0.0,
+) -> np.ndarray:
+    """Stacked state array ``(N, 18 + M)``; rejects NaN and non-rotation attitudes by field name."""
+    s = np.zeros((n, IM + n_rotors))
+    R = np.broadcast_to(np.eye(3) if attitude is None else np.asarray(attitude, float), (n, 3, 3))
+    for name, val, sl in (
+        ("position", position, slice(IX, IX + 3)),
+        ("velocity", velocity, slice(IV, IV + 3)),
+        ("angular_velocity", angular_velocity, slice(IW, IW + 3)),
+    ):
+        if val is not None:
+            arr = np.broadcast_to(np.asarray(val, float), (n, 3))
+            _require_finite(name, arr)
+            s[:, sl] = arr
+    _require_finite("attitude", R)
+    err = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max()
+    if err > 1e-6 or (np.linalg.det(R) < 0).any():
+        raise ConfigError("attitude", f"must be a rotation matrix (orthogonality error {err:.2e})")
+    s[:, IR : IR + 9] = R.reshape(n, 9)
+    rs = np.broadcast_to(np.asarray(rotor_speed, float), (n, n_rotors))
+    _require_finite("rotor_speed", rs)
+    s[:, IM:] = rs
+    return s
+
+
+def _require_finite(name: str, arr: np.ndarray) -> None:
+    if not np.isfinite(arr).all():
+        idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+        raise ConfigError(name, f"must be finite, got {arr[idx]} at index {idx}")
+
+
+@nb.njit(cache=True, fastmath=False, inline="always")
+def _deriv(
+    s,
+    ds,
+    i,
+    omega_cmd,
+    f_ext,
+    tau_ext,
+    wind,
+    mass,
+    J,
+    Jinv,
+    arms,
+    axes,
+    cT,
+    cQs,
+    mtau,
+    wmax,
+    eff,
+    dlin,
+    dquad,
+    g,
+    M,
+    acc_out,
+):
+    # Rotation matrix, row-major.
+    r00, r01, r02 = s[6], s[7], s[8]
+    r10, r11, r12 = s[9], s[10], s[11]
+    r20, r21, r22 = s[12], s[13], s[14]
+    wx, wy, wz = s[15], s[16], s[17]
+    fbx = 0.0
+    fby = 0.0
+    fbz = 0.0
+    tbx = 0.0
+    tby = 0.0
+    tbz = 0.0
+    for k in range(M):
+        om = s[IM + k]
+        om2 = om * om
+        F = cT[i, k] * om2
+        Q = cQs[i, k] * om2
+        ax, ay, az = axes[i, k, 0], axes[i, k, 1], axes[i, k, 2]
+        px, py, pz = arms[i, k, 0], arms[i, k, 1], arms[i, k, 2]
+        fx, fy, fz = F * ax, F * ay, F * az
+        fbx += fx
+        fby += fy
+        fbz += fz
+        tbx += py * fz - pz * fy + Q * ax
+        tby += pz * fx - px * fz + Q * ay
+        tbz += px * fy - py * fx + Q * az
+        target = eff[i, k] * omega_cmd[i, k]
+        if target < 0.0:
+            target = 0.0
+        elif target > wmax[i, k]:
+            target = wmax[i, k]
+        ds[IM + k] = (target - om) / mtau[i, k]
+    # Drag from the air-relative velocity, expressed in the body frame.
+    vrx = s[3] - wind[i, 0]
+    vry = s[4] - wind[i, 1]
+    vrz = s[5] - wind[i, 2]
+    vbx = r00 * vrx + r10 * vry + r20 * vrz
+    vby = r01 * vrx + r11 * vry + r21 * vrz
+    vbz = r02 * vrx + r12 * vry + r22 * vrz
+    sp = np.sqrt(vbx * vbx + vby * vby + vbz * vbz)
+    fbx -= (dlin[i, 0] + dquad[i] * sp) * vbx
+    fby -= (dlin[i, 1] + dquad[i] * sp) * vby
+    fbz -= (dlin[i, 2] + dquad[i] * sp) * vbz
+    m = mass[i]
+    ds[0] = s[3]
+    ds[1] = s[4]
+    ds[2] = s[5]
+    ax_ = (r00 * fbx + r01 * fby + r02 * fbz + f_ext[i, 0]) / m
+    ay_ = (r10 * fbx + r11 * fby + r12 * fbz + f_ext[i, 1]) / m
+    az_ = (r20 * fbx + r21 * fby + r22 * fbz + f_ext[i, 2]) / m - g
+    ds[3] = ax_
+    ds[4] = ay_
+    ds[5] = az_
+    acc_out[0] = ax_
+    acc_out[1] = ay_
+    acc_out[2] = az_
+    # Rdot = R hat(w): column j of R hat(w) is R times column j of hat(w).
+    ds[6] = r01 * wz - r02 * wy
+    ds[7] = r02 * wx - r00 * wz
+    ds[8] = r00 * wy - r01 * wx
+    ds[9] = r11 * wz - r12 * wy
+    ds[10] = r12 * wx - r10 * wz
+    ds[11] = r10 * wy - r11 * wx
+    ds[12] = r21 * wz - r22 * wy
+    ds[13] = r22 * wx - r20 * wz
+    ds[14] = r20 * wy - r21 * wx
+    # J wdot = tau - w x Jw + tau_ext
+    Jwx = J[i, 0, 0] * wx + J[i, 0, 1] * wy + J[i, 0, 2] * wz
+    Jwy = J[i, 1, 0] * wx + J[i, 1, 1] * wy + J[i, 1, 2] * wz
+    Jwz = J[i, 2, 0] * wx + J[i, 2, 1] * wy + J[i, 2, 2] * wz
+    nx = tbx + tau_ext[i, 0] - (wy * Jwz - wz * Jwy)
+    ny = tby + tau_ext[i, 1] - (wz * Jwx - wx * Jwz)
+    nz = tbz + tau_ext[i, 2] - (wx * Jwy - wy * Jwx)
+    ds[15] = Jinv[i, 0, 0] * nx + Jinv[i, 0, 1] * ny + Jinv[i, 0, 2] * nz
+    ds[16] = Jinv[i, 1, 0] * nx + Jinv[i, 1, 1] * ny + Jinv[i, 1, 2] * nz
+    ds[17] = Jinv[i, 2, 0] * nx + Jinv[i, 2, 1] * ny + Jinv[i, 2, 2] * nz
+
+
+@nb.njit(cache=True, inline="always")
+def _orthonormalize(s):
+    # One Newton step of the polar decomposition, R <- R (3I - RᵀR)/2 (quadratically convergent).
+    a0, a1, a2 = s[6], s[7], s[8]
+    b0, b1, b2 = s[9], s[10], s[11]
+    c0, c1, c2 = s[12], s[13], s[14]
+    # A = 1.5 I - 0.5 RᵀR (symmetric)
+    m00 = 1.5 - 0.5 * (a0 * a0 + b0 * b0 + c0 * c0)
+    m11 = 1.5 - 0.5 * (a1 * a1 + b1 * b1 + c1 * c1)
+    m22 = 1.5 - 0.5 * (a2 * a2 + b2 * b2 + c2 * c2)
+    m01 = -0.5 * (a0 * a1 + b0 * b1 + c0 * c1)
+    m02 = -0.5 * (a0 * a2 + b0 * b2 + c0 * c2)
+    m12 = -0.5 * (a1 * a2 + b1 * b2 + c1 * c2)
+    s[6] = a0 * m00 + a1 * m01 + a2 * m02
+    s[7] = a0 * m01 + a1 * m11 + a2 * m12
+    s[8] = a0 * m02 + a1 * m12 + a2 * m22
+    s[9] = b0 * m00 + b1 * m01 + b2 * m02
+    s[10] = b0 * m01 + b1 * m11 + b2 * m12
+    s[11] = b0 * m02 + b1 * m12 + b2 * m22
+    s[12] = c0 * m00 + c1 * m01 + c2 * m02
+    s[13] = c0 * m01 + c1 * m11 + c2 * m12
+    s[14] = c0 * m02 + c1 * m12 + c2 * m22
+
+
+def _integrate_py(
+    state,
+    omega_cmd,
+    f_ext,
+    tau_ext,
+    wind,
+    dt,
+    n_steps,
+    mass,
+    J,
+    Jinv,
+    arms,
+    axes,
+    cT,
+    cQs,
+    mtau,
+    wmax,
+    eff,
+    dlin,
+    dquad,
+    g,
+    acc,
+):
+    N, D = state.shape
+    M = D - IM
+    for i in nb.prange(N):  # a plain range when compiled without parallel=True
+        s = state[i].copy()
+        k1 = np.empty(D)
+        k2 = np.empty(D)
+        k3 = np.empty(D)
+        k4 = np.empty(D)
+        tmp = np.empty(D)
+        a = np.empty(3)
+        for _ in range(n_steps):
+            _deriv(
+                s,
+                k1,
+                i,
+                omega_cmd,
+                f_ext,
+                tau_ext,
+                wind,
+                mass,
+                J,
+                Jinv,
+                arms,
+                axes,
+                cT,
+                cQs,
+                mtau,
+                wmax,
+                eff,
+                dlin,
+                dquad,
+                g,
+                M,
+                a,
+            )
+            for d in range(D):
+                tmp[d] = s[d] + 0.5 * dt * k1[d]
+            _deriv(
+                tmp,
+                k2,
+                i,
+                omega_cmd,
+                f_ext,
+                tau_ext,
+                wind,
+                mass,
+                J,
+                Jinv,
+                arms,
+                axes,
+                cT,
+                cQs,
+                mtau,
+                wmax,
+                eff,
+                dlin,
+                dquad,
+                g,
+                M,
+                a,
+            )
+            for d in range(D):
+                tmp[d] = s[d] + 0.5 * dt * k2[d]
+            _deriv(
+                tmp,
+                k3,
+                i,
+                omega_cmd,
+                f_ext,
+                tau_ext,
+                wind,
+                mass,
+                J,
+                Jinv,
+                arms,
+                axes,
+                cT,
+                cQs,
+                mtau,
+                wmax,
+                eff,
+                dlin,
+                dquad,
+                g,
+                M,
+                a,
+            )
+            for d in range(D):
+                tmp[d] = s[d] + dt * k3[d]
+            _deriv(
+                tmp,
+                k4,
+                i,
+                omega_cmd,
+                f_ext,
+                tau_ext,
+                wind,
+                mass,
+                J,
+                Jinv,
+                arms,
+                axes,
+                cT,
+                cQs,
+                mtau,
+                wmax,
+                eff,
+                dlin,
+                dquad,
+                g,
+                M,
+                a,
+            )
+            for d in range(D):
+                s[d] += dt / 6.0 * (k1[d] + 2.0 * k2[d] + 2.0 * k3[d] + k4[d])
+            _orthonormalize(s)
+        # Acceleration at the end state (what an accelerometer would see, plus gravity).
+        _deriv(
+            s,
+            k1,
+            i,
+            omega_cmd,
+            f_ext,
+            tau_ext,
+            wind,
+            mass,
+            J,
+            Jinv,
+            arms,
+            axes,
+            cT,
+            cQs,
+            mtau,
+            wmax,
+            eff,
+            dlin,
+            dquad,
+            g,
+            M,
+            a,
+        )
+        acc[i, 0] = a[0]
+        acc[i, 1] = a[1]
+        acc[i, 2] = a[2]
+        for d in range(D):
+            state[i, d] = s[d]
+
+
+def _compile(parallel: bool):
+    # Two compiled variants of one kernel; distinct names keep numba's on-disk caches apart.
+    fn = types.FunctionType(
+        _integrate_py.__code__,
+        _integrate_py.__globals__,
+        "_integrate_parallel" if parallel else "_integrate_serial",
+    )
+    fn.__qualname__ = fn.__name__
+    return nb.njit(cache=True, parallel=parallel)(fn)
+
+
+_integrate_serial = _compile(False)
+_integrate_parallel = _compile(True)
+PARALLEL_MIN_VEHICLES = 64
+
+
+class Multirotors:
+    """N multirotors integrated together: the plant of the simulator.
+
+    ``step(omega_cmd, n_steps)`` advances every vehicle by ``n_steps × dt`` with the rotor speed
+    commands and the disturbances (``f_ext``, ``tau_ext``, ``wind``) held constant.
+    """
+
+    def __init__(self, params: PlantParameters, state: np.ndarray, dt: float = 1e-3) -> None:
+        if not dt > 0:
+            raise ConfigError("dt", f"must be > 0, got {dt}")
+        if state.shape != (params.n, IM + params.n_rotors):
+            raise ConfigError("state", f"shape {state.shape} does not match {params.n} vehicles")
+        self.params = params
+        self.state = np.ascontiguousarray(state, dtype=float)
+        self.dt = float(dt)
+        n = params.n
+        self.f_ext = np.zeros((n, 3))
+        self.tau_ext = np.zeros((n, 3))
+        self.wind = np.zeros((n, 3))
+        self.acceleration = np.zeros((n, 3))
+        self.acceleration[:, 2] = -params.gravity
+        self.efficiency = params.efficiency.copy()
+        self.time = 0.0
+        self.steps = 0
+
+    @property
+    def n(self) -> int:
+        return self.params.n
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.state[:, IX : IX + 3]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.state[:, IV : IV + 3]
+
+    @property
+    def attitude(self) -> np.ndarray:
+        return self.state[:, IR : IR + 9].reshape(-1, 3, 3)
+
+    @property
+    def angular_velocity(self) -> np.ndarray:
+        return self.state[:, IW : IW + 3]
+
+    @property
+    def rotor_speed(self) -> np.ndarray:
+        return self.state[:, IM:]
+
+    def step(self, omega_cmd: np.ndarray, n_steps: int = 1) -> None:
+        p = self.params
+        cmd = omega_cmd
+        if not (
+            isinstance(cmd, np.ndarray)
+            and cmd.shape == (p.n, p.n_rotors)
+            and cmd.flags.c_contiguous
+            and cmd.dtype == np.float64
+        ):
+            cmd = np.ascontiguousarray(np.broadcast_to(omega_cmd, (p.n, p.n_rotors)), dtype=float)
+        if not np.isfinite(cmd).all():
+            raise ConfigError("omega_cmd", "rotor speed command contains NaN or inf")
+        kernel = _integrate_parallel if p.n >= PARALLEL_MIN_VEHICLES else _integrate_serial
+        kernel(
+            self.state,
+            cmd,
+            self.f_ext,
+            self.tau_ext,
+            self.wind,
+            self.dt,
+            int(n_steps),
+            p.mass,
+            p.inertia,
+            p.inertia_inv,
+            p.arms,
+            p.axes,
+            p.c_T,
+            p.c_Q_signed,
+            p.motor_tau,
+            p.omega_max,
+            self.efficiency,
+            p.drag_linear,
+            p.drag_quadratic,
+            p.gravity,
+            self.acceleration,
+        )
+        self.steps += int(n_steps)
+        self.time = self.steps * self.dt
+
+
+def derivative_reference(
+    state: np.ndarray,
+    params: PlantParameters,
+    omega_cmd: np.ndarray,
+    f_ext: np.ndarray,
+    tau_ext: np.ndarray,
+    wind: np.ndarray,
+) -> np.ndarray:
+    """The same right-hand side as the compiled kernel, written with numpy for cross-checking."""
+    n = state.shape[0]
+    v = state[:, 3:6]
+    R = state[:, 6:15].reshape(n, 3, 3)
+    w = state[:, 15:18]
+    om = state[:, 18:]
+    F = params.c_T * om**2
+    Fvec = F[:, :, None] * params.axes
+    Q = params.c_Q_signed * om**2
+    fb = Fvec.sum(axis=1)
+    tb = np.cross(params.arms, Fvec).sum(axis=1) + (Q[:, :, None] * params.axes).sum(axis=1)
+    vb = np.einsum("nji,nj->ni", R, v - wind)
+    sp = np.linalg.norm(vb, axis=1, keepdims=True)
+    fb = fb - (params.drag_linear + params.drag_quadratic[:, None] * sp) * vb
+    acc = (np.einsum("nij,nj->ni", R, fb) + f_ext) / params.mass[:, None]
+    acc[:, 2] -= params.gravity
+    from rotorswarm.geometry import hat
+
+    dR = R @ hat(w)
+    Jw = np.einsum("nij,nj->ni", params.inertia, w)
+    dw = np.einsum("nij,nj->ni", params.inertia_inv, tb + tau_ext - np.cross(w, Jw))
+    target = np.clip(params.efficiency * omega_cmd, 0.0, params.omega_max)
+    dom = (target - om) / params.motor_tau
+    return np.concatenate([v, acc, dR.reshape(n, 9), dw, dom], axis=1)
