@@ -61,8 +61,7 @@ def _fly_one(scenario, out: Path | None, plots: bool, quiet: bool) -> dict[str, 
         metrics["_paths"] = {k: str(v) for k, v in paths.items()}
     if result.info["interrupted"]:
         console.print(
-            "[yellow]interrupted: results hold everything logged up to "
-            f"t = {result.info['sim_time_s']:.2f} s[/yellow]"
+            f"[yellow]interrupted: results hold everything logged up to t = {result.info['sim_time_s']:.2f} s[/yellow]"
         )
     return metrics
 
@@ -200,9 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="fly the showcase and print where its plots are",
         description="Fly a short showcase and write plots.",
     )
-    d.add_argument(
-        "--out", default="results/demo", metavar="DIR", help="results folder (default results/demo)"
-    )
+    d.add_argument("--out", default="results/demo", metavar="DIR", help="results folder (default results/demo)")
     d.add_argument("--quiet", action="store_true", help="no progress bars")
     d.set_defaults(func=cmd_demo)
     return p

@@ -134,9 +134,7 @@ def check_vector(
 ) -> np.ndarray:
     if not isinstance(value, list | tuple | np.ndarray) or len(value) != length:
         raise ConfigError(name, f"must be a list of {length} numbers, got {value!r}", source)
-    out = np.array(
-        [check_number(f"{name}[{i}]", v, positive=positive, source=source) for i, v in enumerate(value)]
-    )
+    out = np.array([check_number(f"{name}[{i}]", v, positive=positive, source=source) for i, v in enumerate(value)])
     return out
 
 

@@ -26,9 +26,7 @@ def make_controller(
 ) -> Controller:
     """Instantiate a registered controller by name; unknown names and parameters are refused."""
     if name not in CONTROLLERS:
-        raise ConfigError(
-            "controller", f"unknown controller {name!r}; available: {', '.join(sorted(CONTROLLERS))}"
-        )
+        raise ConfigError("controller", f"unknown controller {name!r}; available: {', '.join(sorted(CONTROLLERS))}")
     cls = CONTROLLERS[name]
     params = dict(params or {})
     allowed = {f.name for f in dataclasses.fields(cls) if f.init} - {"model", "n", "rate_hz"}

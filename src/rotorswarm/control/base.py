@@ -53,9 +53,7 @@ class Reference:
         n = p.shape[0]
         z = np.zeros((n, 3))
         zy = np.zeros(n)
-        return Reference(
-            p, z, z.copy(), z.copy(), z.copy(), np.broadcast_to(yaw, (n,)).astype(float), zy, zy.copy()
-        )
+        return Reference(p, z, z.copy(), z.copy(), z.copy(), np.broadcast_to(yaw, (n,)).astype(float), zy, zy.copy())
 
 
 @dataclass

@@ -33,9 +33,7 @@ class ModelMismatch:
 
     def __post_init__(self) -> None:
         if self.nominal_mass is not None and not self.nominal_mass > 0:
-            raise ConfigError(
-                "disturbances.mismatch.nominal_mass_kg", f"must be > 0, got {self.nominal_mass}"
-            )
+            raise ConfigError("disturbances.mismatch.nominal_mass_kg", f"must be > 0, got {self.nominal_mass}")
         if self.nominal_inertia is not None:
             J = np.asarray(self.nominal_inertia, float)
             if J.shape != (3, 3) or np.linalg.eigvalsh(0.5 * (J + J.T)).min() <= 0:

@@ -55,15 +55,9 @@ class IMU:
         sq = np.sqrt(dt)
         self.gyro_bias += self.gyro_bias_walk * sq * self.rng.standard_normal((self.n, 3))
         self.accel_bias += self.accel_bias_walk * sq * self.rng.standard_normal((self.n, 3))
-        gyro = (
-            angular_velocity
-            + self.gyro_bias
-            + self.gyro_noise_density / sq * self.rng.standard_normal((self.n, 3))
-        )
+        gyro = angular_velocity + self.gyro_bias + self.gyro_noise_density / sq * self.rng.standard_normal((self.n, 3))
         f_world = acceleration.copy()
         f_world[:, 2] += self.gravity
         f_body = np.einsum("nji,nj->ni", attitude, f_world)
-        accel = (
-            f_body + self.accel_bias + self.accel_noise_density / sq * self.rng.standard_normal((self.n, 3))
-        )
+        accel = f_body + self.accel_bias + self.accel_noise_density / sq * self.rng.standard_normal((self.n, 3))
         return gyro, accel

@@ -26,7 +26,7 @@ def waypoint_windows(
 ) -> list[np.ndarray]:
     """Boolean masks, one per waypoint, for ``switch + delay <= t < next switch``."""
     t_end = float(t[-1]) + 1e-9 if t_end is None else t_end
-    edges = [*sorted(switch_times), t_end]
+    edges = [*sorted(s for s in switch_times if s < t_end), t_end]
     return [(t >= a + delay) & (t < b) for a, b in itertools.pairwise(edges) if b > a + delay]
 
 
@@ -53,17 +53,13 @@ def summarize(result: SimResult, settle_s: float = 1.0, vehicle: int = 0) -> dic
     total = max(int(info["total_commands"]), 1)
     out: dict[str, float | int | bool] = {
         "rmse_m": rmse(err[after]),
-        "waypoint_rmse_m": pooled,
+        "waypoint_rmse_m": pooled if len(result.switch_times) > 1 else float("nan"),
         "max_error_m": float(np.max(np.linalg.norm(err[after], axis=1))) if after.any() else float("nan"),
         "steady_offset_m": [float(v) for v in np.mean(err[last], axis=0)] if last.any() else [],
         "steady_roll_deg": float(np.mean(eul[last, 0])) if last.any() else float("nan"),
         "steady_pitch_deg": float(np.mean(eul[last, 1])) if last.any() else float("nan"),
-        "steady_tilt_deg": float(np.rad2deg(np.mean(log["tilt"][last, vehicle])))
-        if last.any()
-        else float("nan"),
-        "max_tilt_deg": float(np.rad2deg(np.max(log["tilt"][after, vehicle])))
-        if after.any()
-        else float("nan"),
+        "steady_tilt_deg": float(np.rad2deg(np.mean(log["tilt"][last, vehicle]))) if last.any() else float("nan"),
+        "max_tilt_deg": float(np.rad2deg(np.max(log["tilt"][after, vehicle]))) if after.any() else float("nan"),
         "saturated_commands": int(info["saturated_commands"]),
         "saturation_fraction": int(info["saturated_commands"]) / total,
         "nonfinite_commands": int(info["nonfinite_commands"]),

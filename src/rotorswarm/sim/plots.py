@@ -20,9 +20,7 @@ def plot_axes(result: SimResult, path: Path, title: str = "", vehicle: int = 0) 
     fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     for k, name in enumerate("xyz"):
         axs[k].plot(t, log["ref_position"][:, vehicle, k], "k:", lw=1.5, label="reference")
-        axs[k].plot(
-            t, log["position"][:, vehicle, k], "C3", lw=1.2, label=result.info.get("controller", "vehicle")
-        )
+        axs[k].plot(t, log["position"][:, vehicle, k], "C3", lw=1.2, label=result.info.get("controller", "vehicle"))
         axs[k].set_ylabel(f"{name} [m]")
         axs[k].grid(alpha=0.3)
         for s in result.switch_times[1:]:

@@ -27,6 +27,8 @@ def timeseries_columns(result: SimResult) -> tuple[list[str], np.ndarray]:
         for v in range(n):
             suffix = f"_{v}" if n > 1 else ""
             sub = arr[:, v]
+            if sub.ndim > 2:
+                sub = sub.reshape(len(t), -1)
             if sub.ndim == 1:
                 names.append(f"{key}{suffix}")
                 cols.append(sub)

@@ -168,7 +168,7 @@ class Simulation:
         except KeyboardInterrupt:
             interrupted = True
         wall = time.perf_counter() - wall0
-        if progress is not None:
+        if progress is not None and not interrupted:
             progress(k * dt)
         sim_time = k * dt
         info: dict[str, float | int | bool | str] = {
@@ -261,7 +261,7 @@ class _Logger:
         d["efficiency"][i] = p.efficiency[:, 0]
         for key, val in sim.controller.telemetry.items():
             val = np.asarray(val)
-            if val.ndim >= 1 and val.shape[0] == p.n and val.ndim <= 2:
+            if 1 <= val.ndim <= 3 and val.shape[0] == p.n:
                 if key not in self.extra:
                     self.extra[key] = np.full((self.capacity, *val.shape), np.nan)
                 self.extra[key][i] = val

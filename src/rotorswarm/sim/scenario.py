@@ -134,9 +134,7 @@ def _reference(t: Table):
     pts = t.raw("points_m")
     if not isinstance(pts, list) or not pts:
         raise t.error("points_m", "must be a non-empty list of [x, y, z]")
-    arr = np.array(
-        [Table({"p": q}, t._name(f"points_m[{i}]"), t.source).vector("p") for i, q in enumerate(pts)]
-    )
+    arr = np.array([Table({"p": q}, t._name(f"points_m[{i}]"), t.source).vector("p") for i, q in enumerate(pts)])
     return Waypoints(
         arr,
         t.number("hold_s", positive=True),
@@ -147,9 +145,7 @@ def _reference(t: Table):
 
 
 def _mismatch(t: Table, af: Airframe) -> ModelMismatch:
-    t.check_unknown(
-        {"nominal_mass_kg", "nominal_inertia_kg_m2", "inertia_scale", "com_offset_m", "thrust_tilt_deg"}
-    )
+    t.check_unknown({"nominal_mass_kg", "nominal_inertia_kg_m2", "inertia_scale", "com_offset_m", "thrust_tilt_deg"})
     J = None
     if t.has("nominal_inertia_kg_m2"):
         J = np.diag(t.vector("nominal_inertia_kg_m2", positive=True))
@@ -194,10 +190,11 @@ def _disturbances(t: Table, n: int, rng: np.random.Generator, dt_dist: float) ->
     steps = []
     for w in t.tables("wrench"):
         w.check_unknown({"t_on_s", "t_off_s", "force_N", "torque_Nm"})
+        t_off = w.number("t_off_s", positive=True) if w.has("t_off_s") else float("inf")
         steps.append(
             WrenchStep(
                 w.number("t_on_s", nonnegative=True),
-                w.number("t_off_s", float("inf")),
+                t_off,
                 w.vector("force_N", default=[0.0, 0.0, 0.0]),
                 w.vector("torque_Nm", default=[0.0, 0.0, 0.0]),
             )
@@ -212,9 +209,7 @@ def _disturbances(t: Table, n: int, rng: np.random.Generator, dt_dist: float) ->
         b.number("drain_per_s", 0.0, nonnegative=True),
     )
     return Disturbances(
-        wind=WindField(
-            ConstantWind(wind_t.vector("velocity_m_s", default=[0.0, 0.0, 0.0])), tuple(gusts), turb, n
-        ),
+        wind=WindField(ConstantWind(wind_t.vector("velocity_m_s", default=[0.0, 0.0, 0.0])), tuple(gusts), turb, n),
         wrench=ScheduledWrench(tuple(steps)),
         battery=battery,
         rate_hz=t.number("rate_hz", 100.0, positive=True),
@@ -260,9 +255,7 @@ def _estimator(t: Table, n: int, rng: np.random.Generator, g: float) -> Estimato
         mocap,
         imu,
         VelocityFilter(n, t.number("velocity_cutoff_hz", 20.0, positive=True)),
-        ComplementaryFilter(
-            n, af.number("k_p", 5.0, nonnegative=True), af.number("k_i", 0.5, nonnegative=True)
-        ),
+        ComplementaryFilter(n, af.number("k_p", 5.0, nonnegative=True), af.number("k_i", 0.5, nonnegative=True)),
         accel_cutoff_hz=t.number("accel_cutoff_hz", 15.0, positive=True),
         gravity=g,
     )

@@ -68,9 +68,7 @@ class Allocator:
         yaw = np.outer(torque[:, 2], self.B_pinv[:, 3])
         # Largest s in [0, 1] keeping base + s*yaw inside [lo, hi] for every rotor.
         with np.errstate(divide="ignore", invalid="ignore"):
-            s_hi = np.where(
-                yaw > 0, (self._hi - base) / yaw, np.where(yaw < 0, (self._lo - base) / yaw, np.inf)
-            )
+            s_hi = np.where(yaw > 0, (self._hi - base) / yaw, np.where(yaw < 0, (self._lo - base) / yaw, np.inf))
         s = np.clip(np.min(s_hi, axis=1), 0.0, 1.0)
         w2 = base + s[:, None] * yaw
         clipped = (w2 < self._lo - 1e-9) | (w2 > self._hi + 1e-9)

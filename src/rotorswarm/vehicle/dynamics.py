@@ -89,9 +89,7 @@ class PlantParameters:
         axis = np.stack([np.sin(p) * np.cos(r), -np.sin(r), np.cos(p) * np.cos(r)], axis=1)
         axes = np.repeat(axis[:, None, :], M, axis=1)
         eff = np.broadcast_to(
-            np.asarray(efficiency, float).reshape(-1, 1)
-            if np.ndim(efficiency) == 1
-            else np.asarray(efficiency, float),
+            np.asarray(efficiency, float).reshape(-1, 1) if np.ndim(efficiency) == 1 else np.asarray(efficiency, float),
             (n, M),
         ).copy()
         if (eff <= 0).any() or (eff > 1.5).any():
