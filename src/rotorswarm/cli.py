@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -162,6 +163,51 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from rotorswarm.sim.experiments import EXPERIMENTS, chapter3_summary, reproduce
+
+    names = [*EXPERIMENTS] if args.name == "chapter3" else [args.name]
+    if args.name != "chapter3" and args.name not in EXPERIMENTS:
+        raise ConfigError(
+            "experiment", f"unknown experiment {args.name!r}; available: {', '.join([*EXPERIMENTS, 'chapter3'])}"
+        )
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    results = {}
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} flights"),
+        TimeRemainingColumn(),
+        console=console,
+        disable=args.quiet,
+        transient=True,
+    ) as prog:
+        for name in names:
+            task = prog.add_task(f"reproduce {name}", total=None)
+
+            def progress(done: int, total: int, task=task) -> None:
+                prog.update(task, completed=done, total=total)
+
+            sub = out / name if args.name == "chapter3" else out
+            results[name] = reproduce(name, sub, quick=args.quick, jobs=args.jobs, progress=progress)
+    summary = chapter3_summary(results)
+    if args.name == "chapter3":
+        (out / "summary.md").write_text(summary)
+    table = Table(title=f"rotorswarm reproduce {args.name}" + (" --quick" if args.quick else ""))
+    for col in ("experiment", "quantity", "rotorswarm", "thesis"):
+        table.add_column(col)
+    for line in summary.splitlines()[4:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == 4:
+            table.add_row(*(escape(c) for c in cells))
+    console.print(table)
+    console.print(
+        f"results in [bold]{out.resolve()}[/bold] (metrics.json and figures); took {time.perf_counter() - t0:.1f} s"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rotorswarm",
@@ -194,6 +240,18 @@ def build_parser() -> argparse.ArgumentParser:
         description="List the built-in airframes, controllers and scenarios.",
     )
     ls.set_defaults(func=cmd_list)
+    r = sub.add_parser(
+        "reproduce",
+        help="reproduce an experiment of the thesis",
+        description="Reproduce a thesis experiment: observer, waypoint, eight, gusts, or chapter3 "
+        "(all four and a summary table beside the thesis's numbers).",
+    )
+    r.add_argument("name", help="observer | waypoint | eight | gusts | chapter3")
+    r.add_argument("--out", required=True, metavar="DIR", help="results folder")
+    r.add_argument("--quick", action="store_true", help="fewer and shorter trials (a smoke run)")
+    r.add_argument("--jobs", type=int, metavar="N", help="worker processes (default: one per core)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_reproduce)
     d = sub.add_parser(
         "demo",
         help="fly the showcase and print where its plots are",

@@ -147,3 +147,60 @@ class Waypoints:
 
     def switch_times(self) -> list[float]:
         return [self.start_s + k * self.hold_s for k in range(len(self._points))]
+
+
+class Lemniscate:
+    """The tilted eight of Exp. 3, (3.62)–(3.63), flown at constant speed ``speed``.
+
+    ``P(σ) = Rx(π/6) Rz(π/12) (sinσ cosσ, cosσ, 0)/(sin²σ + 1) + (0, 0, 1.2)`` with
+    ``σ̇ = V √(sin²σ + 1)`` (erratum 8: the printed ``sin² t`` is ``sin² σ``); since
+    ``‖dP/dσ‖ = 1/√(sin²σ + 1)``, the speed is exactly V. σ(t) is integrated once (DOP853,
+    tolerance 1e-12); velocity and acceleration follow by the chain rule with dP/dσ and d²P/dσ²
+    from central differences in σ. Jerk and snap are left to the planner, which tracks this as a path.
+    """
+
+    def __init__(
+        self, speed: float = 1.25, duration: float = 30.0, start_s: float = 0.0, center: np.ndarray | None = None
+    ) -> None:
+        from scipy.integrate import solve_ivp
+
+        if not speed > 0:
+            raise ConfigError("reference.speed_m_s", f"must be > 0, got {speed}")
+        self.speed = float(speed)
+        self.start_s = float(start_s)
+        self.center = np.array([0.0, 0.0, 1.2]) if center is None else np.asarray(center, float)
+        from rotorswarm.geometry import rot_x, rot_z
+
+        self.rotation = rot_x(np.pi / 6) @ rot_z(np.pi / 12)
+        sol = solve_ivp(
+            lambda t, s: self.speed * np.sqrt(np.sin(s) ** 2 + 1.0),
+            (0.0, duration + 5.0),
+            [0.0],
+            method="DOP853",
+            rtol=1e-12,
+            atol=1e-12,
+            dense_output=True,
+        )
+        self._sigma = sol.sol
+        self._t_end = duration + 5.0
+
+    def curve(self, sigma: np.ndarray | float) -> np.ndarray:
+        s = np.asarray(sigma, float)
+        d = np.sin(s) ** 2 + 1.0
+        local = np.stack([np.sin(s) * np.cos(s) / d, np.cos(s) / d, np.zeros_like(s)], axis=-1)
+        return local @ self.rotation.T + self.center
+
+    def __call__(self, t: float) -> Reference:
+        tau = min(max(t - self.start_s, 0.0), self._t_end)
+        s = float(self._sigma(tau)[0])
+        sd = self.speed * np.sqrt(np.sin(s) ** 2 + 1.0) if t >= self.start_s else 0.0
+        sdd = self.speed**2 * np.sin(s) * np.cos(s) if t >= self.start_s else 0.0  # d/dt of σ̇
+        h = 1e-4
+        p0, pp, pm = self.curve(s), self.curve(s + h), self.curve(s - h)
+        d1 = (pp - pm) / (2 * h)
+        d2 = (pp - 2 * p0 + pm) / (h * h)
+        z = np.zeros(3)
+        return _ref(p0, d1 * sd, d2 * sd * sd + d1 * sdd, z, z, 0.0)
+
+    def switch_times(self) -> list[float]:
+        return [self.start_s]

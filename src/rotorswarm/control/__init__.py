@@ -8,16 +8,23 @@ from typing import Any
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, VehicleModel
 from rotorswarm.control.geotrack import GeoTrack
 from rotorswarm.control.pid import CascadedPID
+from rotorswarm.control.robor import OutputRegulation, RobOR, RobORPlus
 from rotorswarm.errors import ConfigError
 
 CONTROLLERS: dict[str, type[Controller]] = {
     "geotrack": GeoTrack,
     "pid": CascadedPID,
+    "backstepping": OutputRegulation,
+    "robor": RobOR,
+    "robor+": RobORPlus,
 }
 
 CONTROLLER_DESCRIPTIONS = {
     "geotrack": "geometric tracking on SE(3), thesis 2.2.3 (Lee et al. 2010)",
     "pid": "cascaded small-angle PID, thesis 2.2.2 (Michael et al. 2010)",
+    "backstepping": "backstepping position + SO(3) output-regulation attitude, thesis 3.2, no estimate",
+    "robor": "RobOR: 3.2 plus the integral force-disturbance estimate, thesis 3.3",
+    "robor+": "RobOR+: 3.2 plus the 6D momentum-residual wrench observer in both loops, thesis 3.4",
 }
 
 
@@ -45,7 +52,10 @@ __all__ = [
     "Command",
     "Controller",
     "GeoTrack",
+    "OutputRegulation",
     "Reference",
+    "RobOR",
+    "RobORPlus",
     "StateEstimate",
     "VehicleModel",
     "make_controller",

@@ -108,6 +108,12 @@ class Controller(ABC):
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
         """Compute the command for the estimate ``est`` and reference ``ref`` at time ``t``."""
 
+    def applied(self, t: float, wrench: np.ndarray) -> None:  # noqa: B027 (optional hook)
+        """Told the ``(N, 4)`` thrust and torque of the rotor commands actually sent (after saturation).
+
+        Controllers with an observer use it; the default does nothing.
+        """
+
     def safe_update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
         """:meth:`update`, but a non-finite output becomes a hover-thrust, zero-torque command.
 

@@ -56,7 +56,7 @@ class VelocityFilter:
     """
 
     n: int = 1
-    cutoff_hz: float = 20.0
+    cutoff_hz: float = 12.0
     _last: tuple[float, np.ndarray] | None = field(default=None, init=False, repr=False)
     velocity: np.ndarray = field(init=False)
 

@@ -33,7 +33,7 @@ def waypoint_windows(
 def waypoint_rmse(result: SimResult, vehicle: int = 0, delay: float = 1.0) -> tuple[float, list[float]]:
     """Pooled and per-window RMSE (m) of position against the reference position."""
     t = result.t
-    err = result.log["position"][:, vehicle] - result.log["ref_position"][:, vehicle]
+    err = result.log["position"][:, vehicle] - result.log["target_position"][:, vehicle]
     masks = waypoint_windows(t, result.switch_times, delay)
     per = [rmse(err[m]) for m in masks]
     pooled = rmse(err[np.any(masks, axis=0)]) if masks else float("nan")

@@ -128,6 +128,16 @@ class Simulation:
         cmd = self.controller.safe_update(t, est, ref)
         self.command = cmd
         self.rotor_cmd = self.allocator(cmd.thrust, cmd.torque)
+        # Observers need the wrench of the rotor commands actually sent, after saturation (3.37).
+        self.controller.applied(t, self.allocator.speeds_to_wrench(self.rotor_cmd))
+
+    def _plan(self, t: float) -> None:
+        p = self.plant
+        if self.estimator is None or not self.estimator.ready:
+            est = perfect_estimate(p.position, p.velocity, p.attitude, p.angular_velocity, p.acceleration)
+        else:
+            est = self.estimator.estimate(t)
+        self.trajectory.update(t, est)  # type: ignore[attr-defined]
 
     # -- run ----------------------------------------------------------------------------------
     def run(self, duration: float, progress: Callable[[float], None] | None = None) -> SimResult:
@@ -141,6 +151,8 @@ class Simulation:
         if self.estimator is not None:
             tasks.append(_Task("mocap", self.estimator.mocap.rate_hz, self._mocap, dt))
             tasks.append(_Task("imu", self.estimator.imu.rate_hz, self._imu, dt))
+        if hasattr(self.trajectory, "update") and hasattr(self.trajectory, "rate_hz"):
+            tasks.append(_Task("planner", self.trajectory.rate_hz, self._plan, dt))  # type: ignore[attr-defined]
         tasks.append(_Task("control", self.controller.rate_hz, self._control, dt))
         logger = _Logger(p, int(duration * self.log_rate_hz) + 2)
         tasks.append(_Task("log", self.log_rate_hz, lambda t: logger.record(t, self), dt))
@@ -182,6 +194,8 @@ class Simulation:
             "nonfinite_commands": self.controller.nonfinite_count,
             "controller": self.controller.name,
         }
+        for key, value in getattr(self.trajectory, "stats", dict)().items():
+            info[f"planner_{key}"] = value
         switch = getattr(self.trajectory, "switch_times", lambda: [0.0])()
         return SimResult(logger.finish(), info, list(switch))
 
@@ -231,6 +245,10 @@ class _Logger:
             "tau_ext": (n, 3),
             "wind": (n, 3),
             "efficiency": (n,),
+            "target_position": (n, 3),
+            "acceleration": (n, 3),
+            "angular_acceleration": (n, 3),
+            "wrench_sent": (n, 4),
         }
         self.data = {k: np.full((capacity, *s), np.nan) for k, s in shapes.items()}
         self.extra: dict[str, np.ndarray] = {}
@@ -259,6 +277,11 @@ class _Logger:
         d["tau_ext"][i] = p.tau_ext
         d["wind"][i] = p.wind
         d["efficiency"][i] = p.efficiency[:, 0]
+        target = getattr(sim.trajectory, "target", None)
+        d["target_position"][i] = sim.reference.position if target is None else target(t).position
+        d["acceleration"][i] = p.acceleration
+        d["angular_acceleration"][i] = p.angular_acceleration
+        d["wrench_sent"][i] = sim.allocator.speeds_to_wrench(sim.rotor_cmd)
         for key, val in sim.controller.telemetry.items():
             val = np.asarray(val)
             if 1 <= val.ndim <= 3 and val.shape[0] == p.n:

@@ -254,7 +254,7 @@ def _estimator(t: Table, n: int, rng: np.random.Generator, g: float) -> Estimato
     return Estimator(
         mocap,
         imu,
-        VelocityFilter(n, t.number("velocity_cutoff_hz", 20.0, positive=True)),
+        VelocityFilter(n, t.number("velocity_cutoff_hz", 12.0, positive=True)),
         ComplementaryFilter(n, af.number("k_p", 5.0, nonnegative=True), af.number("k_i", 0.5, nonnegative=True)),
         accel_cutoff_hz=t.number("accel_cutoff_hz", 15.0, positive=True),
         gravity=g,

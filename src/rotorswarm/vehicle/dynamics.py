@@ -440,9 +440,9 @@ def _integrate_py(
             M,
             a,
         )
-        acc[i, 0] = a[0]
-        acc[i, 1] = a[1]
-        acc[i, 2] = a[2]
+        for d in range(3):
+            acc[i, d] = k1[3 + d]  # linear acceleration, world frame
+            acc[i, 3 + d] = k1[15 + d]  # angular acceleration, body frame
         for d in range(D):
             state[i, d] = s[d]
 
@@ -482,8 +482,8 @@ class Multirotors:
         self.f_ext = np.zeros((n, 3))
         self.tau_ext = np.zeros((n, 3))
         self.wind = np.zeros((n, 3))
-        self.acceleration = np.zeros((n, 3))
-        self.acceleration[:, 2] = -params.gravity
+        self._accelerations = np.zeros((n, 6))
+        self._accelerations[:, 2] = -params.gravity
         self.efficiency = params.efficiency.copy()
         self.time = 0.0
         self.steps = 0
@@ -507,6 +507,16 @@ class Multirotors:
     @property
     def angular_velocity(self) -> np.ndarray:
         return self.state[:, IW : IW + 3]
+
+    @property
+    def acceleration(self) -> np.ndarray:
+        """World-frame linear acceleration at the current state and inputs (what an IMU senses + g)."""
+        return self._accelerations[:, :3]
+
+    @property
+    def angular_acceleration(self) -> np.ndarray:
+        """Body-frame angular acceleration at the current state and inputs."""
+        return self._accelerations[:, 3:]
 
     @property
     def rotor_speed(self) -> np.ndarray:
@@ -546,7 +556,7 @@ class Multirotors:
             p.drag_linear,
             p.drag_quadratic,
             p.gravity,
-            self.acceleration,
+            self._accelerations,
         )
         self.steps += int(n_steps)
         self.time = self.steps * self.dt

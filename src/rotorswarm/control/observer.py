@@ -1,0 +1,93 @@
+"""6D wrench observer by momentum residual (thesis 3.4, (3.35)–(3.40); De Luca et al. 2006).
+
+With the generalised momenta ``p = m v`` (world frame) and ``h = J ω`` (body frame) of the *nominal*
+model, and the *commanded* wrench Λ = (R T e3, τ) of the rotor commands actually sent (erratum 7):
+
+    ṗ = R T e3 − m g e3 + b_F,        ḣ = τ − ω × Jω + b_τ,
+
+the residual
+
+    r(t) = K_I ( M ζ(t) − M ζ(0) − ∫₀ᵗ (Λ + Cᵀζ − G + r) ds )                 (3.37)
+
+obeys ṙ = K_I (Λ_ext − r) (3.38): a first-order filter of the true external wrench, and of every
+model error — mass mismatch and weak motors included — since both show up as unexplained momentum.
+
+Discretised at the control rate with the wrench held over each interval, the update is
+``r⁺ = (1 − K_I Δt) r + K_I Δt Λ_ext``, stable for ``0 < K_I Δt < 2`` and free of overshoot for
+``K_I Δt ≤ 1``; gains outside ``(0, 2/Δt)`` are refused at construction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rotorswarm.control.base import StateEstimate, VehicleModel
+from rotorswarm.errors import ConfigError
+from rotorswarm.geometry import cross
+
+
+@dataclass
+class WrenchObserver:
+    """Momentum-residual estimate of the external force (world) and torque (body) on N vehicles."""
+
+    model: VehicleModel
+    n: int = 1
+    rate_hz: float = 100.0
+    k_force: np.ndarray | float = 20.0
+    k_torque: np.ndarray | float = 20.0
+    force: np.ndarray = field(init=False)
+    torque: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        dt = 1.0 / self.rate_hz
+        self._kf = np.broadcast_to(np.asarray(self.k_force, float), (3,)).copy()
+        self._kt = np.broadcast_to(np.asarray(self.k_torque, float), (3,)).copy()
+        for name, k in (("observer.k_force", self._kf), ("observer.k_torque", self._kt)):
+            if not np.isfinite(k).all() or (k <= 0).any():
+                raise ConfigError(name, f"gains must be > 0, got {k.tolist()}")
+            if (k * dt >= 2.0).any():
+                raise ConfigError(
+                    name,
+                    f"K_I Δt = {(k * dt).max():.2f} ≥ 2: the discrete residual update "
+                    f"is unstable at {self.rate_hz:g} Hz (need K_I < {2.0 / dt:g})",
+                )
+        self.reset()
+
+    def reset(self) -> None:
+        self.force = np.zeros((self.n, 3))
+        self.torque = np.zeros((self.n, 3))
+        self._int_p: np.ndarray | None = None
+        self._int_h = np.zeros((self.n, 3))
+        self._p0 = np.zeros((self.n, 3))
+        self._h0 = np.zeros((self.n, 3))
+        self._last: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def update(self, t: float, est: StateEstimate) -> tuple[np.ndarray, np.ndarray]:
+        """Advance to the state ``est`` at time ``t`` with the wrench recorded by :meth:`applied`."""
+        m, J, g = self.model.mass, self.model.inertia, self.model.gravity
+        p = m * est.velocity
+        h = est.angular_velocity @ J.T
+        if self._int_p is None:
+            self._int_p = np.zeros((self.n, 3))
+            self._p0, self._h0 = p.copy(), h.copy()
+            return self.force, self.torque
+        if self._last is not None:
+            t0, R0, wrench, w0 = self._last
+            dt = t - t0
+            if dt > 0:
+                thrust_world = R0[:, :, 2] * wrench[:, :1]
+                gravity = np.array([0.0, 0.0, m * g])
+                self._int_p += dt * (thrust_world - gravity + self.force)
+                Jw0 = w0 @ J.T
+                self._int_h += dt * (wrench[:, 1:] - cross(w0, Jw0) + self.torque)
+                self.force = self._kf * (p - self._p0 - self._int_p)
+                self.torque = self._kt * (h - self._h0 - self._int_h)
+        return self.force, self.torque
+
+    def applied(self, t: float, est: StateEstimate, wrench: np.ndarray) -> None:
+        """Record the ``(N, 4)`` thrust/torque sent at ``t``, held until the next update."""
+        if self._int_p is None:
+            self.update(t, est)
+        self._last = (t, est.attitude.copy(), np.asarray(wrench, float).copy(), est.angular_velocity.copy())

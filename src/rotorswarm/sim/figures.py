@@ -1,0 +1,180 @@
+"""Figures of the reproductions, after the thesis's Figs 3.5–3.14 (PNG, matplotlib Agg)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+COLORS = {"robor+": "C3", "robor": "C0", "geotrack": "C2"}
+LABELS = {"robor+": "RobOR+", "robor": "RobOR", "geotrack": "GeoTrack"}
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _axes_response(results, trial: int, path: Path, title: str) -> Path:
+    fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    for f, _info, log in results:
+        if f.trial != trial:
+            continue
+        for k in range(3):
+            axs[k].plot(
+                log["t"], log["position"][:, 0, k], color=COLORS[f.controller], lw=1.2, label=LABELS[f.controller]
+            )
+    log = next(r[2] for r in results if r[0].trial == trial)
+    for k, name in enumerate("xyz"):
+        axs[k].plot(log["t"], log["target_position"][:, 0, k], "k:", lw=1.5, label="waypoint" if k == 0 else None)
+        axs[k].set_ylabel(f"{name} [m]")
+        axs[k].grid(alpha=0.3)
+    axs[0].legend(ncol=4, fontsize=8, loc="upper right")
+    axs[-1].set_xlabel("time [s]")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def _boxes(rm: dict[str, list[float]], path: Path, title: str, thesis: dict[str, float] | None = None) -> Path:
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    names = list(rm)
+    ax.boxplot([rm[c] for c in names], tick_labels=[LABELS[c] for c in names])
+    for i, c in enumerate(names):
+        ax.scatter(
+            np.full(len(rm[c]), i + 1) + np.linspace(-0.12, 0.12, len(rm[c])), rm[c], s=14, color=COLORS[c], zorder=3
+        )
+        if thesis and c in thesis:
+            ax.scatter(
+                [i + 1.3], [thesis[c]], marker="*", s=90, color="k", zorder=3, label="thesis mean" if i == 0 else None
+            )
+    ax.set_ylabel("RMSE [cm]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3, axis="y")
+    if thesis:
+        ax.legend()
+    return _save(fig, path)
+
+
+def waypoint_figures(results, rm, trials, out: Path) -> None:
+    from rotorswarm.sim.experiments import THESIS_CH3
+
+    first, last = min(f.trial for f, _, _ in results), max(f.trial for f, _, _ in results)
+    _axes_response(results, first, out / "fig3_8_first_trial.png", f"waypoints, trial {first + 1} (full battery)")
+    _axes_response(results, last, out / "fig3_9_last_trial.png", f"waypoints, trial {last + 1} (battery low)")
+    _boxes(rm, out / "fig3_10_rmse_boxes.png", "waypoint RMSE per trial", THESIS_CH3["waypoint_rmse_cm"])
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for c, v in rm.items():
+        ax.plot(trials, v, "o-", color=COLORS[c], label=LABELS[c])
+    ax.set_xlabel("trial (battery draining)")
+    ax.set_ylabel("RMSE [cm]")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    _save(fig, out / "rmse_by_trial.png")
+
+
+def eight_figures(results, rm, out: Path, suffix: str = "") -> None:
+    from rotorswarm.sim.experiments import THESIS_CH3
+
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    done = set()
+    for f, _info, log in results:
+        if f.controller in done:
+            continue
+        done.add(f.controller)
+        p = log["position"][:, 0]
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], color=COLORS[f.controller], lw=1, label=LABELS[f.controller])
+    tp = results[0][2]["target_position"][:, 0]
+    ax.plot(tp[:, 0], tp[:, 1], tp[:, 2], "k:", lw=1.5, label="path (3.62)")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax.legend()
+    ax.set_title(f"tilted eight, V = {results[0][0].speed:g} m/s")
+    _save(fig, out / f"fig3_11_eight_3d{suffix}.png")
+    fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    done = set()
+    for f, _info, log in results:
+        if f.controller in done:
+            continue
+        done.add(f.controller)
+        e = log["position"][:, 0] - log["target_position"][:, 0]
+        for k in range(3):
+            axs[k].plot(log["t"], 100 * e[:, k], color=COLORS[f.controller], lw=1, label=LABELS[f.controller])
+    for k, n in enumerate("xyz"):
+        axs[k].axhline(0, color="k", ls=":")
+        axs[k].set_ylabel(f"e_{n} [cm]")
+        axs[k].grid(alpha=0.3)
+    axs[0].legend(ncol=3, fontsize=8)
+    axs[-1].set_xlabel("time [s]")
+    _save(fig, out / f"fig3_12_eight_errors{suffix}.png")
+    _boxes(
+        rm,
+        out / f"fig3_13_rmse_boxes{suffix}.png",
+        "eight RMSE per trial",
+        THESIS_CH3["eight_rmse_cm"] if not suffix else None,
+    )
+
+
+def gust_figures(results, rm, out: Path) -> None:
+    worst = int(np.argmax(rm))
+    fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    for idx, color, label in (
+        (0, "C3", f"trial 1 ({rm[0]:.2f} cm)"),
+        (worst, "C0", f"trial {worst + 1} ({rm[worst]:.2f} cm)"),
+    ):
+        log = results[idx][2]
+        e = log["position"][:, 0] - log["target_position"][:, 0]
+        for k in range(3):
+            axs[k].plot(log["t"], 100 * e[:, k], color=color, lw=1, label=label if k == 0 else None)
+    gust = results[0][0].gusts[0]
+    for k, n in enumerate("xyz"):
+        axs[k].axvspan(gust.t_on, gust.t_off, color="0.9")
+        axs[k].axhline(0, color="k", ls=":")
+        axs[k].set_ylabel(f"e_{n} [cm]")
+        axs[k].grid(alpha=0.3)
+    axs[0].legend(fontsize=8)
+    axs[-1].set_xlabel("time [s] (grey: fans on)")
+    fig.suptitle("RobOR+ hovering in gusts")
+    _save(fig, out / "fig3_14_gust_errors.png")
+
+
+def observer_figures(la, bF0, bT0, lb, trF, trT, out: Path) -> None:
+    t = la["t"]
+    fig, axs = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    est = la["ctrl_force_estimate"][:, 0] - bF0
+    for k, (n, c) in enumerate(zip("xyz", ("C3", "C2", "C0"), strict=False)):
+        axs[0].plot(t, est[:, k], color=c, lw=1, label=f"estimated F_ext,{n}")
+        axs[0].plot(t, la["f_ext"][:, 0, k], "k--", lw=0.8)
+    axs[0].set_ylabel("force [N]")
+    axs[0].legend(fontsize=8, ncol=3)
+    axs[0].set_title("Exp. 1: applied (dashed) and estimated wrench, estimate minus its initial baseline")
+    est = la["ctrl_torque_estimate"][:, 0] - bT0
+    for k, (n, c) in enumerate(zip("xyz", ("C3", "C2", "C0"), strict=False)):
+        axs[1].plot(t, est[:, k], color=c, lw=1, label=f"estimated τ_ext,{n}")
+        axs[1].plot(t, la["tau_ext"][:, 0, k], "k--", lw=0.8)
+    axs[1].set_ylabel("torque [N m]")
+    axs[1].set_xlabel("time [s]")
+    axs[1].legend(fontsize=8, ncol=3)
+    for a in axs:
+        a.grid(alpha=0.3)
+    _save(fig, out / "fig3_5_to_3_7_observer.png")
+    fig, axs = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    for k, c in enumerate(("C3", "C2", "C0")):
+        axs[0].plot(lb["t"], lb["ctrl_force_estimate"][:, 0, k], color=c, lw=1)
+        axs[0].plot(lb["t"], trF[:, k], "k:", lw=0.8)
+        axs[1].plot(lb["t"], lb["ctrl_torque_estimate"][:, 0, k], color=c, lw=1)
+        axs[1].plot(lb["t"], trT[:, k], "k:", lw=0.8)
+    axs[0].set_ylabel("force [N]")
+    axs[1].set_ylabel("torque [N m]")
+    axs[0].set_title("full chapter-3 vehicle: estimate (colour) against the true unexplained wrench (dotted)")
+    axs[1].set_xlabel("time [s]")
+    for a in axs:
+        a.grid(alpha=0.3)
+    _save(fig, out / "observer_vs_truth.png")
