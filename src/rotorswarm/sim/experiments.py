@@ -411,21 +411,24 @@ def true_disturbance(log: dict, model: VehicleModel) -> tuple[np.ndarray, np.nda
     return bF, bT
 
 
-def _settled_errors(t, est, truth, changes, settle: float) -> list[float]:
+def _settled_errors(t, est, truth, changes, settle: float) -> tuple[list[float], list[float]]:
+    """Per interval between schedule changes, from ``settle`` s after the change: the norm of the mean
+    estimation error, and the norm of the mean true value (what the 5 % tolerance refers to)."""
     edges = [*changes, t[-1] + 1e-9]
-    errs = []
+    errs, mags = [], []
     for a, b in itertools.pairwise(edges):
         m = (t >= a + settle) & (t < b)
         if m.sum() > 10:
-            errs.append(float(np.max(np.linalg.norm(np.mean(est[m] - truth[m], axis=0)))))
-    return errs
+            errs.append(float(np.linalg.norm(np.mean(est[m] - truth[m], axis=0))))
+            mags.append(float(np.linalg.norm(np.mean(truth[m], axis=0))))
+    return errs, mags
 
 
 def exp_observer(
     out: Path, quick: bool = False, jobs: int | None = None, progress=None, conditions: Conditions | None = None
 ) -> dict[str, Any]:
     cond = conditions or Conditions()
-    scale = 0.35 if quick else 1.0
+    scale = 0.6 if quick else 1.0
     steps, changes, duration = observer_schedule(scale)
     # Run A: the weights against a balanced vehicle (mass and inertia mismatch, noise, vents): the estimate's
     # change from its pre-experiment baseline is compared with the applied weights.
@@ -443,16 +446,21 @@ def exp_observer(
     bF0 = np.mean(la["ctrl_force_estimate"][base & (t > 5.0), 0], axis=0)
     bT0 = np.mean(la["ctrl_torque_estimate"][base & (t > 5.0), 0], axis=0)
     # Applied: the world-frame force; the torque schedule is in the body frame.
-    fF = _settled_errors(t, la["ctrl_force_estimate"][:, 0] - bF0, la["f_ext"][:, 0], changes, settle)
-    fT = _settled_errors(t, la["ctrl_torque_estimate"][:, 0] - bT0, la["tau_ext"][:, 0], changes, settle)
+    fF, aF = _settled_errors(t, la["ctrl_force_estimate"][:, 0] - bF0, la["f_ext"][:, 0], changes, settle)
+    fT, aT = _settled_errors(t, la["ctrl_torque_estimate"][:, 0] - bT0, la["tau_ext"][:, 0], changes, settle)
     trF, trT = true_disturbance(lb, model)
-    gF = _settled_errors(lb["t"], lb["ctrl_force_estimate"][:, 0], trF, changes, settle)
-    gT = _settled_errors(lb["t"], lb["ctrl_torque_estimate"][:, 0], trT, changes, settle)
+    gF, _ = _settled_errors(lb["t"], lb["ctrl_force_estimate"][:, 0], trF, changes, settle)
+    gT, _ = _settled_errors(lb["t"], lb["ctrl_torque_estimate"][:, 0], trT, changes, settle)
+    tolF = [max(0.05 * a, 0.05) for a in aF]
+    tolT = [max(0.05 * a, 0.005) for a in aT]
     out_m = {
         "force_error_N": max(fF),
         "torque_error_Nm": max(fT),
         "per_step_force_error_N": fF,
         "per_step_torque_error_Nm": fT,
+        "per_step_applied_force_N": aF,
+        "per_step_applied_torque_Nm": aT,
+        "within_tolerance": bool(all(e <= tol for e, tol in zip(fF + fT, tolF + tolT, strict=True))),
         "baseline_estimate": {"force_N": bF0.tolist(), "torque_Nm": bT0.tolist()},
         "full_mismatch": {"force_error_vs_true_N": max(gF), "torque_error_vs_true_Nm": max(gT)},
         "settle_s": settle,

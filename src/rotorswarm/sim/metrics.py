@@ -44,7 +44,10 @@ def summarize(result: SimResult, settle_s: float = 1.0, vehicle: int = 0) -> dic
     """The standard metrics of a single-vehicle run."""
     log = result.log
     t = log["t"]
-    err = log["position"][:, vehicle] - log["ref_position"][:, vehicle]
+    # Errors are against the target the user gave (the waypoint or path); with a planner in front of the
+    # controller, ``tracking_rmse_m`` is against the planner's reference instead.
+    err = log["position"][:, vehicle] - log["target_position"][:, vehicle]
+    track = log["position"][:, vehicle] - log["ref_position"][:, vehicle]
     after = t >= settle_s
     last = t >= t[-1] - min(2.0, 0.25 * t[-1]) if len(t) else after
     pooled, per = waypoint_rmse(result, vehicle, delay=settle_s)
@@ -53,6 +56,7 @@ def summarize(result: SimResult, settle_s: float = 1.0, vehicle: int = 0) -> dic
     total = max(int(info["total_commands"]), 1)
     out: dict[str, float | int | bool] = {
         "rmse_m": rmse(err[after]),
+        "tracking_rmse_m": rmse(track[after]),
         "waypoint_rmse_m": pooled if len(result.switch_times) > 1 else float("nan"),
         "max_error_m": float(np.max(np.linalg.norm(err[after], axis=1))) if after.any() else float("nan"),
         "steady_offset_m": [float(v) for v in np.mean(err[last], axis=0)] if last.any() else [],

@@ -16,6 +16,7 @@ import numpy as np
 from rotorswarm.config import Table, load_toml
 from rotorswarm.control import make_controller
 from rotorswarm.control.base import VehicleModel
+from rotorswarm.control.planner import PlannerLimits, PlannerWeights, TrajectoryPlanner
 from rotorswarm.disturbance.battery import Battery
 from rotorswarm.disturbance.mismatch import ModelMismatch
 from rotorswarm.disturbance.wind import ConstantWind, DrydenTurbulence, Gust, WindField
@@ -27,7 +28,7 @@ from rotorswarm.sensing.estimator import Estimator
 from rotorswarm.sensing.imu import IMU
 from rotorswarm.sensing.mocap import MotionCapture, VelocityFilter
 from rotorswarm.sim.runner import Disturbances, Simulation
-from rotorswarm.trajectory import Circle, Hover, Waypoints
+from rotorswarm.trajectory import Circle, Hover, Lemniscate, Waypoints
 from rotorswarm.vehicle.airframe import Airframe, load_airframe
 from rotorswarm.vehicle.allocation import Allocator
 from rotorswarm.vehicle.dynamics import Multirotors, PlantParameters, make_state
@@ -46,6 +47,7 @@ TOP_FIELDS = {
     "sensing",
     "disturbances",
     "metrics",
+    "planner",
 }
 
 
@@ -117,7 +119,14 @@ def scenario_from_table(data: dict[str, Any], source: str | None = None) -> Scen
 
 
 def _reference(t: Table):
-    kind = t.string("type", choices=("hover", "circle", "waypoints"))
+    kind = t.string("type", choices=("hover", "circle", "waypoints", "lemniscate"))
+    if kind == "lemniscate":
+        t.check_unknown({"type", "speed_m_s", "start_s", "duration_s"})
+        return Lemniscate(
+            t.number("speed_m_s", 1.25, positive=True),
+            t.number("duration_s", 60.0, positive=True),
+            t.number("start_s", 0.0, nonnegative=True),
+        )
     if kind == "hover":
         t.check_unknown({"type", "position_m", "yaw_deg"})
         return Hover(t.vector("position_m"), np.deg2rad(t.number("yaw_deg", 0.0)))
@@ -261,6 +270,41 @@ def _estimator(t: Table, n: int, rng: np.random.Generator, g: float) -> Estimato
     )
 
 
+def _planner(t: Table, target) -> TrajectoryPlanner:
+    """The MPC planner of 3.5 in front of the controller; the scenario's reference becomes its target."""
+    t.check_unknown({"mode", "dt_s", "horizon", "rate_hz", "limits", "weights"})
+    lim = t.table("limits", {})
+    lim.check_unknown({"jerk_m_s3", "acceleration_m_s2", "velocity_m_s", "position_min_m", "position_max_m"})
+    d = PlannerLimits()
+    limits = PlannerLimits(
+        jerk=lim.vector("jerk_m_s3", default=d.jerk.tolist(), positive=True),
+        acceleration=lim.vector("acceleration_m_s2", default=d.acceleration.tolist(), positive=True),
+        velocity=lim.vector("velocity_m_s", default=d.velocity.tolist(), positive=True),
+        position_min=lim.vector("position_min_m", default=d.position_min.tolist()),
+        position_max=lim.vector("position_max_m", default=d.position_max.tolist()),
+    )
+    w = t.table("weights", {})
+    w.check_unknown({"jerk", "waypoint_terminal", "path_stage"})
+    dw = PlannerWeights()
+    weights = PlannerWeights(
+        jerk=w.number("jerk", dw.jerk, positive=True),
+        waypoint_terminal=tuple(w.vector("waypoint_terminal", default=list(dw.waypoint_terminal))),
+        path_stage=tuple(w.vector("path_stage", default=list(dw.path_stage))),
+    )
+    horizon = t.number("horizon", 20, positive=True)
+    if horizon != int(horizon):
+        raise t.error("horizon", f"must be a whole number, got {horizon}")
+    return TrajectoryPlanner(
+        target,
+        t.number("dt_s", 0.05, positive=True),
+        int(horizon),
+        t.number("rate_hz", 20.0, positive=True),
+        limits,
+        weights,
+        t.string("mode", "auto", choices=("auto", "waypoint", "path")),
+    )
+
+
 def build_simulation(sc: Scenario, seed: int | None = None) -> Simulation:
     """Assemble plant, controller, allocator, sensing, disturbances and reference for a scenario."""
     t = Table(sc.table, "", sc.source)
@@ -300,6 +344,8 @@ def build_simulation(sc: Scenario, seed: int | None = None) -> Simulation:
     nominal_af = af.with_mass(model.mass).with_inertia(model.inertia)
     estimator = _estimator(t.table("sensing", {}), 1, rng, params.gravity)
     reference = _reference(t.table("reference"))
+    if t.has("planner"):
+        reference = _planner(t.table("planner"), reference)
     return Simulation(
         plant,
         controller,
