@@ -17,8 +17,8 @@ demo: $(STAMP)
 	$(BIN)/rotorswarm demo --out results/demo
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/ruff format --check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks docs
+	$(BIN)/ruff format --check src tests benchmarks docs
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest -q
