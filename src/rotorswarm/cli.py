@@ -164,9 +164,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from rotorswarm.sim.experiments import EXPERIMENTS, chapter3_summary, reproduce
+    from rotorswarm.sim.experiments import CHAPTER3, EXPERIMENTS, chapter3_summary, reproduce
 
-    names = [*EXPERIMENTS] if args.name == "chapter3" else [args.name]
+    names = list(CHAPTER3) if args.name == "chapter3" else [args.name]
     if args.name != "chapter3" and args.name not in EXPERIMENTS:
         raise ConfigError(
             "experiment", f"unknown experiment {args.name!r}; available: {', '.join([*EXPERIMENTS, 'chapter3'])}"
@@ -246,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Reproduce a thesis experiment: observer, waypoint, eight, gusts, or chapter3 "
         "(all four and a summary table beside the thesis's numbers).",
     )
-    r.add_argument("name", help="observer | waypoint | eight | gusts | chapter3")
+    r.add_argument("name", help="observer | waypoint | eight | gusts | chapter3 | mpc-square")
     r.add_argument("--out", required=True, metavar="DIR", help="results folder")
     r.add_argument("--quick", action="store_true", help="fewer and shorter trials (a smoke run)")
     r.add_argument("--jobs", type=int, metavar="N", help="worker processes (default: one per core)")

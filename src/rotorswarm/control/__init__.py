@@ -7,6 +7,7 @@ from typing import Any
 
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, VehicleModel
 from rotorswarm.control.geotrack import GeoTrack
+from rotorswarm.control.mpc import NominalMPC, RobustMPC, TubeMPC
 from rotorswarm.control.pid import CascadedPID
 from rotorswarm.control.robor import OutputRegulation, RobOR, RobORPlus
 from rotorswarm.errors import ConfigError
@@ -17,6 +18,9 @@ CONTROLLERS: dict[str, type[Controller]] = {
     "backstepping": OutputRegulation,
     "robor": RobOR,
     "robor+": RobORPlus,
+    "mpc": NominalMPC,
+    "tube-mpc": TubeMPC,
+    "robust-mpc": RobustMPC,
 }
 
 CONTROLLER_DESCRIPTIONS = {
@@ -25,6 +29,9 @@ CONTROLLER_DESCRIPTIONS = {
     "backstepping": "backstepping position + SO(3) output-regulation attitude, thesis 3.2, no estimate",
     "robor": "RobOR: 3.2 plus the integral force-disturbance estimate, thesis 3.3",
     "robor+": "RobOR+: 3.2 plus the 6D momentum-residual wrench observer in both loops, thesis 3.4",
+    "mpc": "MPC position control at 50 Hz, N = 12, SO(3) attitude control, thesis 4.2-4.3",
+    "tube-mpc": "tube MPC: LQR feedback, mRPI-tightened constraints, thesis 4.4",
+    "robust-mpc": "MPC with the 6D wrench observer in both loops, thesis 4.5",
 }
 
 

@@ -110,6 +110,18 @@ def waypoint_target(first_move_s: float = 4.0) -> Waypoints:
     return Waypoints(np.array([a, b, a, b, a]), hold_s=5.0, transition_s=0.0, start_s=first_move_s - 5.0)
 
 
+def square_target() -> Waypoints:
+    """Table 4.1: (−1,−1,1) → (1,−1,1) → (1,1,1) → (−1,1,1) → start, a new waypoint every 5 s."""
+    pts = np.array([[-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1], [-1, -1, 1.0]])
+    return Waypoints(pts, hold_s=5.0, transition_s=0.0, start_s=-1.0)
+
+
+CONDITIONS_CH4 = Conditions(nominal_mass=1.4, thrust_tilt_deg=(1.5, -3.0), efficiency_empty=1.0)
+MPC_CONTROLLERS = ("robust-mpc", "tube-mpc", "mpc")
+SQUARE_KEYS = {"mpc": "nominal", "tube-mpc": "tube", "robust-mpc": "robust"}
+THESIS_CH4 = {"square_rmse_cm": {"nominal": 32.52, "tube": 13.86, "robust": 6.46}}
+
+
 def build(f: Flight) -> Simulation:
     c = f.conditions
     af = load_airframe("quadroxl")
@@ -144,6 +156,8 @@ def build(f: Flight) -> Simulation:
         )
     if f.kind == "waypoint":
         traj = planner_for(waypoint_target(), "waypoint")
+    elif f.kind == "square":
+        traj = square_target()
     elif f.kind == "eight":
         traj = planner_for(Lemniscate(f.speed, f.duration, start_s=2.0), "path")
     else:
@@ -475,17 +489,58 @@ def exp_observer(
     return out_m
 
 
+# -- Chapter 4: the square (Table 4.1) -------------------------------------------------------
+
+
+def exp_mpc_square(
+    out: Path, quick: bool = False, jobs: int | None = None, progress=None, conditions: Conditions | None = None
+) -> dict[str, Any]:
+    """Table 4.1: nominal, tube and robust MPC on the square, nominal mass 1.4 kg (plant 1.605 kg)."""
+    cond = conditions or CONDITIONS_CH4
+    n = 1 if quick else 3
+    flights = [
+        Flight(c, "square", k, seed=5000 + k, duration=25.0, conditions=cond, start=(-1.0, -1.0, 1.0))
+        for c in MPC_CONTROLLERS
+        for k in range(n)
+    ]
+    results = run_flights(flights, jobs, progress)
+    rm: dict[str, list[float]] = {c: [] for c in MPC_CONTROLLERS}
+    zoff: dict[str, list[float]] = {c: [] for c in MPC_CONTROLLERS}
+    for f, info, log in results:
+        rm[f.controller].append(100 * waypoint_rmse_of(info, log))
+        masks = waypoint_windows(log["t"], info["switch_times"][1:], delay=1.0)
+        sel = np.any(masks, axis=0)
+        zoff[f.controller].append(100 * float(np.mean(log["position"][sel, 0, 2] - log["target_position"][sel, 0, 2])))
+    tube = build(flights[[f.controller for f in flights].index("tube-mpc")]).controller.tightening()
+    metrics = {
+        "rmse_cm": {SQUARE_KEYS[c]: float(np.mean(v)) for c, v in rm.items()},
+        "rmse_cm_per_trial": {SQUARE_KEYS[c]: v for c, v in rm.items()},
+        "mean_vertical_offset_cm": {SQUARE_KEYS[c]: float(np.mean(v)) for c, v in zoff.items()},
+        "controllers": SQUARE_KEYS,
+        "tube_tightening": tube,
+        "thesis": THESIS_CH4,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(metrics, out / "metrics.json")
+    from rotorswarm.sim import figures
+
+    figures.square_figure(results, out)
+    return metrics
+
+
 EXPERIMENTS: dict[str, Callable[..., dict[str, Any]]] = {
     "observer": exp_observer,
     "waypoint": exp_waypoint,
     "eight": exp_eight,
     "gusts": exp_gusts,
+    "mpc-square": exp_mpc_square,
 }
+CHAPTER3 = ("observer", "waypoint", "eight", "gusts")
 
 
 def chapter3_summary(results: dict[str, dict[str, Any]]) -> str:
     """A markdown table of rotorswarm's figures beside the thesis's."""
-    lines = ["# Chapter 3 reproduction", "", "| experiment | quantity | rotorswarm | thesis |", "|---|---|---|---|"]
+    lines = ["# Reproduction", "", "| experiment | quantity | rotorswarm | thesis |", "|---|---|---|---|"]
     if "observer" in results:
         o = results["observer"]
         lines.append(f"| 1 observer | worst settled force error | {o['force_error_N']:.3f} N | (figures only) |")
@@ -540,14 +595,25 @@ def chapter3_summary(results: dict[str, dict[str, Any]]) -> str:
             f"| 4 gusts | RMSE RobOR+ (mean [min, max]) | {np.mean(g):.2f} [{min(g):.2f}, {max(g):.2f}] cm "
             "| 2.09 [1.54, 3.04] cm |"
         )
+    if "mpc-square" in results:
+        q = results["mpc-square"]
+        for c in ("nominal", "tube", "robust"):
+            lines.append(
+                f"| Table 4.1 square | RMSE {c} MPC | {q['rmse_cm'][c]:.2f} cm | {THESIS_CH4['square_rmse_cm'][c]:.2f} cm |"
+            )
+        for c in ("nominal", "robust"):
+            lines.append(
+                f"| Table 4.1 square | mean vertical offset, {c} MPC | {q['mean_vertical_offset_cm'][c]:.1f} cm"
+                " | nominal: up to 30 cm |"
+            )
     return "\n".join(lines) + "\n"
 
 
 def reproduce(name: str, out: Path, quick: bool = False, jobs: int | None = None, progress=None) -> dict[str, Any]:
     if name == "chapter3":
         res = {}
-        for key, fn in EXPERIMENTS.items():
-            res[key] = fn(out / key, quick=quick, jobs=jobs, progress=progress)
+        for key in CHAPTER3:
+            res[key] = EXPERIMENTS[key](out / key, quick=quick, jobs=jobs, progress=progress)
         (out / "summary.md").write_text(chapter3_summary(res))
         write_json(res, out / "metrics.json")
         return res

@@ -178,3 +178,28 @@ def observer_figures(la, bF0, bT0, lb, trF, trT, out: Path) -> None:
     for a in axs:
         a.grid(alpha=0.3)
     _save(fig, out / "observer_vs_truth.png")
+
+
+def square_figure(results, out: Path) -> Path:
+    """Like Fig. 4.3: per-axis response of the three MPC variants on the square (first trial)."""
+    colors = {"robust-mpc": "C3", "tube-mpc": "C0", "mpc": "C9"}
+    labels = {"robust-mpc": "robust MPC", "tube-mpc": "tube MPC", "mpc": "nominal MPC"}
+    fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    seen = set()
+    for f, _info, log in results:
+        if f.controller in seen:
+            continue
+        seen.add(f.controller)
+        for k in range(3):
+            axs[k].plot(
+                log["t"], log["position"][:, 0, k], color=colors[f.controller], lw=1.2, label=labels[f.controller]
+            )
+    log = results[0][2]
+    for k, n in enumerate("xyz"):
+        axs[k].plot(log["t"], log["target_position"][:, 0, k], "k:", lw=1.5)
+        axs[k].set_ylabel(f"{n} [m]")
+        axs[k].grid(alpha=0.3)
+    axs[0].legend(ncol=3, fontsize=8)
+    axs[-1].set_xlabel("time [s]")
+    fig.suptitle("square waypoints, nominal mass 1.4 kg (plant 1.605 kg)")
+    return _save(fig, out / "fig4_3_square.png")
