@@ -8,6 +8,7 @@ from typing import Any
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, VehicleModel
 from rotorswarm.control.geotrack import GeoTrack
 from rotorswarm.control.mpc import NominalMPC, RobustMPC, TubeMPC
+from rotorswarm.control.obstacle_mpc import ObstacleMPC
 from rotorswarm.control.pid import CascadedPID
 from rotorswarm.control.robor import OutputRegulation, RobOR, RobORPlus
 from rotorswarm.errors import ConfigError
@@ -21,6 +22,7 @@ CONTROLLERS: dict[str, type[Controller]] = {
     "mpc": NominalMPC,
     "tube-mpc": TubeMPC,
     "robust-mpc": RobustMPC,
+    "obstacle-mpc": ObstacleMPC,
 }
 
 CONTROLLER_DESCRIPTIONS = {
@@ -32,6 +34,7 @@ CONTROLLER_DESCRIPTIONS = {
     "mpc": "MPC position control at 50 Hz, N = 12, SO(3) attitude control, thesis 4.2-4.3",
     "tube-mpc": "tube MPC: LQR feedback, mRPI-tightened constraints, thesis 4.4",
     "robust-mpc": "MPC with the 6D wrench observer in both loops, thesis 4.5",
+    "obstacle-mpc": "robust MPC with obstacle avoidance (IPOPT or SQP/DAQP), thesis 4.6",
 }
 
 

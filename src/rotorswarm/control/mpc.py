@@ -289,8 +289,8 @@ class MPCPosition(Controller):
             if self._plan is not None and self._plan_age + 1 < self.horizon:
                 self._plan_age += 1
                 a_bar = self._plan[self._plan_age]
-            else:
-                a_bar = np.zeros(3)
+            else:  # no plan left: brake to a stop where we are (never coast on)
+                a_bar = np.clip(-3.0 * meas[:, 1], self._a_lo, self._a_hi)
         else:
             self.solves += 1
             self._plan, self._plan_age = plan, 0

@@ -25,6 +25,8 @@ import numpy as np
 
 from rotorswarm.control import make_controller
 from rotorswarm.control.base import VehicleModel
+from rotorswarm.control.mpc import MPCLimits
+from rotorswarm.control.obstacles import Box, ObstacleMap
 from rotorswarm.control.planner import PlannerLimits, PlannerWeights, TrajectoryPlanner
 from rotorswarm.disturbance.battery import Battery
 from rotorswarm.disturbance.wind import ConstantWind, DrydenTurbulence, Gust, WindField
@@ -89,6 +91,9 @@ class Flight:
     gusts: tuple[Gust, ...] = ()
     turbulence: tuple[float, float, float] | None = None
     speed: float = 1.25
+    obstacles: Any = None  # ObstacleMap, or a picklable callable t -> ObstacleMap
+    goal: tuple[float, float, float] | None = None
+    controller_params: dict[str, Any] = field(default_factory=dict)
 
 
 def planner_for(target, kind: str) -> TrajectoryPlanner:
@@ -108,6 +113,81 @@ def waypoint_target(first_move_s: float = 4.0) -> Waypoints:
     """(−0.65, −1, 1) ↔ (−0.65, 1.5, 1) every 5 s, four moves, the first at ``first_move_s``."""
     a, b = [-0.65, -1.0, 1.0], [-0.65, 1.5, 1.0]
     return Waypoints(np.array([a, b, a, b, a]), hold_s=5.0, transition_s=0.0, start_s=first_move_s - 5.0)
+
+
+@dataclass(frozen=True)
+class _Static:
+    """A picklable obstacle source that never changes."""
+
+    obstacles: ObstacleMap
+
+    def __call__(self, t: float) -> ObstacleMap:
+        return self.obstacles
+
+
+@dataclass(frozen=True)
+class PushedBox:
+    """A box slid into the flight path: from ``start`` to ``end`` (centre, m) between t0 and t1 (s)."""
+
+    start: tuple[float, float]
+    end: tuple[float, float]
+    t0: float
+    t1: float
+    size: tuple[float, float] = (0.6, 0.6)
+    height: float = 2.3
+
+    def __call__(self, t: float) -> ObstacleMap:
+        u = min(max((t - self.t0) / (self.t1 - self.t0), 0.0), 1.0)
+        c = (self.start[0] + u * (self.end[0] - self.start[0]), self.start[1] + u * (self.end[1] - self.start[1]))
+        return ObstacleMap(boxes=(Box(c, self.size, self.height),))
+
+
+# Slower than the free-space square: with N = 12 at 50 Hz the horizon looks 0.24 s ahead, and the
+# vehicle must be able to stop within what it sees (1.5 m/s at 6 m/s² needs 0.19 m).
+OBSTACLE_LIMITS = MPCLimits(
+    accel_min=(-6.0, -6.0, 4.0),
+    accel_max=(6.0, 6.0, 15.8),
+    velocity=(1.5, 1.5, 1.0),
+    position_min=(-4.0, -4.0, 0.2),
+    position_max=(4.0, 4.0, 2.5),
+)
+# Gentler than the free-space square (input 0.05, terminal (60, 12)): with bang-bang plans the vehicle's
+# attitude lag carries it 0.2–0.4 m off the plan, into the keep-out discs.
+OBSTACLE_WEIGHTS = {"input_weight": 0.5, "terminal_weight": (30.0, 12.0)}
+OBSTACLE_START = (-2.5, 0.0, 1.0)
+OBSTACLE_GOAL = (2.5, 0.0, 1.0)
+
+
+def obstacle_scenarios() -> dict[str, ObstacleMap]:
+    """The three layouts of Fig. 4.5 as we rebuilt them (the thesis gives no coordinates): tall boxes are
+    2.3 m high (higher than the 2.5 m ceiling less δh_safe, so they cannot be flown over), short ones 0.6 m."""
+    tall, short = 2.3, 0.6
+    return {
+        # Two tall boxes across the line, slightly to its left: around them to the right, then over a short one.
+        "1": ObstacleMap(
+            boxes=(
+                Box((-0.9, 0.15), (0.6, 0.6), tall),
+                Box((-0.9, 0.75), (0.6, 0.6), tall),
+                Box((1.1, -0.2), (0.8, 0.8), short),
+            )
+        ),
+        # The tall boxes moved off the line: only the short box blocks it, and is flown over.
+        "2": ObstacleMap(
+            boxes=(
+                Box((-0.9, 1.9), (0.6, 0.6), tall),
+                Box((-0.9, 2.6), (0.6, 0.6), tall),
+                Box((0.4, 0.0), (0.8, 0.8), short),
+            )
+        ),
+        # Three tall boxes in a cup facing the vehicle: the local minimum of 4.7.2.
+        "3": ObstacleMap(
+            boxes=(
+                Box((0.0, 0.0), (0.6, 2.0), tall),
+                Box((-0.9, 1.3), (1.8, 0.6), tall),
+                Box((-0.9, -1.3), (1.8, 0.6), tall),
+            )
+        ),
+    }
 
 
 def square_target() -> Waypoints:
@@ -136,7 +216,11 @@ def build(f: Flight) -> Simulation:
     )
     plant = Multirotors(params, make_state(1, 4, position=f.start, rotor_speed=af.hover_speed()))
     model = VehicleModel(c.nominal_mass, af.inertia * np.diag(c.inertia_scale))
-    controller = make_controller(f.controller, model, 1)
+    params = dict(f.controller_params)
+    if f.obstacles is not None:
+        params["obstacles"] = f.obstacles if callable(f.obstacles) else _Static(f.obstacles)
+        params.setdefault("limits", OBSTACLE_LIMITS)
+    controller = make_controller(f.controller, model, 1, params)
     allocator = Allocator(af.with_mass(model.mass).with_inertia(model.inertia))
     turb = None
     if f.turbulence is not None:
@@ -160,6 +244,8 @@ def build(f: Flight) -> Simulation:
         traj = square_target()
     elif f.kind == "eight":
         traj = planner_for(Lemniscate(f.speed, f.duration, start_s=2.0), "path")
+    elif f.kind == "goal":
+        traj = Hover(np.array(f.goal, float))
     else:
         traj = Hover(np.array(f.start))
     return Simulation(plant, controller, allocator, traj, estimator, dist)
@@ -170,7 +256,8 @@ def fly(f: Flight) -> SimResult:
 
 
 def _fly_summary(f: Flight) -> tuple[Flight, dict[str, Any], dict[str, np.ndarray]]:
-    res = fly(f)
+    sim = build(f)
+    res = sim.run(f.duration)
     log = res.log
     keep = (
         "t",
@@ -189,7 +276,17 @@ def _fly_summary(f: Flight) -> tuple[Flight, dict[str, Any], dict[str, np.ndarra
         "angular_velocity",
         "euler",
     )
-    return f, dict(res.info) | {"switch_times": res.switch_times}, {k: log[k] for k in keep if k in log}
+    info = dict(res.info) | {"switch_times": res.switch_times}
+    ctrl = sim.controller
+    if hasattr(ctrl, "decisions"):
+        info.update({f"obstacle_{k}": v for k, v in ctrl.stats().items()})
+        seq = [d for d in ctrl.decisions if d != "none"]
+        summary = [seq[0]] if seq else []
+        for d in seq[1:]:
+            if d != summary[-1]:
+                summary.append(d)
+        info["decision_summary"] = " then ".join(summary) if summary else "none"
+    return f, info, {k: log[k] for k in keep if k in log}
 
 
 def run_flights(
@@ -528,12 +625,97 @@ def exp_mpc_square(
     return metrics
 
 
+def obstacle_outcome(log: dict, obstacles, goal: np.ndarray, r_r: float = 0.5) -> dict[str, Any]:
+    """reached / stuck / minimum clearance (vehicle centre to obstacle surfaces) of one run."""
+    t = log["t"]
+    p = log["position"][:, 0]
+    dist = np.linalg.norm(p - goal, axis=1)
+    reached = bool(dist.min() < 0.15)
+    if callable(obstacles):
+        clear = np.array([float(obstacles(tk).clearance(pk)) for tk, pk in zip(t, p, strict=True)])
+    else:
+        clear = obstacles.clearance(p)
+    # Stuck: the run ended without reaching the goal and still more than 1 m from it.
+    stuck = (not reached) and float(dist[-1]) > 1.0
+    return {
+        "reached": reached,
+        "stuck": bool(stuck),
+        "min_clearance_m": float(clear.min()),
+        "final_distance_m": float(dist[-1]),
+        "time_to_reach_s": float(t[np.argmax(dist < 0.15)]) if reached else None,
+    }
+
+
+def exp_obstacles(
+    out: Path,
+    quick: bool = False,
+    jobs: int | None = None,
+    progress=None,
+    conditions: Conditions | None = None,
+    solver: str = "ipopt",
+) -> dict[str, Any]:
+    """Fig. 4.5: the three obstacle scenarios, thesis-faithful, and scenario 3 again with the global guide."""
+    cond = conditions or CONDITIONS_CH4
+    maps = obstacle_scenarios()
+    duration = 20.0 if quick else 30.0
+    runs = [("1", False), ("2", False), ("3", False), ("3-guided", True)]
+    flights = [
+        Flight(
+            "obstacle-mpc",
+            "goal",
+            0,
+            seed=6000 + i,
+            duration=duration,
+            conditions=cond,
+            start=OBSTACLE_START,
+            goal=OBSTACLE_GOAL,
+            obstacles=maps[name[0]],
+            controller_params={"guide": guided, "solver": solver, **OBSTACLE_WEIGHTS},
+        )
+        for i, (name, guided) in enumerate(runs)
+    ]
+    for f in flights:
+        f.obstacles.check_route(np.array(f.start), np.array(f.goal))
+    results = run_flights(flights, jobs, progress)
+    scen: dict[str, Any] = {}
+    for (name, _), (f, info, log) in zip(runs, results, strict=True):
+        o = obstacle_outcome(log, f.obstacles, np.array(f.goal))
+        o["decision"] = info.get("decision_summary", "")
+        o.update(
+            {
+                k: info[k]
+                for k in (
+                    "obstacle_solve_ms_p50",
+                    "obstacle_solve_ms_p99",
+                    "obstacle_failed_solves",
+                    "obstacle_guide_used",
+                )
+                if k in info
+            }
+        )
+        scen[name] = o
+    metrics = {
+        "scenarios": scen,
+        "solver": solver,
+        "start": OBSTACLE_START,
+        "goal": OBSTACLE_GOAL,
+        "settings": {"r_i": 0.3, "r_r": 0.5, "dh_safe": 0.5, "i_N": 5, "z_max": 2.5},
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(metrics, out / "metrics.json")
+    from rotorswarm.sim import figures
+
+    figures.obstacle_figures(results, [r[0] for r in runs], out)
+    return metrics
+
+
 EXPERIMENTS: dict[str, Callable[..., dict[str, Any]]] = {
     "observer": exp_observer,
     "waypoint": exp_waypoint,
     "eight": exp_eight,
     "gusts": exp_gusts,
     "mpc-square": exp_mpc_square,
+    "obstacles": exp_obstacles,
 }
 CHAPTER3 = ("observer", "waypoint", "eight", "gusts")
 

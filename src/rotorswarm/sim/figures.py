@@ -203,3 +203,61 @@ def square_figure(results, out: Path) -> Path:
     axs[-1].set_xlabel("time [s]")
     fig.suptitle("square waypoints, nominal mass 1.4 kg (plant 1.605 kg)")
     return _save(fig, out / "fig4_3_square.png")
+
+
+def _draw_boxes_top(ax, obstacles) -> None:
+    from matplotlib.patches import Rectangle
+
+    for b in obstacles.boxes:
+        lo, hi = b.lo, b.hi
+        tall = b.height > 1.5
+        ax.add_patch(
+            Rectangle(
+                (lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], color="C0" if tall else "C9", alpha=0.6 if tall else 0.35
+            )
+        )
+        ax.text(b.center[0], b.center[1], f"{b.height:.1f} m", ha="center", va="center", fontsize=7)
+
+
+def _draw_boxes_3d(ax, obstacles) -> None:
+    for b in obstacles.boxes:
+        lo, hi = b.lo, b.hi
+        xs = [lo[0], hi[0], hi[0], lo[0], lo[0]]
+        ys = [lo[1], lo[1], hi[1], hi[1], lo[1]]
+        for z in (0.0, hi[2]):
+            ax.plot(xs, ys, [z] * 5, color="C0", lw=0.8)
+        for x, y in zip(xs[:4], ys[:4], strict=True):
+            ax.plot([x, x], [y, y], [0, hi[2]], color="C0", lw=0.8)
+
+
+def obstacle_figures(results, names, out: Path) -> None:
+    """Like Fig. 4.5: top view and 3D path for every obstacle scenario, boxes drawn."""
+    fig, axs = plt.subplots(1, len(results), figsize=(4.2 * len(results), 4.2))
+    for ax, name, (f, info, log) in zip(np.atleast_1d(axs), names, results, strict=True):
+        obstacles = f.obstacles if not callable(f.obstacles) or hasattr(f.obstacles, "boxes") else f.obstacles(0.0)
+        _draw_boxes_top(ax, obstacles)
+        p = log["position"][:, 0]
+        ax.plot(p[:, 0], p[:, 1], "C3", lw=1.3)
+        ax.plot(*f.start[:2], "go")
+        ax.plot(*f.goal[:2], "ko", mfc="none", ms=10)
+        ax.set_aspect("equal")
+        ax.set_xlim(-3.2, 3.2)
+        ax.set_ylim(-3.2, 3.2)
+        ax.grid(alpha=0.3)
+        ax.set_title(f"scenario {name}: {info.get('decision_summary', '')}", fontsize=9)
+        ax.set_xlabel("x [m]")
+    np.atleast_1d(axs)[0].set_ylabel("y [m]")
+    _save(fig, out / "fig4_5_top.png")
+    for name, (f, _info, log) in zip(names, results, strict=True):
+        fig = plt.figure(figsize=(6.5, 5.5))
+        ax = fig.add_subplot(projection="3d")
+        obstacles = f.obstacles if hasattr(f.obstacles, "boxes") else f.obstacles(0.0)
+        _draw_boxes_3d(ax, obstacles)
+        p = log["position"][:, 0]
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], "C3", lw=1.3)
+        ax.scatter(*f.goal, color="k", s=30)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_zlabel("z [m]")
+        ax.set_title(f"scenario {name}")
+        _save(fig, out / f"fig4_5_scenario_{name}_3d.png")
