@@ -161,3 +161,24 @@ def test_a_box_pushed_into_the_flight_path_is_avoided():
     # The box did arrive on the line while the vehicle was still before it.
     x_at_t3 = log["position"][np.argmin(np.abs(log["t"] - 3.0)), 0, 0]
     assert x_at_t3 < 1.0 - 0.3  # the vehicle was still before the box when it stopped on the line
+
+
+@pytest.mark.slow
+def test_obstacle_nmpc_as_a_planner_in_front_of_robor_plus():
+    """Thesis 1.2 / 4.8: the obstacle NMPC generating the reference that RobOR+ tracks."""
+    maps = obstacle_scenarios()
+    f = Flight(
+        "robor+",
+        "goal-planned",
+        0,
+        seed=9000,
+        duration=20.0,
+        conditions=CONDITIONS_CH4,
+        start=OBSTACLE_START,
+        goal=OBSTACLE_GOAL,
+        obstacles=maps["2"],
+    )
+    ((_, info, log),) = run_flights([f], jobs=1)
+    o = obstacle_outcome(log, maps["2"], np.array(OBSTACLE_GOAL))
+    assert o["reached"] and o["min_clearance_m"] >= S.r_r - 0.05
+    assert info["planner_failed_solves"] == 0 and info["planner_solves"] > 500

@@ -25,7 +25,9 @@ axis is a condensed QP in N accelerations, solved by DAQP. The position law is `
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import time
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -142,6 +144,47 @@ class MPCLimits:
             raise ConfigError("mpc.limits.position_min", "must be below position_max")
 
 
+class BlockMPC:
+    """The three per-axis QPs of (4.4) stacked into one block-diagonal QP (one DAQP call).
+
+    Variables are the N net accelerations of x, then y, then z. Everything that does not depend on the
+    state (Hessian, constraint matrix, the boxes) is built once; a solve forms the linear term and
+    shifts the state bounds by the free response.
+    """
+
+    def __init__(
+        self, axis: AxisMPC, a_lo: np.ndarray, a_hi: np.ndarray, p_lo: np.ndarray, p_hi: np.ndarray, v_max: np.ndarray
+    ) -> None:
+        from scipy.linalg import block_diag
+
+        self.axis = axis
+        n = axis.n
+        self.n = n
+        self.H = np.ascontiguousarray(block_diag(axis.H, axis.H, axis.H))
+        self.A = np.ascontiguousarray(block_diag(axis.A, axis.A, axis.A))
+        self._PhiTW_T = np.ascontiguousarray((2.0 * axis.Phi.T * axis.W[None, :]).T)  # (2n, n)
+        self._PsiT = np.ascontiguousarray(axis.Psi.T)
+        self._hi = np.tile(np.stack([p_hi, v_max], axis=1), (1, n))  # (3, 2n)
+        self._lo = np.tile(np.stack([p_lo, -v_max], axis=1), (1, n))
+        self._u_hi = np.repeat(a_hi, n)
+        self._u_lo = np.repeat(a_lo, n)
+        self.feasible_box = bool((a_lo <= a_hi).all() and (p_lo <= p_hi).all() and (v_max > 0).all())
+
+    def solve(self, xi0: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+        """Net accelerations ``(N, 3)`` for the start states and targets ``(3, 2)``, or None if infeasible."""
+        if not self.feasible_box:
+            return None
+        free = xi0 @ self._PsiT  # (3, 2n)
+        f = (free - np.tile(target, (1, self.n))) @ self._PhiTW_T  # (3, n)
+        bu = np.concatenate([self._u_hi, (self._hi - free).ravel()])
+        bl = np.concatenate([self._u_lo, (self._lo - free).ravel()])
+        x, _, flag, _ = daqp.solve(self.H, f.ravel(), self.A, bu, bl)
+        if flag not in DAQP_OK:
+            return None
+        x = np.asarray(x).reshape(3, self.n).T
+        return x if np.isfinite(x).all() else None
+
+
 class AxisMPC:
     """The condensed per-axis QP of (4.4) for ``n`` steps, with constant Hessian; DAQP solves it."""
 
@@ -197,6 +240,14 @@ class MPCPosition(Controller):
     name: ClassVar[str] = "mpc"
 
     def __post_init__(self) -> None:
+        if isinstance(self.limits, dict):  # from a scenario file
+            allowed = {f.name for f in dataclasses.fields(MPCLimits)}
+            for key in self.limits:
+                if key not in allowed:
+                    raise ConfigError(
+                        f"controller_params.limits.{key}", f"unknown (allowed: {', '.join(sorted(allowed))})"
+                    )
+            self.limits = MPCLimits(**{k: tuple(float(x) for x in v) for k, v in self.limits.items()})
         if self.mode not in ("nominal", "tube", "robust"):
             raise ConfigError(f"{self.name}.mode", f"must be nominal, tube or robust; got {self.mode!r}")
         if not self.mpc_rate_hz > 0 or self.mpc_rate_hz > self.rate_hz:
@@ -231,6 +282,7 @@ class MPCPosition(Controller):
                 raise ConfigError(
                     f"{self.name}.disturbance_box_N", "the tube leaves no room: tightened constraints are empty"
                 )
+        self.block = BlockMPC(self.axis, self._a_lo, self._a_hi, self._p_lo, self._p_hi, self._v)
         self.observer = (
             WrenchObserver(self.model, self.n, self.rate_hz, self.k_force, self.k_torque)
             if self.mode == "robust"
@@ -247,6 +299,7 @@ class MPCPosition(Controller):
         self._plan_age = 0
         self.solves = 0
         self.failures = 0
+        self.solve_times: list[float] = []
         self._est: StateEstimate | None = None
         if self.observer is not None:
             self.observer.reset()
@@ -262,14 +315,9 @@ class MPCPosition(Controller):
         }
 
     def _solve(self, xi0: np.ndarray, target: np.ndarray) -> np.ndarray | None:
-        plan = np.zeros((self.horizon, 3))
-        for a in range(3):
-            x = self.axis.solve(
-                xi0[a], target[a], self._a_lo[a], self._a_hi[a], self._p_lo[a], self._p_hi[a], self._v[a]
-            )
-            if x is None:
-                return None
-            plan[:, a] = x
+        t0 = time.perf_counter()
+        plan = self.block.solve(xi0, target)
+        self.solve_times.append(time.perf_counter() - t0)
         return plan
 
     def _mpc_step(self, est: StateEstimate, ref: Reference) -> None:

@@ -163,6 +163,7 @@ class ObstacleNMPC:
             "ipopt.warm_start_mult_bound_push": 1e-9,
             "ipopt.mu_init": 1e-4,
             "ipopt.max_iter": 200,
+            "ipopt.mu_strategy": "adaptive",
         }
         solver = ca.nlpsol("obstacle_nmpc", "ipopt", nlp, opts)
         lbx = np.concatenate([np.repeat(self.a_lo, n), [0.0, 0.0]])  # column-major reshape: x block, y, z
@@ -426,7 +427,6 @@ class ObstacleMPC(MPCPosition):
 
     def reset(self) -> None:
         super().reset()
-        self.solve_times: list[float] = []
         self.decisions: list[str] = []
         self._route: list[np.ndarray] | None = None
         self._progress: list[tuple[float, float]] = []
@@ -488,4 +488,120 @@ class ObstacleMPC(MPCPosition):
             "solve_ms_p50": float(np.percentile(st, 50)) if st.size else float("nan"),
             "solve_ms_p99": float(np.percentile(st, 99)) if st.size else float("nan"),
             "guide_used": self.guide_used,
+        }
+
+
+class ObstaclePlanner:
+    """The obstacle NMPC as an online trajectory planner in front of a tracking controller (thesis 1.2, 4.8).
+
+    It solves the NLP above at ``rate_hz`` from its own previous plan (re-seeded from the estimate at
+    start or when the vehicle is more than ``reseed_m`` away) towards ``target(t)``, with the obstacles
+    read at every solve, and hands the controller the plan's exact state at any time: position,
+    velocity and acceleration of the piecewise-constant acceleration plan, jerk from its steps. Plug it
+    in wherever a trajectory goes (e.g. in front of RobOR+).
+    """
+
+    def __init__(
+        self,
+        target,
+        obstacles: ObstacleSource,
+        nmpc: ObstacleNMPC | None = None,
+        rate_hz: float = 50.0,
+        solver: str = "sqp",
+        reseed_m: float = 0.75,
+    ) -> None:
+        if solver not in ("ipopt", "sqp"):
+            raise ConfigError("planner.solver", f"must be ipopt or sqp, got {solver!r}")
+        self.target_fn, self.obstacles = target, obstacles
+        self.nmpc = nmpc or ObstacleNMPC()
+        self.rate_hz, self.solver, self.reseed_m = float(rate_hz), solver, reseed_m
+        self._t0: float | None = None
+        self._xi0 = np.zeros((3, 2))
+        self._a = np.zeros((self.nmpc.n, 3))
+        self.solves = self.failures = 0
+        self.solve_times: list[float] = []
+        self.decisions: list[str] = []
+
+    def _state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        dt, n = self.nmpc.dt, self.nmpc.n
+        tau = max(t - (self._t0 or 0.0), 0.0)
+        k = min(int(tau / dt), n)
+        p, v = self._xi0[:, 0].copy(), self._xi0[:, 1].copy()
+        for j in range(k):
+            a = self._a[j]
+            p, v = p + v * dt + 0.5 * a * dt * dt, v + a * dt
+        if k >= n:
+            return p, np.zeros(3), np.zeros(3)
+        d = tau - k * dt
+        a = self._a[k]
+        return p + v * d + 0.5 * a * d * d, v + a * d, a
+
+    def update(self, t: float, est) -> bool:
+        from rotorswarm.control.obstacles import select_valid
+
+        pos = est.position[0]
+        if self._t0 is None:
+            xi0 = np.stack([pos, est.velocity[0]], axis=1)
+        else:
+            p, v, _ = self._state(t)
+            xi0 = (
+                np.stack([p, v], axis=1)
+                if np.linalg.norm(p - pos) <= self.reseed_m
+                else np.stack([pos, est.velocity[0]], axis=1)
+            )
+        tgt_ref = self.target_fn(t)
+        target = np.stack([tgt_ref.position[0], tgt_ref.velocity[0]], axis=1)
+        obstacles = self.obstacles(t)
+        s = self.nmpc.settings
+        sel = select_valid(obstacles.nominal(s.r_i, s.r_r), xi0[:, 0], target[:, 0], s)
+        self.decisions.append(sel.decision)
+        warm = None if self._t0 is None else np.vstack([self._a[1:], self._a[-1:]])
+        res = (
+            self.nmpc.solve_sqp(xi0, target, sel, warm)
+            if self.solver == "sqp"
+            else self.nmpc.solve_ipopt(xi0, target, sel, warm)
+        )
+        self.solve_times.append(res.seconds)
+        if not res.ok:
+            self.failures += 1
+            if self._t0 is None:
+                self._t0, self._xi0, self._a = t, np.stack([pos, np.zeros(3)], axis=1), np.zeros((self.nmpc.n, 3))
+            return False
+        self.solves += 1
+        self._t0, self._xi0, self._a = t, xi0, res.accel
+        return True
+
+    def __call__(self, t: float):
+        from rotorswarm.control.base import Reference
+
+        if self._t0 is None:
+            return self.target_fn(t)
+        p, v, a = self._state(t)
+        k = min(int(max(t - self._t0, 0.0) / self.nmpc.dt), self.nmpc.n - 1)
+        nxt = self._a[k + 1] if k + 1 < self.nmpc.n else np.zeros(3)
+        jerk = (nxt - self._a[k]) / self.nmpc.dt
+        z = np.zeros(1)
+        return Reference(
+            p[None],
+            v[None],
+            a[None],
+            jerk[None],
+            np.zeros((1, 3)),
+            np.asarray(self.target_fn(t).yaw, float).reshape(1),
+            z,
+            z.copy(),
+        )
+
+    def target(self, t: float):
+        return self.target_fn(t)
+
+    def switch_times(self) -> list[float]:
+        return list(getattr(self.target_fn, "switch_times", lambda: [0.0])())
+
+    def stats(self) -> dict[str, float | int]:
+        st = np.array(self.solve_times) * 1e3
+        return {
+            "solves": self.solves,
+            "failed_solves": self.failures,
+            "solve_ms_p50": float(np.percentile(st, 50)) if st.size else float("nan"),
         }

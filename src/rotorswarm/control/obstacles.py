@@ -193,3 +193,13 @@ def select_valid(nominal: np.ndarray, position: np.ndarray, target: np.ndarray, 
     around[: len(idx_around), :2] = nominal[idx_around, :2]
     around[: len(idx_around), 2] = nominal[idx_around, 2] + s.r_r
     return Selection(around, over, decision, nominal[valid])
+
+
+@dataclass(frozen=True)
+class StaticObstacles:
+    """An obstacle source (``t -> ObstacleMap``) that never changes; picklable."""
+
+    obstacles: ObstacleMap
+
+    def __call__(self, t: float) -> ObstacleMap:
+        return self.obstacles

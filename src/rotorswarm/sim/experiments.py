@@ -26,7 +26,7 @@ import numpy as np
 from rotorswarm.control import make_controller
 from rotorswarm.control.base import VehicleModel
 from rotorswarm.control.mpc import MPCLimits
-from rotorswarm.control.obstacles import Box, ObstacleMap
+from rotorswarm.control.obstacles import Box, ObstacleMap, StaticObstacles
 from rotorswarm.control.planner import PlannerLimits, PlannerWeights, TrajectoryPlanner
 from rotorswarm.disturbance.battery import Battery
 from rotorswarm.disturbance.wind import ConstantWind, DrydenTurbulence, Gust, WindField
@@ -113,16 +113,6 @@ def waypoint_target(first_move_s: float = 4.0) -> Waypoints:
     """(−0.65, −1, 1) ↔ (−0.65, 1.5, 1) every 5 s, four moves, the first at ``first_move_s``."""
     a, b = [-0.65, -1.0, 1.0], [-0.65, 1.5, 1.0]
     return Waypoints(np.array([a, b, a, b, a]), hold_s=5.0, transition_s=0.0, start_s=first_move_s - 5.0)
-
-
-@dataclass(frozen=True)
-class _Static:
-    """A picklable obstacle source that never changes."""
-
-    obstacles: ObstacleMap
-
-    def __call__(self, t: float) -> ObstacleMap:
-        return self.obstacles
 
 
 @dataclass(frozen=True)
@@ -217,8 +207,8 @@ def build(f: Flight) -> Simulation:
     plant = Multirotors(params, make_state(1, 4, position=f.start, rotor_speed=af.hover_speed()))
     model = VehicleModel(c.nominal_mass, af.inertia * np.diag(c.inertia_scale))
     params = dict(f.controller_params)
-    if f.obstacles is not None:
-        params["obstacles"] = f.obstacles if callable(f.obstacles) else _Static(f.obstacles)
+    if f.obstacles is not None and f.kind != "goal-planned":
+        params["obstacles"] = f.obstacles if callable(f.obstacles) else StaticObstacles(f.obstacles)
         params.setdefault("limits", OBSTACLE_LIMITS)
     controller = make_controller(f.controller, model, 1, params)
     allocator = Allocator(af.with_mass(model.mass).with_inertia(model.inertia))
@@ -246,6 +236,16 @@ def build(f: Flight) -> Simulation:
         traj = planner_for(Lemniscate(f.speed, f.duration, start_s=2.0), "path")
     elif f.kind == "goal":
         traj = Hover(np.array(f.goal, float))
+    elif f.kind == "goal-planned":  # the obstacle NMPC as a planner in front of the controller (e.g. RobOR+)
+        from rotorswarm.control.obstacle_mpc import ObstacleNMPC, ObstaclePlanner
+
+        nmpc = ObstacleNMPC(
+            limits=OBSTACLE_LIMITS,
+            input_weight=OBSTACLE_WEIGHTS["input_weight"],
+            terminal=OBSTACLE_WEIGHTS["terminal_weight"],
+        )
+        src = f.obstacles if callable(f.obstacles) else StaticObstacles(f.obstacles)
+        traj = ObstaclePlanner(Hover(np.array(f.goal, float)), src, nmpc)
     else:
         traj = Hover(np.array(f.start))
     return Simulation(plant, controller, allocator, traj, estimator, dist)

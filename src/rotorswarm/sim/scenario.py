@@ -16,6 +16,7 @@ import numpy as np
 from rotorswarm.config import Table, load_toml
 from rotorswarm.control import make_controller
 from rotorswarm.control.base import VehicleModel
+from rotorswarm.control.obstacles import Box, Cylinder, ObstacleMap, StaticObstacles
 from rotorswarm.control.planner import PlannerLimits, PlannerWeights, TrajectoryPlanner
 from rotorswarm.disturbance.battery import Battery
 from rotorswarm.disturbance.mismatch import ModelMismatch
@@ -48,6 +49,7 @@ TOP_FIELDS = {
     "disturbances",
     "metrics",
     "planner",
+    "obstacles",
 }
 
 
@@ -305,6 +307,27 @@ def _planner(t: Table, target) -> TrajectoryPlanner:
     )
 
 
+def _obstacles(t: Table) -> ObstacleMap:
+    """``[[obstacles.boxes]]`` (center_m [x, y], size_m [lx, ly], height_m) and ``[[obstacles.cylinders]]``
+    (center_m, radius_m, height_m)."""
+    t.check_unknown({"boxes", "cylinders"})
+    boxes = []
+    for b in t.tables("boxes"):
+        b.check_unknown({"center_m", "size_m", "height_m"})
+        c, sz = b.vector("center_m", 2), b.vector("size_m", 2, positive=True)
+        boxes.append(Box((float(c[0]), float(c[1])), (float(sz[0]), float(sz[1])), b.number("height_m", positive=True)))
+    cyls = []
+    for c in t.tables("cylinders"):
+        c.check_unknown({"center_m", "radius_m", "height_m"})
+        xy = c.vector("center_m", 2)
+        cyls.append(
+            Cylinder(
+                (float(xy[0]), float(xy[1])), c.number("radius_m", positive=True), c.number("height_m", positive=True)
+            )
+        )
+    return ObstacleMap(tuple(boxes), tuple(cyls))
+
+
 def build_simulation(sc: Scenario, seed: int | None = None) -> Simulation:
     """Assemble plant, controller, allocator, sensing, disturbances and reference for a scenario."""
     t = Table(sc.table, "", sc.source)
@@ -340,7 +363,17 @@ def build_simulation(sc: Scenario, seed: int | None = None) -> Simulation:
     )
     plant = Multirotors(params, state, dt=1.0 / physics_hz)
     model = VehicleModel.of(af, mm.nominal_mass, mm.nominal_inertia)
-    controller = make_controller(sc.controller, model, 1, sc.controller_params, control_hz)
+    ctrl_params = dict(sc.controller_params)
+    if t.has("obstacles"):
+        if sc.controller != "obstacle-mpc":
+            raise t.error("obstacles", "obstacles are flown by the obstacle-mpc controller")
+        obstacle_map = _obstacles(t.table("obstacles"))
+        ref_t = t.table("reference")
+        goal = ref_t.vector("position_m") if ref_t.has("position_m") else None
+        if goal is not None:
+            obstacle_map.check_route(state[0, :3], goal)
+        ctrl_params["obstacles"] = StaticObstacles(obstacle_map)
+    controller = make_controller(sc.controller, model, 1, ctrl_params, control_hz)
     nominal_af = af.with_mass(model.mass).with_inertia(model.inertia)
     estimator = _estimator(t.table("sensing", {}), 1, rng, params.gravity)
     reference = _reference(t.table("reference"))

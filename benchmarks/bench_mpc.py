@@ -1,0 +1,129 @@
+"""Chapter 4 speed (issue [mpc]).
+
+1. Linear MPC (4.4): solve time of the block QP (3 axes × 12 accelerations, DAQP) over the closed-loop
+   solves of the Table 4.1 square, for nominal, tube and robust MPC; p50 and p99.
+2. Obstacle NMPC (4.26)–(4.30) with i_N = 5 slots: every problem met in closed loop in scenarios 1 and 3
+   (flown with the fast path) is solved again by IPOPT from the same initial guess (the shifted previous
+   plan). The NLP is non-convex (left or right of an obstacle), so the comparison is between the
+   solvers, not between two different homotopy classes. Reported: p50/p99 of both, the speed-up, failed solves, and the largest
+   relative difference of the optimal costs.
+
+Run: ``python benchmarks/bench_mpc.py`` (or ``make bench``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import rotorswarm.sim.experiments as ex
+from common import pct, save
+
+
+def linear_mpc() -> dict:
+    out = {}
+    for c in ex.MPC_CONTROLLERS:
+        f = ex.Flight(c, "square", 0, seed=5000, duration=25.0, conditions=ex.CONDITIONS_CH4, start=(-1.0, -1.0, 1.0))
+        ex.fly(f)  # warm up
+        sim = ex.build(f)
+        sim.run(f.duration)
+        st = np.array(sim.controller.solve_times)
+        out[c] = {
+            "solves": int(st.size),
+            "us_p50": 1e6 * pct(st, 50),
+            "us_p99": 1e6 * pct(st, 99),
+            "failed": sim.controller.failures,
+        }
+    return out
+
+
+def obstacle_nmpc() -> dict:
+    maps = ex.obstacle_scenarios()
+    problems = []
+    sqp_times = []
+    for name in ("1", "3"):
+        f = ex.Flight(
+            "obstacle-mpc",
+            "goal",
+            0,
+            seed=6000,
+            duration=20.0,
+            conditions=ex.CONDITIONS_CH4,
+            start=ex.OBSTACLE_START,
+            goal=ex.OBSTACLE_GOAL,
+            obstacles=maps[name],
+            controller_params={"solver": "sqp", **ex.OBSTACLE_WEIGHTS},
+        )
+        sim = ex.build(f)
+        ctrl = sim.controller
+        orig = ctrl.nmpc.solve_sqp
+
+        def record(xi0, tgt, sel, warm=None, orig=orig):
+            r = orig(xi0, tgt, sel, warm)
+            problems.append((xi0.copy(), tgt.copy(), sel, None if warm is None else warm.copy(), r))
+            sqp_times.append(r.seconds)
+            return r
+
+        ctrl.nmpc.solve_sqp = record
+        sim.run(f.duration)
+    nmpc = ex.build(
+        ex.Flight(
+            "obstacle-mpc",
+            "goal",
+            0,
+            seed=1,
+            duration=1.0,
+            conditions=ex.CONDITIONS_CH4,
+            start=ex.OBSTACLE_START,
+            goal=ex.OBSTACLE_GOAL,
+            obstacles=maps["1"],
+            controller_params=dict(ex.OBSTACLE_WEIGHTS),
+        )
+    ).controller.nmpc
+    ipopt_times, rel, fails_i, fails_s = [], [], 0, 0
+    for xi0, tgt, sel, warm, rs in problems:
+        ri = nmpc.solve_ipopt(xi0, tgt, sel, warm)
+        ipopt_times.append(ri.seconds)
+        fails_i += not ri.ok
+        fails_s += not rs.ok
+        if ri.ok and rs.ok:
+            ci = nmpc.cost(ri.accel, ri.eps, xi0, tgt)
+            cs = nmpc.cost(rs.accel, rs.eps, xi0, tgt)
+            rel.append((cs - ci) / max(1.0, abs(ci)))
+    rel = np.array(rel)
+    return {
+        "solves": len(problems),
+        "ipopt_ms_p50": 1e3 * pct(ipopt_times, 50),
+        "ipopt_ms_p99": 1e3 * pct(ipopt_times, 99),
+        "sqp_ms_p50": 1e3 * pct(sqp_times, 50),
+        "sqp_ms_p99": 1e3 * pct(sqp_times, 99),
+        "speedup_p50": pct(ipopt_times, 50) / pct(sqp_times, 50),
+        "failed_ipopt": int(fails_i),
+        "failed_sqp": int(fails_s),
+        "max_rel_cost_gap_sqp_minus_ipopt": float(rel.max()),
+        "min_rel_cost_gap": float(rel.min()),
+        "share_within_1e-3": float(np.mean(np.abs(rel) <= 1e-3)),
+    }
+
+
+def main() -> dict:
+    out = {"linear": linear_mpc(), "obstacle": obstacle_nmpc()}
+    print("## chapter 4 (bench_mpc.py)")
+    for c, v in out["linear"].items():
+        print(
+            f"- {c}: block QP p50 {v['us_p50']:.0f} us, p99 {v['us_p99']:.0f} us over {v['solves']} solves "
+            f"({v['failed']} failed)"
+        )
+    o = out["obstacle"]
+    print(
+        f"- obstacle NMPC, 5 slots, {o['solves']} closed-loop problems: IPOPT p50 {o['ipopt_ms_p50']:.2f} ms, "
+        f"p99 {o['ipopt_ms_p99']:.2f} ms; SQP+DAQP p50 {o['sqp_ms_p50']:.2f} ms, p99 {o['sqp_ms_p99']:.2f} ms "
+        f"({o['speedup_p50']:.1f}x); failed: IPOPT {o['failed_ipopt']}, SQP {o['failed_sqp']}; cost gap "
+        f"(SQP − IPOPT)/max(1, |IPOPT|) in [{o['min_rel_cost_gap']:.1e}, {o['max_rel_cost_gap_sqp_minus_ipopt']:.1e}],"
+        f" {100 * o['share_within_1e-3']:.1f} % within 1e-3"
+    )
+    save("bench_mpc", out)
+    return out
+
+
+if __name__ == "__main__":
+    main()
