@@ -788,6 +788,14 @@ def chapter3_summary(results: dict[str, dict[str, Any]]) -> str:
                 f"| Table 4.1 square | mean vertical offset, {c} MPC | {q['mean_vertical_offset_cm'][c]:.1f} cm"
                 " | nominal: up to 30 cm |"
             )
+    if "obstacles" in results:
+        thesis = {"1": "around the tall boxes, over the short one", "2": "over", "3": "stuck", "3-guided": "— (ours)"}
+        for k, v in results["obstacles"]["scenarios"].items():
+            state = "reached" if v["reached"] else ("stuck" if v["stuck"] else "not reached")
+            lines.append(
+                f"| Fig. 4.5 scenario {k} | outcome; decision; min clearance | {state}; {v['decision']}; "
+                f"{v['min_clearance_m']:.2f} m | {thesis[k]} |"
+            )
     return "\n".join(lines) + "\n"
 
 
