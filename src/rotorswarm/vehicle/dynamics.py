@@ -151,30 +151,9 @@ def _require_finite(name: str, arr: np.ndarray) -> None:
 
 
 @nb.njit(cache=True, fastmath=False, inline="always")
-def _deriv(
-    s,
-    ds,
-    i,
-    omega_cmd,
-    f_ext,
-    tau_ext,
-    wind,
-    mass,
-    J,
-    Jinv,
-    arms,
-    axes,
-    cT,
-    cQs,
-    mtau,
-    wmax,
-    eff,
-    dlin,
-    dquad,
-    g,
-    M,
-    acc_out,
-):
+def _deriv(s, ds, i, P):
+    # P holds the inputs and parameters of all vehicles (a tuple, so numba compiles one specialisation).
+    omega_cmd, f_ext, tau_ext, wind, mass, J, Jinv, arms, axes, cT, cQs, mtau, wmax, eff, dlin, dquad, g, M, acc_out = P
     # Rotation matrix, row-major.
     r00, r01, r02 = s[6], s[7], s[8]
     r10, r11, r12 = s[9], s[10], s[11]
@@ -309,137 +288,23 @@ def _integrate_py(
         k4 = np.empty(D)
         tmp = np.empty(D)
         a = np.empty(3)
+        P = (omega_cmd, f_ext, tau_ext, wind, mass, J, Jinv, arms, axes, cT, cQs, mtau, wmax, eff, dlin, dquad, g, M, a)
         for _ in range(n_steps):
-            _deriv(
-                s,
-                k1,
-                i,
-                omega_cmd,
-                f_ext,
-                tau_ext,
-                wind,
-                mass,
-                J,
-                Jinv,
-                arms,
-                axes,
-                cT,
-                cQs,
-                mtau,
-                wmax,
-                eff,
-                dlin,
-                dquad,
-                g,
-                M,
-                a,
-            )
+            _deriv(s, k1, i, P)
             for d in range(D):
                 tmp[d] = s[d] + 0.5 * dt * k1[d]
-            _deriv(
-                tmp,
-                k2,
-                i,
-                omega_cmd,
-                f_ext,
-                tau_ext,
-                wind,
-                mass,
-                J,
-                Jinv,
-                arms,
-                axes,
-                cT,
-                cQs,
-                mtau,
-                wmax,
-                eff,
-                dlin,
-                dquad,
-                g,
-                M,
-                a,
-            )
+            _deriv(tmp, k2, i, P)
             for d in range(D):
                 tmp[d] = s[d] + 0.5 * dt * k2[d]
-            _deriv(
-                tmp,
-                k3,
-                i,
-                omega_cmd,
-                f_ext,
-                tau_ext,
-                wind,
-                mass,
-                J,
-                Jinv,
-                arms,
-                axes,
-                cT,
-                cQs,
-                mtau,
-                wmax,
-                eff,
-                dlin,
-                dquad,
-                g,
-                M,
-                a,
-            )
+            _deriv(tmp, k3, i, P)
             for d in range(D):
                 tmp[d] = s[d] + dt * k3[d]
-            _deriv(
-                tmp,
-                k4,
-                i,
-                omega_cmd,
-                f_ext,
-                tau_ext,
-                wind,
-                mass,
-                J,
-                Jinv,
-                arms,
-                axes,
-                cT,
-                cQs,
-                mtau,
-                wmax,
-                eff,
-                dlin,
-                dquad,
-                g,
-                M,
-                a,
-            )
+            _deriv(tmp, k4, i, P)
             for d in range(D):
                 s[d] += dt / 6.0 * (k1[d] + 2.0 * k2[d] + 2.0 * k3[d] + k4[d])
             _orthonormalize(s)
         # Acceleration at the end state (what an accelerometer would see, plus gravity).
-        _deriv(
-            s,
-            k1,
-            i,
-            omega_cmd,
-            f_ext,
-            tau_ext,
-            wind,
-            mass,
-            J,
-            Jinv,
-            arms,
-            axes,
-            cT,
-            cQs,
-            mtau,
-            wmax,
-            eff,
-            dlin,
-            dquad,
-            g,
-            M,
-            a,
-        )
+        _deriv(s, k1, i, P)
         for d in range(3):
             acc[i, d] = k1[3 + d]  # linear acceleration, world frame
             acc[i, 3 + d] = k1[15 + d]  # angular acceleration, body frame
