@@ -1,0 +1,58 @@
+"""Formation law speed (issue [formation], partial).
+
+1. The balancing law (5.4) with the cycle graph for 10,000 agents on a closed curve given as 200 points
+   (nearest-segment search with a k-d tree): time per step of the whole swarm.
+2. The complete graph on a sphere for 1,000 agents (all pairs, numpy): time per step.
+Baseline in the same run: 100 agents, to show the scaling.
+
+Run: ``python benchmarks/bench_formation.py`` (or ``make bench``).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from common import pct, save
+from rotorswarm.formation.balancing import cycle_neighbours, cycle_order, swarm_velocity
+from rotorswarm.formation.shapes import ClosedCurve, Sphere
+
+
+def timed(fn, repeats: int) -> list[float]:
+    fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def main() -> dict:
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    r = 20 + 4 * np.sin(3 * t)
+    curve = ClosedCurve(np.column_stack([r * np.cos(t), r * np.sin(t), 2 + np.sin(2 * t)]))
+    out = {}
+    for n in (100, 10_000):
+        far = rng.uniform(-25, 25, (n, 3))  # a formation starting from anywhere
+        near = curve.point_at(rng.uniform(0, curve.length, n)) + rng.normal(0, 0.3, (n, 3))  # in formation
+        for label, x in (("far", far), ("near", near)):
+            nb = cycle_neighbours(cycle_order(curve, x))
+            ts = timed(lambda x=x, nb=nb: swarm_velocity(curve, x, nb), 15)
+            out[f"curve_cycle_{n}_{label}"] = {"ms_p50": 1e3 * pct(ts, 50), "ms_p99": 1e3 * pct(ts, 99)}
+    sph = Sphere(np.zeros(3), 10.0)
+    for n in (100, 1000):
+        x = rng.normal(size=(n, 3)) * 5
+        ts = timed(lambda x=x: swarm_velocity(sph, x), 7)
+        out[f"sphere_complete_{n}"] = {"ms_p50": 1e3 * pct(ts, 50), "ms_p99": 1e3 * pct(ts, 99)}
+    print("## formation law (bench_formation.py)")
+    for k, v in out.items():
+        print(f"- {k}: p50 {v['ms_p50']:.2f} ms, p99 {v['ms_p99']:.2f} ms per step")
+    save("bench_formation", out)
+    return out
+
+
+if __name__ == "__main__":
+    main()

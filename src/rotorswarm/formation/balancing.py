@@ -1,0 +1,185 @@
+"""The retraction-balancing law (thesis 5.2, (5.1)–(5.4)) and its communication graphs.
+
+    ẋ_i = k_r (r(x_i) − x_i) + k_b Σ_j W_ij V_ij / d(r(x_i), r(x_j))  [+ ṙ_shape(x_i)]          (5.4)
+
+implemented from its definition (erratum 12): the first term retracts each agent onto the shape, the
+second is the gradient of φ = Σ W_ij ln d (5.1)–(5.3) and spaces neighbours evenly along it; for a moving
+shape the velocity of the retraction point under the shape's motion is added as feedforward.
+
+Graphs (erratum 14): 2D shapes use the cycle graph, its order taken from the agents' order along the
+shape when the formation starts (so graph neighbours are shape neighbours); 3D shapes use the
+complete graph. The law is given twice: :func:`agent_velocity` needs only the agent's own position and
+its neighbours' (what one UAV computes on board), :func:`swarm_velocity` does all agents at once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rotorswarm.errors import ConfigError
+from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, Sphere
+
+
+def cycle_order(shape: Shape, x: np.ndarray) -> np.ndarray:
+    """The agents sorted by their arc length along the (closed-curve) shape: the cycle graph's order."""
+    base = shape.shape if isinstance(shape, MovingShape) else shape
+    if not isinstance(base, ClosedCurve):
+        raise ConfigError("graph", "a cycle order needs a closed-curve shape")
+    xl = shape._to_local(x, shape.t) if isinstance(shape, MovingShape) else x
+    return np.argsort(base.arc(xl), kind="stable")
+
+
+def cycle_neighbours(order: np.ndarray) -> np.ndarray:
+    """``(N, 2)`` indices of each agent's previous and next agent around the cycle."""
+    n = len(order)
+    pos = np.empty(n, int)
+    pos[order] = np.arange(n)
+    prev = order[(pos - 1) % n]
+    nxt = order[(pos + 1) % n]
+    return np.stack([prev, nxt], axis=1)
+
+
+def complete_weights(n: int) -> np.ndarray:
+    W = np.ones((n, n))
+    np.fill_diagonal(W, 0.0)
+    return W
+
+
+def _check(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, float)
+    if x.ndim != 2 or x.shape[1] not in (2, 3):
+        raise ConfigError("positions", f"must be (N, 2) or (N, 3), got shape {x.shape}")
+    if not np.isfinite(x).all():
+        bad = int(np.argwhere(~np.isfinite(x))[0][0])
+        raise ConfigError("positions", f"agent {bad} has a non-finite position {x[bad].tolist()}")
+    if x.shape[1] == 2:
+        x = np.column_stack([x, np.zeros(len(x))])
+    return x
+
+
+def agent_velocity(
+    shape: Shape,
+    xi: np.ndarray,
+    neighbours: np.ndarray,
+    weights: np.ndarray | None = None,
+    k_r: float = 1.0,
+    k_b: float = 1.0,
+    d_min: float = 0.05,
+    v_max: float | None = 2.0,
+) -> np.ndarray:
+    """(5.4) for one agent from its own position ``xi (3,)`` and its neighbours' ``(K, 3)``."""
+    xi = _check(np.atleast_2d(xi))
+    xn = _check(np.atleast_2d(neighbours))
+    w = np.ones(len(xn)) if weights is None else np.asarray(weights, float)
+    ri = shape.retract(xi)
+    rj = shape.retract(xn)
+    d, V = shape.geodesic(np.repeat(ri, len(rj), axis=0), rj)
+    push = (w / np.maximum(d, d_min)) @ V
+    push = _tangential(push, ri[0] - xi[0])
+    v = _saturate(k_r * (ri[0] - xi[0]), v_max) + _saturate(k_b * push, v_max)
+    if isinstance(shape, MovingShape):
+        v = v + shape.feedforward(xi)[0]
+    return v
+
+
+def _tangential(push: np.ndarray, towards: np.ndarray) -> np.ndarray:
+    """Remove from the spacing term its component along r(x) − x. On a smooth shape the geodesic
+    direction is tangent and this changes nothing; at a polygon's corner it stops the spacing term from
+    fighting the retraction (the theory of 5.2 assumes a smooth shape; the thesis smooths corners)."""
+    n = np.linalg.norm(towards, axis=-1, keepdims=True)
+    u = towards / np.where(n > 1e-9, n, 1.0)
+    return push - np.sum(push * u, axis=-1, keepdims=True) * u
+
+
+def _saturate(v: np.ndarray, v_max: float | None) -> np.ndarray:
+    if v_max is None:
+        return v
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v * np.minimum(1.0, v_max / np.maximum(n, 1e-12))
+
+
+def swarm_velocity(
+    shape: Shape,
+    x: np.ndarray,
+    neighbours: np.ndarray | None = None,
+    W: np.ndarray | None = None,
+    k_r: float = 1.0,
+    k_b: float = 1.0,
+    d_min: float = 0.05,
+    v_max: float | None = 2.0,
+) -> np.ndarray:
+    """(5.4) for every agent. Give ``neighbours (N, K)`` (e.g. the cycle graph) or a weight matrix ``W``."""
+    x = _check(x)
+    n = len(x)
+    base = shape.shape if isinstance(shape, MovingShape) else shape
+    if neighbours is not None:
+        nb = np.asarray(neighbours, int)
+        if isinstance(base, ClosedCurve):  # arc lengths once, then the law in O(N·K)
+            xl = shape._to_local(x, shape.t) if isinstance(shape, MovingShape) else x
+            rl, s = base.project(xl)
+            push = np.zeros((n, 3))
+            for k in range(nb.shape[1]):
+                d, V = base.geodesic_from_arc(s, s[nb[:, k]])
+                if nb.shape[1] == 2:
+                    # Cycle graph: agents on the same spot (several can retract to one corner) are told
+                    # apart by their role — the previous agent is behind, the next one ahead.
+                    tie = d < d_min
+                    if tie.any():
+                        sign = 1.0 if k == 0 else -1.0
+                        V[tie] = sign * base.tangent_at(s[tie])
+                push += V / np.maximum(d, d_min)[:, None]
+            if isinstance(shape, MovingShape):
+                R = shape.rotation(shape.t)
+                r = shape._to_world(rl, shape.t)
+                push = push @ R.T / shape.scale(shape.t)  # 1/d scales with the shape; V rotates with it
+            else:
+                r = rl
+        else:
+            r = shape.retract(x)
+            push = np.zeros((n, 3))
+            for k in range(nb.shape[1]):
+                d, V = shape.geodesic(r, r[nb[:, k]])
+                push += V / np.maximum(d, d_min)[:, None]
+    elif isinstance(shape, Sphere):
+        # All pairs at once with n×n scalar matrices: with unit vectors u and c_ij = u_i·u_j,
+        # V_ij = −(u_j − c_ij u_i)/sin θ_ij and d_ij = R θ_ij.
+        if W is None:
+            W = np.ones((n, n)) - np.eye(n)
+        r = shape.retract(x)
+        U = (r - shape.center) / shape.radius
+        C = np.clip(U @ U.T, -1.0, 1.0)
+        theta = np.arccos(C)
+        sin = np.sqrt(np.maximum(1.0 - C * C, 1e-12))
+        coef = np.where(W > 0, W / np.maximum(shape.radius * theta, d_min), 0.0) / sin
+        push = -(coef @ U - np.sum(coef * C, axis=1)[:, None] * U)
+    else:
+        if W is None:
+            W = np.ones((n, n)) - np.eye(n)
+        r = shape.retract(x)
+        ri = np.broadcast_to(r[:, None, :], (n, n, 3)).reshape(-1, 3)
+        rj = np.broadcast_to(r[None, :, :], (n, n, 3)).reshape(-1, 3)
+        d, V = shape.geodesic(ri, rj)
+        d = d.reshape(n, n)
+        V = V.reshape(n, n, 3)
+        coef = np.where(W > 0, W / np.maximum(d, d_min), 0.0)
+        push = np.einsum("ij,ijk->ik", coef, V)
+    # The spacing term grows like 1/d when agents bunch up; a vehicle cannot follow more than v_max.
+    push = _tangential(push, r - x)
+    v = _saturate(k_r * (r - x), v_max) + _saturate(k_b * push, v_max)
+    if isinstance(shape, MovingShape):
+        v = v + shape.feedforward(x)
+    return v
+
+
+def balance_error(shape: Shape, x: np.ndarray, neighbours: np.ndarray) -> float:
+    """Spread of the neighbour geodesic gaps relative to their mean: (max − min)/mean over the cycle."""
+    x = _check(x)
+    r = shape.retract(x)
+    d, _ = shape.geodesic(r, r[np.asarray(neighbours)[:, 1]])
+    return float((d.max() - d.min()) / d.mean())
+
+
+def shape_error(shape: Shape, x: np.ndarray) -> float:
+    """Largest distance of an agent from the shape (m)."""
+    x = _check(x)
+    return float(np.max(np.linalg.norm(shape.retract(x) - x, axis=1)))

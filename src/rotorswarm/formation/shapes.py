@@ -1,0 +1,279 @@
+"""Target shapes for formation control (thesis 5.2): the retraction r(x), the geodesic distance d and the
+direction V_ij that the balancing law (5.4) needs.
+
+* :class:`ClosedCurve` — any closed curve in 2D or 3D given as points, parametrised by arc length
+  (erratum 13): for agents at arc lengths s_i, s_j on a curve of length L,
+  ``d = min(|s_i − s_j|, L − |s_i − s_j|)`` and ``V_ij = −(unit tangent at r(x_i) pointing the shorter way
+  towards r(x_j))`` (erratum 12: neighbours push each other apart along the shape). Polygons are closed
+  curves through their vertices (corners optionally rounded); :class:`Circle` is the analytic case (5.5)–(5.6).
+* :class:`Sphere` — r(x) = c + R (x − c)/‖x − c‖, d = R·angle, V_ij = −(unit tangent at r(x_i) of the great
+  circle towards r(x_j)).
+* :class:`MovingShape` — any shape moved, scaled and rotated over time; it also supplies the velocity of
+  the retraction point under the shape's own motion, the feedforward that keeps a moving formation
+  from lagging behind it.
+
+All methods are vectorised over agents: points are ``(N, dim)``.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from rotorswarm.errors import ConfigError
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 1e-12, n, 1.0)
+
+
+class Shape(ABC):
+    """A target shape M. ``dim`` is 2 or 3; points outside M's plane are retracted in 3D."""
+
+    dim: int = 3
+
+    @abstractmethod
+    def retract(self, x: np.ndarray) -> np.ndarray:
+        """r(x): the closest point of M."""
+
+    @abstractmethod
+    def geodesic(self, ri: np.ndarray, rj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Geodesic distance ``d (N,)`` from r_i to r_j on M and ``V_ij (N, 3)`` (pushes i away from j)."""
+
+    @abstractmethod
+    def capacity(self, separation: float) -> int:
+        """How many agents fit on M with at least ``separation`` between neighbours (along M)."""
+
+
+@dataclass
+class ClosedCurve(Shape):
+    """A closed curve through ``points`` (M × 2 or M × 3, not repeating the first point at the end)."""
+
+    points: np.ndarray
+    samples_per_m: float = 5.0  # k-d tree samples; the exact closest point is then found on the segments
+    _seg: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.points, float)
+        if p.ndim != 2 or p.shape[1] not in (2, 3) or len(p) < 3:
+            raise ConfigError("shape.points", "a closed curve needs at least 3 points in 2D or 3D")
+        if not np.isfinite(p).all():
+            raise ConfigError("shape.points", "points must be finite")
+        if p.shape[1] == 2:
+            p = np.column_stack([p, np.zeros(len(p))])
+        if np.linalg.norm(p[0] - p[-1]) < 1e-9:
+            p = p[:-1]
+        seg = np.roll(p, -1, axis=0) - p
+        lens = np.linalg.norm(seg, axis=1)
+        if (lens < 1e-9).any():
+            raise ConfigError("shape.points", "repeated consecutive points")
+        centred = p - p.mean(axis=0)
+        sv = np.linalg.svd(centred, compute_uv=False)
+        if sv[1] < 1e-6 * max(sv[0], 1e-12):
+            raise ConfigError("shape.points", "the points are collinear: no closed curve")
+        self.points = p
+        self._p0 = p
+        self._seg = seg
+        self._len = lens
+        self._s0 = np.concatenate([[0.0], np.cumsum(lens)[:-1]])
+        self.length = float(lens.sum())
+        self._tan = seg / lens[:, None]
+        # Dense samples for a fast nearest-segment search (a k-d tree), refined exactly on the segments.
+        n = max(int(self.length * self.samples_per_m), 4 * len(p))
+        s = np.linspace(0.0, self.length, n, endpoint=False)
+        self._samples = self.point_at(s)
+        self._sample_seg = np.searchsorted(self._s0, s, side="right") - 1
+        self._tree = cKDTree(self._samples)
+
+    def point_at(self, s: np.ndarray) -> np.ndarray:
+        s = np.mod(np.asarray(s, float), self.length)
+        k = np.clip(np.searchsorted(self._s0, s, side="right") - 1, 0, len(self._len) - 1)
+        return self._p0[k] + self._tan[k] * (s - self._s0[k])[..., None]
+
+    def tangent_at(self, s: np.ndarray) -> np.ndarray:
+        s = np.mod(np.asarray(s, float), self.length)
+        k = np.clip(np.searchsorted(self._s0, s, side="right") - 1, 0, len(self._len) - 1)
+        return self._tan[k]
+
+    def project(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest point ``r (N, 3)`` and its arc length ``s (N,)``."""
+        x = np.asarray(x, float)
+        if x.shape[-1] == 2:
+            x = np.column_stack([x, np.zeros(len(x))])
+        _, idx = self._tree.query(x)
+        k0 = self._sample_seg[idx]
+        best_d = np.full(len(x), np.inf)
+        best_r = np.zeros_like(x)
+        best_s = np.zeros(len(x))
+        m = len(self._len)
+        for off in (-1, 0, 1):  # the nearest sample's segment and its two neighbours
+            k = (k0 + off) % m
+            t = np.clip(np.einsum("ij,ij->i", x - self._p0[k], self._tan[k]), 0.0, self._len[k])
+            r = self._p0[k] + self._tan[k] * t[:, None]
+            d = np.linalg.norm(x - r, axis=1)
+            better = d < best_d
+            best_d = np.where(better, d, best_d)
+            best_r[better] = r[better]
+            best_s = np.where(better, self._s0[k] + t, best_s)
+        return best_r, np.mod(best_s, self.length)
+
+    def retract(self, x: np.ndarray) -> np.ndarray:
+        return self.project(x)[0]
+
+    def arc(self, x: np.ndarray) -> np.ndarray:
+        return self.project(x)[1]
+
+    def geodesic_from_arc(self, si: np.ndarray, sj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        L = self.length
+        fwd = np.mod(sj - si, L)
+        d = np.minimum(fwd, L - fwd)
+        direction = np.where(fwd <= L - fwd, 1.0, -1.0)  # the shorter way from i to j
+        return d, -direction[:, None] * self.tangent_at(si)
+
+    def geodesic(self, ri: np.ndarray, rj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.geodesic_from_arc(self.arc(ri), self.arc(rj))
+
+    def capacity(self, separation: float) -> int:
+        return math.floor(self.length / separation + 1e-9)
+
+
+class Circle(ClosedCurve):
+    """The circle (5.5) of ``radius`` about ``center`` in the horizontal plane; retraction (5.6)."""
+
+    def __init__(self, center: np.ndarray | tuple, radius: float) -> None:
+        c = np.asarray(center, float)
+        if c.shape not in ((2,), (3,)) or not np.isfinite(c).all():
+            raise ConfigError("shape.center", f"must be 2 or 3 finite numbers, got {center!r}")
+        if not radius > 0 or not math.isfinite(radius):
+            raise ConfigError("shape.radius", f"must be > 0, got {radius}")
+        self.center = np.append(c, 0.0) if c.shape == (2,) else c
+        self.radius = float(radius)
+        self.length = 2.0 * math.pi * self.radius
+        self.points = self.point_at(np.linspace(0, self.length, 64, endpoint=False))
+
+    def point_at(self, s: np.ndarray) -> np.ndarray:
+        a = np.asarray(s, float) / self.radius
+        return self.center + self.radius * np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=-1)
+
+    def tangent_at(self, s: np.ndarray) -> np.ndarray:
+        a = np.asarray(s, float) / self.radius
+        return np.stack([-np.sin(a), np.cos(a), np.zeros_like(a)], axis=-1)
+
+    def project(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = np.asarray(x, float)
+        if x.shape[-1] == 2:
+            x = np.column_stack([x, np.full(len(x), self.center[2])])
+        v = x - self.center
+        ang = np.arctan2(v[:, 1], v[:, 0])
+        s = np.mod(ang, 2 * math.pi) * self.radius
+        return self.point_at(s), s
+
+
+def polygon(vertices: np.ndarray, corner_radius: float | None = None, per_corner: int = 8) -> ClosedCurve:
+    """A convex polygon through ``vertices`` (either orientation) with rounded corners.
+
+    The balancing theory of 5.2 assumes a smooth shape ("a triangle with smoothed out corners"): at a
+    sharp corner a whole wedge of positions retracts to one point and agents pile up there. By default
+    corners are rounded with a radius of 10 % of the shortest edge; ``corner_radius=0`` keeps them sharp.
+    """
+    v = np.asarray(vertices, float)
+    if v.ndim != 2 or v.shape[1] not in (2, 3) or len(v) < 3:
+        raise ConfigError("shape.vertices", "a polygon needs at least 3 vertices")
+    if not np.isfinite(v).all():
+        raise ConfigError("shape.vertices", "vertices must be finite")
+    xy = v[:, :2]
+    e = np.roll(xy, -1, axis=0) - xy
+    cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+    if np.abs(cross).max() < 1e-9:
+        raise ConfigError("shape.vertices", "the vertices are collinear")
+    if not ((cross > -1e-9).all() or (cross < 1e-9).all()):
+        raise ConfigError("shape.vertices", "the polygon is not convex")
+    if corner_radius is None:
+        corner_radius = 0.1 * float(np.min(np.linalg.norm(e, axis=1)))
+    if corner_radius <= 0:
+        return ClosedCurve(v)
+    pts = []
+    n = len(v)
+    z = v[:, 2] if v.shape[1] == 3 else np.zeros(n)
+    for i in range(n):
+        a, b, c = xy[i - 1], xy[i], xy[(i + 1) % n]
+        u1, u2 = _unit(a - b), _unit(c - b)
+        half = 0.5 * math.acos(float(np.clip(u1 @ u2, -1, 1)))
+        cut = min(corner_radius / math.tan(half), 0.45 * np.linalg.norm(a - b), 0.45 * np.linalg.norm(c - b))
+        p1, p2 = b + u1 * cut, b + u2 * cut
+        for t in np.linspace(0, 1, per_corner):  # quadratic Bézier through the corner
+            q = (1 - t) ** 2 * p1 + 2 * (1 - t) * t * b + t**2 * p2
+            pts.append([q[0], q[1], z[i]])
+    return ClosedCurve(np.array(pts))
+
+
+@dataclass
+class Sphere(Shape):
+    center: np.ndarray
+    radius: float
+
+    def __post_init__(self) -> None:
+        self.center = np.asarray(self.center, float)
+        if self.center.shape != (3,) or not np.isfinite(self.center).all():
+            raise ConfigError("shape.center", "must be 3 finite numbers")
+        if not self.radius > 0:
+            raise ConfigError("shape.radius", f"must be > 0, got {self.radius}")
+
+    def retract(self, x: np.ndarray) -> np.ndarray:
+        return self.center + self.radius * _unit(np.asarray(x, float) - self.center)
+
+    def geodesic(self, ri: np.ndarray, rj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ui, uj = _unit(ri - self.center), _unit(rj - self.center)
+        c = np.clip(np.einsum("...k,...k->...", ui, uj), -1.0, 1.0)
+        d = self.radius * np.arccos(c)
+        t = _unit(uj - c[..., None] * ui)  # towards j in the tangent plane at i
+        return d, -t
+
+    def capacity(self, separation: float) -> int:
+        # Spherical caps of angular radius θ/2 with θ = separation/R cannot overlap.
+        th = separation / self.radius
+        if th >= math.pi:
+            return 1
+        return math.floor(2.0 / (1.0 - math.cos(th / 2.0)) + 1e-9)
+
+
+@dataclass
+class MovingShape(Shape):
+    """``shape`` placed at ``center(t)``, scaled by ``scale(t)`` and rotated by ``rotation(t)`` (3×3)."""
+
+    shape: Shape
+    center: Callable[[float], np.ndarray] = lambda t: np.zeros(3)
+    scale: Callable[[float], float] = lambda t: 1.0
+    rotation: Callable[[float], np.ndarray] = lambda t: np.eye(3)
+    t: float = 0.0
+
+    def at(self, t: float) -> MovingShape:
+        self.t = t
+        return self
+
+    def _to_local(self, x: np.ndarray, t: float) -> np.ndarray:
+        return ((np.asarray(x, float) - self.center(t)) @ self.rotation(t)) / self.scale(t)
+
+    def _to_world(self, xl: np.ndarray, t: float) -> np.ndarray:
+        return self.center(t) + self.scale(t) * xl @ self.rotation(t).T
+
+    def retract(self, x: np.ndarray) -> np.ndarray:
+        return self._to_world(self.shape.retract(self._to_local(x, self.t)), self.t)
+
+    def geodesic(self, ri: np.ndarray, rj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d, V = self.shape.geodesic(self._to_local(ri, self.t), self._to_local(rj, self.t))
+        return d * self.scale(self.t), V @ self.rotation(self.t).T
+
+    def feedforward(self, x: np.ndarray, h: float = 1e-3) -> np.ndarray:
+        """Velocity of each agent's retraction point carried by the shape's motion (local point held)."""
+        xl = self.shape.retract(self._to_local(x, self.t))
+        return (self._to_world(xl, self.t + h) - self._to_world(xl, self.t - h)) / (2 * h)
+
+    def capacity(self, separation: float) -> int:
+        return self.shape.capacity(separation / self.scale(self.t))
