@@ -182,3 +182,23 @@ def test_obstacle_nmpc_as_a_planner_in_front_of_robor_plus():
     o = obstacle_outcome(log, maps["2"], np.array(OBSTACLE_GOAL))
     assert o["reached"] and o["min_clearance_m"] >= S.r_r - 0.05
     assert info["planner_failed_solves"] == 0 and info["planner_solves"] > 500
+
+
+def test_scenario_files_select_the_obstacle_planner_and_refuse_stray_obstacles(tmp_path):
+    from rotorswarm.config import load_toml
+    from rotorswarm.control.obstacle_mpc import ObstaclePlanner
+    from rotorswarm.sim.scenario import build_simulation, builtin_scenario_dir, load_scenario, scenario_from_table
+
+    sim = build_simulation(load_scenario("obstacles-planner"))
+    assert isinstance(sim.trajectory, ObstaclePlanner) and sim.controller.name == "robor+"
+    assert len(sim.trajectory.obstacles(0.0).boxes) == 3
+    data = load_toml(builtin_scenario_dir() / "obstacles-planner.toml")
+    del data["planner"]
+    with pytest.raises(ConfigError) as exc:
+        scenario_from_table(data, "x.toml")
+    assert exc.value.field == "obstacles"
+    data = load_toml(builtin_scenario_dir() / "obstacles.toml")
+    data["reference"]["position_m"] = [1.1, -0.2, 0.3]  # inside the short box
+    with pytest.raises(ConfigError) as exc:
+        scenario_from_table(data, "x.toml")
+    assert exc.value.field == "goal"

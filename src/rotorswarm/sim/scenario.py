@@ -272,9 +272,45 @@ def _estimator(t: Table, n: int, rng: np.random.Generator, g: float) -> Estimato
     )
 
 
+def _obstacle_planner(t: Table, target, obstacle_map: ObstacleMap | None):
+    """The obstacle NMPC of 4.6 as an online planner in front of the controller (thesis 1.2, 4.8)."""
+    from rotorswarm.control.mpc import MPCLimits
+    from rotorswarm.control.obstacle_mpc import ObstacleNMPC, ObstaclePlanner
+
+    t.check_unknown({"type", "solver", "rate_hz", "input_weight", "terminal_weight", "limits"})
+    lim = t.raw("limits", {})
+    if not isinstance(lim, dict):
+        raise t.error("limits", "must be a table")
+    limits = (
+        MPCLimits(**{k: tuple(float(x) for x in v) for k, v in lim.items()})
+        if lim
+        else MPCLimits(
+            accel_min=(-6.0, -6.0, 4.0),
+            accel_max=(6.0, 6.0, 15.8),
+            velocity=(1.5, 1.5, 1.0),
+            position_min=(-4.0, -4.0, 0.2),
+            position_max=(4.0, 4.0, 2.5),
+        )
+    )
+    nmpc = ObstacleNMPC(
+        limits=limits,
+        input_weight=t.number("input_weight", 0.5, positive=True),
+        terminal=tuple(t.vector("terminal_weight", 2, default=[30.0, 12.0], positive=True)),
+    )
+    return ObstaclePlanner(
+        target,
+        StaticObstacles(obstacle_map or ObstacleMap()),
+        nmpc,
+        rate_hz=t.number("rate_hz", 50.0, positive=True),
+        solver=t.string("solver", "sqp", choices=("sqp", "ipopt")),
+    )
+
+
 def _planner(t: Table, target) -> TrajectoryPlanner:
     """The MPC planner of 3.5 in front of the controller; the scenario's reference becomes its target."""
-    t.check_unknown({"mode", "dt_s", "horizon", "rate_hz", "limits", "weights"})
+    t.check_unknown({"type", "mode", "dt_s", "horizon", "rate_hz", "limits", "weights"})
+    if t.string("type", "jerk", choices=("jerk", "obstacle")) != "jerk":
+        raise t.error("type", "internal: obstacle planners are built elsewhere")
     lim = t.table("limits", {})
     lim.check_unknown({"jerk_m_s3", "acceleration_m_s2", "velocity_m_s", "position_min_m", "position_max_m"})
     d = PlannerLimits()
@@ -364,20 +400,29 @@ def build_simulation(sc: Scenario, seed: int | None = None) -> Simulation:
     plant = Multirotors(params, state, dt=1.0 / physics_hz)
     model = VehicleModel.of(af, mm.nominal_mass, mm.nominal_inertia)
     ctrl_params = dict(sc.controller_params)
+    obstacle_planner = t.has("planner") and t.table("planner").raw("type", "jerk") == "obstacle"
+    obstacle_map = None
     if t.has("obstacles"):
-        if sc.controller != "obstacle-mpc":
-            raise t.error("obstacles", "obstacles are flown by the obstacle-mpc controller")
+        if sc.controller != "obstacle-mpc" and not obstacle_planner:
+            raise t.error(
+                "obstacles",
+                "obstacles are flown by the obstacle-mpc controller or an obstacle planner "
+                '([planner] type = "obstacle")',
+            )
         obstacle_map = _obstacles(t.table("obstacles"))
         ref_t = t.table("reference")
         goal = ref_t.vector("position_m") if ref_t.has("position_m") else None
         if goal is not None:
             obstacle_map.check_route(state[0, :3], goal)
-        ctrl_params["obstacles"] = StaticObstacles(obstacle_map)
+        if sc.controller == "obstacle-mpc":
+            ctrl_params["obstacles"] = StaticObstacles(obstacle_map)
     controller = make_controller(sc.controller, model, 1, ctrl_params, control_hz)
     nominal_af = af.with_mass(model.mass).with_inertia(model.inertia)
     estimator = _estimator(t.table("sensing", {}), 1, rng, params.gravity)
     reference = _reference(t.table("reference"))
-    if t.has("planner"):
+    if obstacle_planner:
+        reference = _obstacle_planner(t.table("planner"), reference, obstacle_map)
+    elif t.has("planner"):
         reference = _planner(t.table("planner"), reference)
     return Simulation(
         plant,
