@@ -246,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Reproduce a thesis experiment: observer, waypoint, eight, gusts, or chapter3 "
         "(all four and a summary table beside the thesis's numbers).",
     )
-    r.add_argument("name", help="observer | waypoint | eight | gusts | chapter3 | mpc-square")
+    r.add_argument("name", help="observer | waypoint | eight | gusts | chapter3 | mpc-square | obstacles | formations")
     r.add_argument("--out", required=True, metavar="DIR", help="results folder")
     r.add_argument("--quick", action="store_true", help="fewer and shorter trials (a smoke run)")
     r.add_argument("--jobs", type=int, metavar="N", help="worker processes (default: one per core)")

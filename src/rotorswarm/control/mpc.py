@@ -153,17 +153,25 @@ class BlockMPC:
     """
 
     def __init__(
-        self, axis: AxisMPC, a_lo: np.ndarray, a_hi: np.ndarray, p_lo: np.ndarray, p_hi: np.ndarray, v_max: np.ndarray
+        self,
+        axis: AxisMPC | tuple[AxisMPC, AxisMPC, AxisMPC],
+        a_lo: np.ndarray,
+        a_hi: np.ndarray,
+        p_lo: np.ndarray,
+        p_hi: np.ndarray,
+        v_max: np.ndarray,
     ) -> None:
         from scipy.linalg import block_diag
 
-        self.axis = axis
-        n = axis.n
+        axes = (axis, axis, axis) if isinstance(axis, AxisMPC) else tuple(axis)  # one per axis if weights differ
+        self.axis = axes[0]
+        n = self.axis.n
         self.n = n
-        self.H = np.ascontiguousarray(block_diag(axis.H, axis.H, axis.H))
-        self.A = np.ascontiguousarray(block_diag(axis.A, axis.A, axis.A))
-        self._PhiTW_T = np.ascontiguousarray((2.0 * axis.Phi.T * axis.W[None, :]).T)  # (2n, n)
-        self._PsiT = np.ascontiguousarray(axis.Psi.T)
+        self.H = np.ascontiguousarray(block_diag(*(a.H for a in axes)))
+        self.A = np.ascontiguousarray(block_diag(*(a.A for a in axes)))
+        # Per axis the map from (free response − reference) to the linear term, (3, 2n, n).
+        self._PhiTW_T = np.stack([np.ascontiguousarray((2.0 * a.Phi.T * a.W[None, :]).T) for a in axes])
+        self._PsiT = np.ascontiguousarray(self.axis.Psi.T)
         self._hi = np.tile(np.stack([p_hi, v_max], axis=1), (1, n))  # (3, 2n)
         self._lo = np.tile(np.stack([p_lo, -v_max], axis=1), (1, n))
         self._u_hi = np.repeat(a_hi, n)
@@ -175,7 +183,7 @@ class BlockMPC:
         if not self.feasible_box:
             return None
         free = xi0 @ self._PsiT  # (3, 2n)
-        f = (free - np.tile(target, (1, self.n))) @ self._PhiTW_T  # (3, n)
+        f = np.einsum("am,amn->an", free - np.tile(target, (1, self.n)), self._PhiTW_T)  # (3, n)
         bu = np.concatenate([self._u_hi, (self._hi - free).ravel()])
         bl = np.concatenate([self._u_lo, (self._lo - free).ravel()])
         x, _, flag, _ = daqp.solve(self.H, f.ravel(), self.A, bu, bl)

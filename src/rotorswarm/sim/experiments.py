@@ -716,6 +716,7 @@ EXPERIMENTS: dict[str, Callable[..., dict[str, Any]]] = {
     "gusts": exp_gusts,
     "mpc-square": exp_mpc_square,
     "obstacles": exp_obstacles,
+    "formations": lambda out, **kw: __import__("rotorswarm.sim.formation", fromlist=["x"]).exp_formations(out, **kw),
 }
 CHAPTER3 = ("observer", "waypoint", "eight", "gusts")
 
@@ -787,6 +788,14 @@ def chapter3_summary(results: dict[str, dict[str, Any]]) -> str:
             lines.append(
                 f"| Table 4.1 square | mean vertical offset, {c} MPC | {q['mean_vertical_offset_cm'][c]:.1f} cm"
                 " | nominal: up to 30 cm |"
+            )
+    if "formations" in results:
+        for k, v in results["formations"]["cases"].items():
+            spread = "—" if v["arrival_spread_s"] is None else f"{v['arrival_spread_s']:.1f} s"
+            lines.append(
+                f"| 5.4 {k} | converged; time; shape error; balance; min separation; arrival spread | "
+                f"{v['converged']}; {v['time_s']} s; {100 * v['shape_error_m']:.1f} cm; "
+                f"{100 * v['balance_error']:.1f} %; {v['min_separation_m']:.2f} m; {spread} | converged |"
             )
     if "obstacles" in results:
         thesis = {"1": "around the tall boxes, over the short one", "2": "over", "3": "stuck", "3-guided": "— (ours)"}

@@ -261,3 +261,46 @@ def obstacle_figures(results, names, out: Path) -> None:
         ax.set_zlabel("z [m]")
         ax.set_title(f"scenario {name}")
         _save(fig, out / f"fig4_5_scenario_{name}_3d.png")
+
+
+def formation_figures(runs, out: Path) -> None:
+    """Top views (Figs 5.8–5.16: shape, start, end, trails) and a 3D view for 3D shapes."""
+    from rotorswarm.formation.shapes import MovingShape, Sphere
+
+    for case, res in runs:
+        P = res.log["position"]
+        t_end = float(res.log["t"][-1])
+        shape = case.shape.at(t_end) if isinstance(case.shape, MovingShape) else case.shape
+        base = shape.shape if isinstance(shape, MovingShape) else shape
+        fig = plt.figure(figsize=(5.5, 5))
+        three_d = isinstance(base, Sphere)
+        ax = fig.add_subplot(projection="3d") if three_d else fig.add_subplot()
+        if three_d:
+            u, v = np.mgrid[0 : 2 * np.pi : 30j, 0 : np.pi : 15j]
+            c = shape.center(t_end) if isinstance(shape, MovingShape) else base.center
+            r = (shape.scale(t_end) if isinstance(shape, MovingShape) else 1.0) * base.radius
+            ax.plot_wireframe(
+                c[0] + r * np.cos(u) * np.sin(v),
+                c[1] + r * np.sin(u) * np.sin(v),
+                c[2] + r * np.cos(v),
+                color="0.8",
+                lw=0.5,
+            )
+            for i in range(P.shape[1]):
+                ax.plot(P[:, i, 0], P[:, i, 1], P[:, i, 2], lw=1, color=f"C{i % 10}")
+                ax.scatter(*P[-1, i], s=25, color=f"C{i % 10}")
+        else:
+            curve = shape.retract(
+                base.point_at(np.linspace(0, base.length, 400))
+                if not isinstance(shape, MovingShape)
+                else shape._to_world(base.point_at(np.linspace(0, base.length, 400)), t_end)
+            )
+            ax.plot(curve[:, 0], curve[:, 1], "k:", lw=1.2, label="shape")
+            for i in range(P.shape[1]):
+                ax.plot(P[:, i, 0], P[:, i, 1], lw=1, color=f"C{i % 10}")
+                ax.plot(*P[0, i, :2], "o", mfc="none", color="0.4")
+                ax.plot(*P[-1, i, :2], "o", color=f"C{i % 10}")
+            ax.set_aspect("equal")
+            ax.grid(alpha=0.3)
+        ax.set_title(case.name)
+        _save(fig, out / f"formation_{case.name}.png")

@@ -1,0 +1,147 @@
+"""The per-UAV formation stack (thesis 5.3, (5.15)–(5.24)), for N vehicles at once.
+
+Each UAV runs the balancing law (5.4) on its own and its neighbours' positions; the law's output ẋ_i is
+the *terminal velocity reference* of an MPC in velocity mode (erratum 15): zero stage cost, terminal cost
+on the velocity error (and, for 2D shapes, on the altitude), N = 15 at 50 Hz, (5.16)–(5.19). The position
+law is F' = m ū[0] − b̂_F, the attitude law is that of chapter 3 with ω_ref = (0, 0, ψ_ref − ψ) and the
+observer's b̂_τ (5.21)–(5.24). The cycle graph's order is taken from the agents' order along the shape
+at the first step (erratum 14).
+
+Vectorised here over the vehicles for simulation; every quantity a vehicle uses is its own or its graph
+neighbours', so the same code runs per UAV in the swarm runtime.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
+from rotorswarm.control.mpc import AxisMPC, BlockMPC, MPCLimits
+from rotorswarm.control.observer import WrenchObserver
+from rotorswarm.control.pid import wrap_angle
+from rotorswarm.control.robor import attitude_torque
+from rotorswarm.errors import ConfigError
+from rotorswarm.formation.balancing import cycle_neighbours, cycle_order, swarm_velocity
+from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape
+from rotorswarm.geometry import gram_schmidt_reference, yaw_of
+
+
+@dataclass
+class FormationController(Controller):
+    """Balancing law + velocity-mode MPC + SO(3) attitude control + wrench observer, for N vehicles."""
+
+    shape: Shape | None = None
+    altitude: float | None = None  # 2D shapes: the MPC also holds this altitude
+    k_r: float = 1.0
+    k_b: float = 1.0
+    v_max: float = 1.0
+    mpc_rate_hz: float = 50.0
+    horizon: int = 15
+    input_weight: float = 0.05
+    velocity_weight: float = 20.0
+    altitude_weight: float = 20.0
+    limits: MPCLimits = field(default_factory=lambda: MPCLimits(velocity=(1.5, 1.5, 1.0)))
+    k_rot: float = 12.0
+    k_omega: np.ndarray | float = (14.0, 14.0, 8.0)
+    k_force: float = 5.0
+    k_torque: float = 10.0
+    observer: bool = True
+    name: ClassVar[str] = "formation"
+
+    def __post_init__(self) -> None:
+        if self.shape is None:
+            raise ConfigError("formation.shape", "a formation needs a target shape")
+        positive_gain("formation.k_r", self.k_r, 1)
+        positive_gain("formation.k_b", self.k_b, 1)
+        self._kw = positive_gain("formation.k_omega", self.k_omega)
+        self.dt = 1.0 / self.mpc_rate_hz
+        self._every = max(1, round(self.rate_hz / self.mpc_rate_hz))
+        vel = AxisMPC(self.dt, self.horizon, self.input_weight, (0.0, self.velocity_weight))
+        alt = AxisMPC(self.dt, self.horizon, self.input_weight, (self.altitude_weight, self.velocity_weight))
+        base = self.shape.shape if isinstance(self.shape, MovingShape) else self.shape
+        self.planar = isinstance(base, ClosedCurve)
+        if self.planar and self.altitude is None:
+            raise ConfigError("formation.altitude", "a 2D shape needs the altitude to fly it at")
+        g = self.model.gravity
+        L = self.limits
+        self.block = BlockMPC(
+            (vel, vel, alt if self.planar else vel),
+            np.array(L.accel_min) - [0, 0, g],
+            np.array(L.accel_max) - [0, 0, g],
+            np.array(L.position_min, float),
+            np.array(L.position_max, float),
+            np.array(L.velocity, float),
+        )
+        self.obs = (
+            WrenchObserver(self.model, self.n, self.rate_hz, self.k_force, self.k_torque) if self.observer else None
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        super().reset()
+        self._tick = 0
+        self._acc = np.zeros((self.n, 3))
+        self.neighbours: np.ndarray | None = None
+        self.failures = 0
+        self.v_des = np.zeros((self.n, 3))
+        self._est: StateEstimate | None = None
+        if self.obs is not None:
+            self.obs.reset()
+
+    def set_shape(self, shape: Shape, altitude: float | None = None) -> None:
+        """Switch the target shape in flight; the cycle order is taken anew from the agents' positions."""
+        self.shape = shape
+        base = shape.shape if isinstance(shape, MovingShape) else shape
+        self.planar = isinstance(base, ClosedCurve)
+        if altitude is not None:
+            self.altitude = altitude
+        self.neighbours = None
+
+    def _law(self, t: float, x: np.ndarray) -> np.ndarray:
+        shape = self.shape.at(t) if isinstance(self.shape, MovingShape) else self.shape
+        if self.planar:
+            if self.neighbours is None:
+                self.neighbours = cycle_neighbours(cycle_order(shape, x))
+            return swarm_velocity(shape, x, self.neighbours, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
+        return swarm_velocity(shape, x, None, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
+
+    def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
+        m, g, J = self.model.mass, self.model.gravity, self.model.inertia
+        self._est = est
+        bF = np.zeros((self.n, 3))
+        bT = np.zeros((self.n, 3))
+        if self.obs is not None:
+            bF, bT = self.obs.update(t, est)
+        if self._tick % self._every == 0:
+            x = est.position
+            self.v_des = self._law(t, x)
+            for i in range(self.n):
+                target = np.stack([np.zeros(3), self.v_des[i]], axis=1)
+                if self.planar:
+                    target[2, 0] = self.altitude
+                xi0 = np.stack([x[i], est.velocity[i]], axis=1)
+                plan = self.block.solve(xi0, target)
+                if plan is None:
+                    self.failures += 1
+                    self._acc[i] = np.clip(-2.0 * est.velocity[i], -3.0, 3.0)  # hold: brake to a stop
+                else:
+                    self._acc[i] = plan[0]
+        self._tick += 1
+        F = m * (self._acc + np.array([0.0, 0.0, g])) - bF  # (5.19), (5.23)
+        F[:, 2] = np.maximum(F[:, 2], 0.05 * m * g)
+        T = np.linalg.norm(F, axis=1)
+        R_ref = gram_schmidt_reference(F / T[:, None], est.attitude)
+        w_ref = np.zeros((self.n, 3))
+        w_ref[:, 2] = wrap_angle(ref.yaw - yaw_of(est.attitude))
+        torque, _ = attitude_torque(
+            J, est.attitude, est.angular_velocity, R_ref, w_ref, np.zeros((self.n, 3)), self.k_rot, self._kw, bT
+        )
+        self.telemetry = {"v_des": self.v_des.copy()}
+        return Command(T, torque)
+
+    def applied(self, t: float, wrench: np.ndarray) -> None:
+        if self.obs is not None and self._est is not None:
+            self.obs.applied(t, self._est, wrench)

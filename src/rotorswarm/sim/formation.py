@@ -1,0 +1,181 @@
+"""Multi-UAV formation flights in one simulation (thesis 5.4): N vehicles, the per-UAV stack of
+:mod:`rotorswarm.formation.stack`, sensing and disturbances, and the metrics of [formation].
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rotorswarm.control.base import VehicleModel
+from rotorswarm.disturbance.wind import ConstantWind, WindField
+from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order
+from rotorswarm.formation.shapes import Circle, ClosedCurve, MovingShape, Shape, Sphere, polygon
+from rotorswarm.formation.stack import FormationController
+from rotorswarm.sensing.attitude import ComplementaryFilter
+from rotorswarm.sensing.estimator import Estimator
+from rotorswarm.sensing.imu import IMU
+from rotorswarm.sensing.mocap import MotionCapture, VelocityFilter
+from rotorswarm.sim.runner import Disturbances, SimResult, Simulation
+from rotorswarm.trajectory import Hover
+from rotorswarm.vehicle.airframe import load_airframe
+from rotorswarm.vehicle.allocation import Allocator
+from rotorswarm.vehicle.dynamics import Multirotors, PlantParameters, make_state
+
+
+@dataclass
+class FormationCase:
+    name: str
+    shape: Shape
+    start: np.ndarray  # (N, 3)
+    duration: float = 20.0
+    altitude: float | None = 1.0
+    airframe: str = "hexarotor"
+    realistic: bool = True
+    nominal_mass_scale: float = 0.9
+    seed: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def build_formation(case: FormationCase) -> Simulation:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the thesis's hexarotor inertia (see docs/model.md)
+        af = load_airframe(case.airframe)
+    n = len(case.start)
+    rng = np.random.default_rng(case.seed)
+    params = PlantParameters.from_airframes(
+        af, n, com_offset=rng.normal(0, 0.003, (n, 3)) * [1, 1, 0], thrust_tilt=np.deg2rad(rng.normal(0, 1.0, (n, 2)))
+    )
+    plant = Multirotors(params, make_state(n, af.n_rotors, position=case.start, rotor_speed=af.hover_speed()))
+    model = VehicleModel(af.mass * case.nominal_mass_scale, af.inertia * 0.9)
+    ctrl = FormationController(model, n, 100.0, shape=case.shape, altitude=case.altitude, **case.extra)
+    est = None
+    if case.realistic:
+        est = Estimator(
+            MotionCapture(n, 100.0, 0.008, 0.0005, np.deg2rad(0.1), rng),
+            IMU(n, 120.0, rng=rng),
+            VelocityFilter(n, 12.0),
+            ComplementaryFilter(n, 5.0, 0.5),
+        )
+    dist = Disturbances(wind=WindField(ConstantWind(np.array([0.3, 0.0, -0.3])), n=n))
+    alloc = Allocator(af.with_mass(model.mass).with_inertia(model.inertia))
+    return Simulation(plant, ctrl, alloc, Hover(np.zeros(3)), est, dist)
+
+
+def formation_metrics(
+    case: FormationCase, res: SimResult, shape_tol: float = 0.05, balance_tol: float = 0.03
+) -> dict[str, Any]:
+    log = res.log
+    t = log["t"]
+    P = log["position"]  # (T, N, 3)
+    shape = case.shape
+    n = P.shape[1]
+    shape_err = np.zeros(len(t))
+    bal = np.zeros(len(t))
+    per_agent = np.zeros((len(t), n))
+    planar = isinstance(shape.shape if isinstance(shape, MovingShape) else shape, ClosedCurve)
+    nb = None
+    for k in range(len(t)):
+        s = shape.at(t[k]) if isinstance(shape, MovingShape) else shape
+        x = P[k]
+        r = s.retract(x)
+        e = np.linalg.norm(r - x, axis=1)
+        if planar:
+            e = np.hypot(e, x[:, 2] - (case.altitude or 0.0)) if case.altitude is not None else e
+            if nb is None:
+                nb = cycle_neighbours(cycle_order(s, P[0]))
+            bal[k] = balance_error(s, x, nb)
+        else:
+            d = np.linalg.norm(x[:, None] - x[None], axis=2)[np.triu_indices(n, 1)]
+            bal[k] = (
+                float((d.max() - d.min()) / d.mean())
+                if n == 2
+                else float(
+                    np.std(np.sort(np.linalg.norm(r[:, None] - r[None], axis=2), axis=1)[:, 1])
+                    / np.mean(np.sort(np.linalg.norm(r[:, None] - r[None], axis=2), axis=1)[:, 1])
+                )
+            )
+        shape_err[k] = e.max()
+        per_agent[k] = e
+    d_all = np.linalg.norm(P[:, :, None, :] - P[:, None, :, :], axis=3)
+    iu = np.triu_indices(n, 1)
+    min_sep = float(d_all[:, iu[0], iu[1]].min())
+    ok = (shape_err < shape_tol) & (bal < balance_tol)
+    # Converged at the first time from which both errors stay within tolerance.
+    conv_idx = None
+    for k in range(len(t)):
+        if ok[k:].all():
+            conv_idx = k
+            break
+    arrivals = []
+    for i in range(n):
+        inside = per_agent[:, i] < shape_tol
+        idx = next((k for k in range(len(t)) if inside[k:].all()), None)
+        arrivals.append(float(t[idx]) if idx is not None else None)
+    arr = [a for a in arrivals if a is not None]
+    last = t >= t[-1] - 2.0
+    return {
+        "converged": conv_idx is not None,
+        "time_s": float(t[conv_idx]) if conv_idx is not None else None,
+        "shape_error_m": float(shape_err[last].max()),
+        "balance_error": float(bal[last].max()),
+        "min_separation_m": min_sep,
+        "arrival_times_s": arrivals,
+        "arrival_spread_s": float(max(arr) - min(arr)) if len(arr) == n else None,
+    }
+
+
+def thesis_cases() -> dict[str, FormationCase]:
+    """The formation cases of THESIS-NOTES (5.4) that do not need obstacles."""
+    tri = np.array([[0, 1.2, 1.0], [3 * np.sqrt(3) / 5, -0.6, 1.0], [-3 * np.sqrt(3) / 5, -0.6, 1.0]])
+    line3 = np.array([[-1.5, -2.0, 1.0], [0.0, -2.0, 1.0], [1.5, -2.0, 1.0]])
+    line5 = np.array([[x, -2.0, 1.0] for x in np.linspace(-2, 2, 5)])
+    square_start = np.array([[-1.5, -0.6, 1.0], [-1.5, 1, 1], [1.5, 0.6, 1], [1.5, -1, 1]])
+    circle5 = np.array([[x, 1.5, 1.0] for x in np.linspace(-2, 2, 5)])
+    circle6 = np.array([[sx * 1.5, y, 1.0] for sx in (-1, 1) for y in (-1, 0, 1)])
+    circle3 = np.array([[-1.0, -1.5, 1.0], [0.0, -1.5, 1.0], [1.0, -1.5, 1.0]])
+    sphere_start = np.array([[-1.5, 0.0, 1.0], [-0.5, 0.2, 1.2], [0.5, 0.0, 1.0], [1.5, 0.3, 1.3], [0.0, -0.5, 1.1]])
+    sphere = MovingShape(
+        Sphere(np.zeros(3), 1.0),
+        center=lambda t: np.array([0.0, 1.0, 2.0]) if t < 20 else np.array([0.0, -0.2, 1.6]),
+        scale=lambda t: 1.0 if t < 10 else (1.3 if t < 20 else 1.0),
+    )
+    return {
+        "triangle-3": FormationCase("triangle-3", polygon(tri), line3),
+        "triangle-5": FormationCase("triangle-5", polygon(tri), line5),
+        "square-4": FormationCase(
+            "square-4", polygon(np.array([[1, 1, 1.0], [-1, 1, 1], [-1, -1, 1], [1, -1, 1]])), square_start
+        ),
+        "circle-3": FormationCase("circle-3", Circle((0.0, 0.0, 1.0), 1.0), circle3),
+        "circle-5": FormationCase("circle-5", Circle((0.0, 0.0, 1.0), 1.2), circle5),
+        "circle-6": FormationCase("circle-6", Circle((0.0, 0.0, 1.0), 1.2), circle6),
+        "sphere-5": FormationCase("sphere-5", sphere, sphere_start, duration=30.0, altitude=None),
+    }
+
+
+def exp_formations(out, quick: bool = False, jobs: int | None = None, progress=None) -> dict[str, Any]:
+    """``rotorswarm reproduce formations``: the cases of 5.4 with the vehicle simulation (see thesis_cases)."""
+    from pathlib import Path
+
+    from rotorswarm.sim import figures
+    from rotorswarm.sim.results import write_json
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cases = thesis_cases()
+    metrics: dict[str, Any] = {"cases": {}}
+    runs = []
+    for i, (name, case) in enumerate(cases.items()):
+        if quick:
+            case.duration = min(case.duration, 12.0)
+        res = build_formation(case).run(case.duration)
+        metrics["cases"][name] = formation_metrics(case, res)
+        runs.append((case, res))
+        if progress:
+            progress(i + 1, len(cases))
+    write_json(metrics, out / "metrics.json")
+    figures.formation_figures(runs, out)
+    return metrics
