@@ -183,3 +183,13 @@ def test_a_drawn_circle_has_its_centre_and_size():
     t = np.linspace(0, 2 * np.pi, 100)
     s = fit_stroke(np.column_stack([3 + 2 * np.cos(t), -1 + 2 * np.sin(t)]))
     assert s.kind == "circle" and np.allclose(s.center, [3, -1], atol=1e-6) and abs(s.size - 2) < 0.01
+
+
+def test_more_agents_than_the_shape_holds_are_refused():
+    from rotorswarm.control.base import VehicleModel
+    from rotorswarm.formation.stack import FormationController
+
+    with pytest.raises(ConfigError, match="do not fit"):
+        FormationController(
+            VehicleModel(1.5, np.eye(3) * 0.04), 20, shape=Circle((0, 0, 1.0), 1.0), altitude=1.0, min_separation=0.6
+        )

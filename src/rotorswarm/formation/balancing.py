@@ -183,3 +183,41 @@ def shape_error(shape: Shape, x: np.ndarray) -> float:
     """Largest distance of an agent from the shape (m)."""
     x = _check(x)
     return float(np.max(np.linalg.norm(shape.retract(x) - x, axis=1)))
+
+
+def separation_velocity(
+    x: np.ndarray, d_safe: float, gain: float = 4.0, vertical_m: float = 0.0, obstacles=None, v_max: float = 2.0
+) -> np.ndarray:
+    """Collision avoidance during transitions (beyond the thesis): a repulsion that is zero beyond ``d_safe``.
+
+    Agents closer than ``d_safe`` push each other apart along their separation, with speed
+    ``gain (d_safe − d)/d_safe`` (saturated at ``v_max``). ``vertical_m > 0`` adds a vertical push between
+    agents stacked within that height (downwash). ``obstacles`` (an object with ``clearance`` and
+    ``shapes``) are kept ``d_safe`` away likewise. At a balanced formation whose spacing exceeds
+    ``d_safe`` the term vanishes, so it does not move the equilibrium.
+    """
+    x = _check(x)
+    n = len(x)
+    diff = x[:, None, :] - x[None, :, :]
+    d = np.linalg.norm(diff, axis=2)
+    np.fill_diagonal(d, np.inf)
+    w = np.clip((d_safe - d) / d_safe, 0.0, 1.0)
+    v = gain * np.einsum("ij,ijk->ik", w / np.maximum(d, 1e-6), diff)
+    if vertical_m > 0:
+        dh = np.linalg.norm(diff[:, :, :2], axis=2)
+        dz = diff[:, :, 2]
+        np.fill_diagonal(dh, np.inf)
+        stacked = (dh < d_safe) & (np.abs(dz) < vertical_m)
+        v[:, 2] += gain * np.sum(
+            np.where(stacked, np.sign(dz + 1e-9) * (vertical_m - np.abs(dz)) / vertical_m, 0.0), axis=1
+        )
+    if obstacles is not None and obstacles.shapes:
+        h = 1e-3
+        c = obstacles.clearance(x)
+        near = c < d_safe
+        if near.any():
+            grad = np.stack(
+                [(obstacles.clearance(x + h * e) - obstacles.clearance(x - h * e)) / (2 * h) for e in np.eye(3)], axis=1
+            )
+            v[near] += gain * ((d_safe - c[near]) / d_safe)[:, None] * grad[near]
+    return _saturate(v, v_max) if n else v

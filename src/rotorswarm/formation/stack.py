@@ -24,7 +24,7 @@ from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.control.pid import wrap_angle
 from rotorswarm.control.robor import attitude_torque
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.balancing import cycle_neighbours, cycle_order, swarm_velocity
+from rotorswarm.formation.balancing import cycle_neighbours, cycle_order, separation_velocity, swarm_velocity
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape
 from rotorswarm.geometry import gram_schmidt_reference, yaw_of
 
@@ -49,6 +49,9 @@ class FormationController(Controller):
     k_force: float = 5.0
     k_torque: float = 10.0
     observer: bool = True
+    min_separation: float = 0.6  # m; collision avoidance below it (beyond the thesis); 0 turns it off
+    vertical_separation: float = 0.0  # m; for 3D shapes, push stacked agents apart (downwash)
+    obstacles: object | None = None  # an ObstacleMap to keep away from (e.g. the gateposts)
     name: ClassVar[str] = "formation"
 
     def __post_init__(self) -> None:
@@ -65,6 +68,13 @@ class FormationController(Controller):
         self.planar = isinstance(base, ClosedCurve)
         if self.planar and self.altitude is None:
             raise ConfigError("formation.altitude", "a 2D shape needs the altitude to fly it at")
+        if self.min_separation > 0:
+            cap = self.shape.capacity(self.min_separation)
+            if self.n > cap:
+                raise ConfigError(
+                    "formation.n",
+                    f"{self.n} agents do not fit on the shape at {self.min_separation} m separation (it holds {cap})",
+                )
         g = self.model.gravity
         L = self.limits
         self.block = BlockMPC(
@@ -118,6 +128,10 @@ class FormationController(Controller):
         if self._tick % self._every == 0:
             x = est.position
             self.v_des = self._law(t, x)
+            if self.min_separation > 0 or self.obstacles is not None:
+                self.v_des = self.v_des + separation_velocity(
+                    x, max(self.min_separation, 0.3), vertical_m=self.vertical_separation, obstacles=self.obstacles
+                )
             for i in range(self.n):
                 target = np.stack([np.zeros(3), self.v_des[i]], axis=1)
                 if self.planar:
