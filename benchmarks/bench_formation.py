@@ -3,6 +3,9 @@
 1. The balancing law (5.4) with the cycle graph for 10,000 agents on a closed curve given as 200 points
    (nearest-segment search with a k-d tree): time per step of the whole swarm.
 2. The complete graph on a sphere for 1,000 agents (all pairs, numpy): time per step.
+3. The whole-swarm simulation (1 kHz physics, capture and IMU, per-UAV velocity-mode MPC at 50 Hz,
+   attitude control and observer at 100 Hz, the law with collision avoidance) of 100 and 1,000
+   hexarotors on a circle: real-time factor.
 Baseline in the same run: 100 agents, to show the scaling.
 
 Run: ``python benchmarks/bench_formation.py`` (or ``make bench``).
@@ -47,9 +50,24 @@ def main() -> dict:
         x = rng.normal(size=(n, 3)) * 5
         ts = timed(lambda x=x: swarm_velocity(sph, x), 7)
         out[f"sphere_complete_{n}"] = {"ms_p50": 1e3 * pct(ts, 50), "ms_p99": 1e3 * pct(ts, 99)}
+    from rotorswarm.control.mpc import MPCLimits
+    from rotorswarm.formation.shapes import Circle
+    from rotorswarm.sim.formation import FormationCase, build_formation
+
+    lim = MPCLimits(velocity=(1.5, 1.5, 1.0), position_min=(-500, -500, 0.2), position_max=(500, 500, 10))
+    for n, R, dur in ((100, 15.0, 5.0), (1000, 120.0, 1.0)):
+        ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        start = np.column_stack([(R + 1) * np.cos(ang), (R + 1) * np.sin(ang), np.ones(n)])
+        case = FormationCase(f"circle-{n}", Circle((0, 0, 1.0), R), start, duration=dur, extra={"limits": lim})
+        build_formation(case).run(0.1)  # compile
+        res = build_formation(case).run(dur)
+        out[f"swarm_sim_{n}"] = {"realtime_factor": res.info["realtime_factor"], "sim_s": dur}
     print("## formation law (bench_formation.py)")
     for k, v in out.items():
-        print(f"- {k}: p50 {v['ms_p50']:.2f} ms, p99 {v['ms_p99']:.2f} ms per step")
+        if "realtime_factor" in v:
+            print(f"- {k}: {v['realtime_factor']:.2f}x real time")
+        else:
+            print(f"- {k}: p50 {v['ms_p50']:.2f} ms, p99 {v['ms_p99']:.2f} ms per step")
     save("bench_formation", out)
     return out
 

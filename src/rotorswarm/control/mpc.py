@@ -178,6 +178,38 @@ class BlockMPC:
         self._u_lo = np.repeat(a_lo, n)
         self.feasible_box = bool((a_lo <= a_hi).all() and (p_lo <= p_hi).all() and (v_max > 0).all())
 
+    def solve_batch(self, xi0: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Solve the QPs of many vehicles: ``xi0`` and ``target`` are ``(V, 3, 2)``.
+
+        For a convex QP the unconstrained minimiser −H⁻¹f *is* the optimum whenever it satisfies the
+        constraints; that is checked for all vehicles at once, and only the others go to DAQP.
+        Returns ``(plans (V, N, 3), ok (V,))``.
+        """
+        if not hasattr(self, "_Hinv"):
+            self._Hinv = np.linalg.inv(self.H)
+        V, n = len(xi0), self.n
+        free = np.einsum("vam,mk->vak", xi0, self._PsiT)  # (V, 3, 2n)
+        ref = np.tile(target, (1, 1, n))
+        f = np.einsum("vam,amn->van", free - ref, self._PhiTW_T).reshape(V, 3 * n)
+        x = -f @ self._Hinv.T  # (V, 3n)
+        Ax = x @ self.A.T  # (V, 6n) state rows
+        s_hi = (self._hi[None] - free).reshape(V, -1)
+        s_lo = (self._lo[None] - free).reshape(V, -1)
+        tol = 1e-9
+        ok = ((x <= self._u_hi + tol) & (x >= self._u_lo - tol)).all(axis=1) & (
+            (Ax <= s_hi + tol) & (Ax >= s_lo - tol)
+        ).all(axis=1)
+        plans = x.reshape(V, 3, n).transpose(0, 2, 1).copy()
+        good = ok.copy()
+        for v in np.flatnonzero(~ok):
+            p = self.solve(xi0[v], target[v])
+            if p is None:
+                good[v] = False
+            else:
+                plans[v] = p
+                good[v] = True
+        return plans, good
+
     def solve(self, xi0: np.ndarray, target: np.ndarray) -> np.ndarray | None:
         """Net accelerations ``(N, 3)`` for the start states and targets ``(3, 2)``, or None if infeasible."""
         if not self.feasible_box:

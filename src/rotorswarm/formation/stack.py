@@ -132,17 +132,15 @@ class FormationController(Controller):
                 self.v_des = self.v_des + separation_velocity(
                     x, max(self.min_separation, 0.3), vertical_m=self.vertical_separation, obstacles=self.obstacles
                 )
-            for i in range(self.n):
-                target = np.stack([np.zeros(3), self.v_des[i]], axis=1)
-                if self.planar:
-                    target[2, 0] = self.altitude
-                xi0 = np.stack([x[i], est.velocity[i]], axis=1)
-                plan = self.block.solve(xi0, target)
-                if plan is None:
-                    self.failures += 1
-                    self._acc[i] = np.clip(-2.0 * est.velocity[i], -3.0, 3.0)  # hold: brake to a stop
-                else:
-                    self._acc[i] = plan[0]
+            target = np.stack([np.zeros((self.n, 3)), self.v_des], axis=2)  # (N, 3, [p, v])
+            if self.planar:
+                target[:, 2, 0] = self.altitude
+            xi0 = np.stack([x, est.velocity], axis=2)
+            plans, ok = self.block.solve_batch(xi0, target)
+            self._acc = plans[:, 0, :].copy()
+            if not ok.all():
+                self.failures += int((~ok).sum())
+                self._acc[~ok] = np.clip(-2.0 * est.velocity[~ok], -3.0, 3.0)  # hold: brake to a stop
         self._tick += 1
         F = m * (self._acc + np.array([0.0, 0.0, g])) - bF  # (5.19), (5.23)
         F[:, 2] = np.maximum(F[:, 2], 0.05 * m * g)
