@@ -36,3 +36,29 @@ def test_a_moving_breathing_circle_keeps_the_shape_error_below_10cm():
         worst = max(worst, float(np.max(np.linalg.norm(s.retract(P[k]) - P[k], axis=1))))
     print("moving circle: worst shape error after 10 s", worst)
     assert worst < 0.10
+
+
+def test_switching_shapes_in_flight_converges_each_time_without_close_calls():
+    from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order
+    from rotorswarm.formation.shapes import Sphere, polygon
+
+    ang = np.linspace(0, 2 * np.pi, 6, endpoint=False)
+    start = np.column_stack([2.0 * np.cos(ang + 0.3), 2.0 * np.sin(ang + 0.3), np.ones(6)])
+    circle = Circle((0, 0, 1.0), 1.5)
+    tri = polygon(np.array([[1.8 * np.cos(a), 1.8 * np.sin(a), 1.0] for a in np.pi / 2 + np.arange(3) * 2 * np.pi / 3]))
+    sph = Sphere(np.array([0, 0, 1.8]), 1.2)
+    phases = [(circle, 0.0, 12.0), (tri, 12.0, 12.0), (sph, 24.0, 20.0), (circle, 44.0, 12.0)]
+    sched = tuple((t0, s, None if s is sph else 1.0) for s, t0, _ in phases[1:])
+    case = FormationCase("switch", circle, start, duration=56.0, extra={"schedule": sched, "min_separation": 0.6})
+    res = build_formation(case).run(case.duration)
+    t, P = res.log["t"], res.log["position"]
+    iu = np.triu_indices(6, 1)
+    for shape, t0, T in phases:
+        sel = np.flatnonzero((t >= t0) & (t < t0 + T))
+        x = P[sel[-1]]
+        err = float(np.max(np.linalg.norm(shape.retract(x) - x, axis=1)))
+        sep = float(np.linalg.norm(P[sel][:, :, None] - P[sel][:, None], axis=3)[:, iu[0], iu[1]].min())
+        print(type(shape).__name__, f"shape error {err:.3f} m, min separation {sep:.2f} m")
+        assert err < 0.05 and sep >= 0.6
+        if shape is not sph:
+            assert balance_error(shape, x, cycle_neighbours(cycle_order(shape, x))) < 0.03

@@ -52,6 +52,7 @@ class FormationController(Controller):
     min_separation: float = 0.6  # m; collision avoidance below it (beyond the thesis); 0 turns it off
     vertical_separation: float = 0.0  # m; for 3D shapes, push stacked agents apart (downwash)
     obstacles: object | None = None  # an ObstacleMap to keep away from (e.g. the gateposts)
+    schedule: tuple = ()  # ((t_s, shape, altitude), ...): switch the target shape in flight
     name: ClassVar[str] = "formation"
 
     def __post_init__(self) -> None:
@@ -66,6 +67,10 @@ class FormationController(Controller):
         alt = AxisMPC(self.dt, self.horizon, self.input_weight, (self.altitude_weight, self.velocity_weight))
         base = self.shape.shape if isinstance(self.shape, MovingShape) else self.shape
         self.planar = isinstance(base, ClosedCurve)
+        for _, sh, sh_alt in self.schedule:
+            b = sh.shape if isinstance(sh, MovingShape) else sh
+            if isinstance(b, ClosedCurve) and sh_alt is None and self.altitude is None:
+                raise ConfigError("formation.schedule", "a 2D shape in the schedule needs an altitude")
         if self.planar and self.altitude is None:
             raise ConfigError("formation.altitude", "a 2D shape needs the altitude to fly it at")
         if self.min_separation > 0:
@@ -77,14 +82,15 @@ class FormationController(Controller):
                 )
         g = self.model.gravity
         L = self.limits
-        self.block = BlockMPC(
-            (vel, vel, alt if self.planar else vel),
+        bounds = (
             np.array(L.accel_min) - [0, 0, g],
             np.array(L.accel_max) - [0, 0, g],
             np.array(L.position_min, float),
             np.array(L.position_max, float),
             np.array(L.velocity, float),
         )
+        # Two QPs: 2D shapes also hold the altitude, 3D shapes track the law's velocity on all axes.
+        self._blocks = {True: BlockMPC((vel, vel, alt), *bounds), False: BlockMPC((vel, vel, vel), *bounds)}
         self.obs = (
             WrenchObserver(self.model, self.n, self.rate_hz, self.k_force, self.k_torque) if self.observer else None
         )
@@ -93,6 +99,7 @@ class FormationController(Controller):
     def reset(self) -> None:
         super().reset()
         self._tick = 0
+        self._next_switch = 0
         self._acc = np.zeros((self.n, 3))
         self.neighbours: np.ndarray | None = None
         self.failures = 0
@@ -121,6 +128,10 @@ class FormationController(Controller):
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
         m, g, J = self.model.mass, self.model.gravity, self.model.inertia
         self._est = est
+        while self._next_switch < len(self.schedule) and t >= self.schedule[self._next_switch][0]:
+            _, shape, alt = self.schedule[self._next_switch]
+            self.set_shape(shape, alt)
+            self._next_switch += 1
         bF = np.zeros((self.n, 3))
         bT = np.zeros((self.n, 3))
         if self.obs is not None:
@@ -136,7 +147,7 @@ class FormationController(Controller):
             if self.planar:
                 target[:, 2, 0] = self.altitude
             xi0 = np.stack([x, est.velocity], axis=2)
-            plans, ok = self.block.solve_batch(xi0, target)
+            plans, ok = self._blocks[self.planar].solve_batch(xi0, target)
             self._acc = plans[:, 0, :].copy()
             if not ok.all():
                 self.failures += int((~ok).sum())
