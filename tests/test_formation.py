@@ -193,3 +193,14 @@ def test_more_agents_than_the_shape_holds_are_refused():
         FormationController(
             VehicleModel(1.5, np.eye(3) * 0.04), 20, shape=Circle((0, 0, 1.0), 1.0), altitude=1.0, min_separation=0.6
         )
+
+
+def test_missing_or_stale_neighbours_make_the_agent_hold():
+    shape = Circle((0, 0, 1.0), 1.0)
+    xi = np.array([1.5, 0.0, 1.0])
+    nbrs = np.array([[0.0, 1.0, 1.0], [0.0, -1.0, 1.0]])
+    assert np.linalg.norm(agent_velocity(shape, xi, nbrs)) > 0.1
+    assert not agent_velocity(shape, xi, None).any()
+    assert not agent_velocity(shape, xi, np.array([[np.nan, 0, 1.0], [0, -1, 1.0]])).any()
+    assert not agent_velocity(shape, xi, nbrs, ages=np.array([0.1, 0.9]), max_age=0.5).any()
+    assert agent_velocity(shape, xi, nbrs, ages=np.array([0.1, 0.2]), max_age=0.5).any()

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, Sphere
+from rotorswarm.formation.shapes import SMOOTH_SIN, ClosedCurve, MovingShape, Shape, Sphere
 
 
 def cycle_order(shape: Shape, x: np.ndarray) -> np.ndarray:
@@ -60,14 +60,27 @@ def _check(x: np.ndarray) -> np.ndarray:
 def agent_velocity(
     shape: Shape,
     xi: np.ndarray,
-    neighbours: np.ndarray,
+    neighbours: np.ndarray | None,
     weights: np.ndarray | None = None,
     k_r: float = 1.0,
     k_b: float = 1.0,
     d_min: float = 0.05,
     v_max: float | None = 2.0,
+    ages: np.ndarray | None = None,
+    max_age: float = 0.5,
 ) -> np.ndarray:
-    """(5.4) for one agent from its own position ``xi (3,)`` and its neighbours' ``(K, 3)``."""
+    """(5.4) for one agent from its own position ``xi (3,)`` and its neighbours' ``(K, 3)``.
+
+    If a neighbour's data are missing (None or NaN) or older than ``max_age`` seconds (``ages``), the
+    agent holds its position (zero velocity) instead of steering on old numbers.
+    """
+    if neighbours is None:
+        return np.zeros(3)
+    nb = np.asarray(neighbours, float)
+    if nb.size == 0 or not np.isfinite(nb).all():
+        return np.zeros(3)
+    if ages is not None and (np.asarray(ages, float) > max_age).any():
+        return np.zeros(3)
     xi = _check(np.atleast_2d(xi))
     xn = _check(np.atleast_2d(neighbours))
     w = np.ones(len(xn)) if weights is None else np.asarray(weights, float)
@@ -150,7 +163,7 @@ def swarm_velocity(
         C = np.clip(U @ U.T, -1.0, 1.0)
         theta = np.arccos(C)
         sin = np.sqrt(np.maximum(1.0 - C * C, 1e-12))
-        coef = np.where(W > 0, W / np.maximum(shape.radius * theta, d_min), 0.0) / sin
+        coef = np.where(W > 0, W / np.maximum(shape.radius * theta, d_min), 0.0) / np.maximum(sin, SMOOTH_SIN)
         push = -(coef @ U - np.sum(coef * C, axis=1)[:, None] * U)
     else:
         if W is None:

@@ -213,6 +213,9 @@ def polygon(vertices: np.ndarray, corner_radius: float | None = None, per_corner
     return ClosedCurve(np.array(pts))
 
 
+SMOOTH_SIN = 0.2  # sin θ below which a sphere's geodesic direction is faded out (θ > 168°)
+
+
 @dataclass
 class Sphere(Shape):
     center: np.ndarray
@@ -232,7 +235,11 @@ class Sphere(Shape):
         ui, uj = _unit(ri - self.center), _unit(rj - self.center)
         c = np.clip(np.einsum("...k,...k->...", ui, uj), -1.0, 1.0)
         d = self.radius * np.arccos(c)
-        t = _unit(uj - c[..., None] * ui)  # towards j in the tangent plane at i
+        w = uj - c[..., None] * ui  # towards j in the tangent plane at i, of length sin θ
+        # d has a cusp at the antipode (every direction is a shortest way there), and a unit V flips
+        # sign across it, so the law chatters about antipodal pairs. Within sin θ < SMOOTH_SIN the
+        # direction is faded out linearly to 0, the symmetric (sub)gradient at the antipode.
+        t = w / np.maximum(np.linalg.norm(w, axis=-1, keepdims=True), SMOOTH_SIN)
         return d, -t
 
     def capacity(self, separation: float) -> int:

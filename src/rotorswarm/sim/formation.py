@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from rotorswarm.control.base import VehicleModel
+from rotorswarm.control.obstacles import Cylinder, ObstacleMap
 from rotorswarm.disturbance.wind import ConstantWind, WindField
 from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order
 from rotorswarm.formation.shapes import Circle, ClosedCurve, MovingShape, Shape, Sphere, polygon
@@ -89,15 +90,16 @@ def formation_metrics(
                 nb = cycle_neighbours(cycle_order(s, P[0]))
             bal[k] = balance_error(s, x, nb)
         else:
-            d = np.linalg.norm(x[:, None] - x[None], axis=2)[np.triu_indices(n, 1)]
-            bal[k] = (
-                float((d.max() - d.min()) / d.mean())
-                if n == 2
-                else float(
-                    np.std(np.sort(np.linalg.norm(r[:, None] - r[None], axis=2), axis=1)[:, 1])
-                    / np.mean(np.sort(np.linalg.norm(r[:, None] - r[None], axis=2), axis=1)[:, 1])
-                )
-            )
+            # 3D (complete graph): the configuration is balanced where the gradient of φ vanishes, so the
+            # balance error is the largest net spacing push relative to the sum of its parts.
+            ri = np.repeat(r, n, axis=0)
+            rj = np.tile(r, (n, 1))
+            dd, V = s.geodesic(ri, rj)
+            dd = dd.reshape(n, n)
+            V = V.reshape(n, n, 3)
+            inv = np.where(np.eye(n, dtype=bool), 0.0, 1.0 / np.maximum(dd, 1e-6))
+            net = np.linalg.norm(np.einsum("ij,ijk->ik", inv, V), axis=1)
+            bal[k] = float(net.max() / inv.sum(axis=1).max())
         shape_err[k] = e.max()
         per_agent[k] = e
     d_all = np.linalg.norm(P[:, :, None, :] - P[:, None, :, :], axis=3)
@@ -117,7 +119,10 @@ def formation_metrics(
         arrivals.append(float(t[idx]) if idx is not None else None)
     arr = [a for a in arrivals if a is not None]
     last = t >= t[-1] - 2.0
+    obstacles = case.extra.get("obstacles")
+    clearance = float(obstacles.clearance(P.reshape(-1, 3)).min()) if obstacles is not None else None
     return {
+        "min_obstacle_clearance_m": clearance,
         "converged": conv_idx is not None,
         "time_s": float(t[conv_idx]) if conv_idx is not None else None,
         "shape_error_m": float(shape_err[last].max()),
@@ -126,6 +131,25 @@ def formation_metrics(
         "arrival_times_s": arrivals,
         "arrival_spread_s": float(max(arr) - min(arr)) if len(arr) == n else None,
     }
+
+
+def _gate_center(t: float) -> np.ndarray:
+    """The shrinking circle's centre: from x = −3 to x = 3 at 0.25 m/s after 4 s."""
+    return np.array([float(np.clip(-3.0 + 0.25 * (t - 4.0), -3.0, 3.0)), 0.0, 1.0])
+
+
+def _gate_radius(t: float) -> float:
+    """1.3 m, shrinking to 0.5 m before the gap between the posts (x = 0), growing to 1.2 m after it."""
+    x = float(_gate_center(t)[0])
+    if x < -1.6:
+        return 1.3
+    if x < -0.8:
+        return 1.3 - 0.8 * (x + 1.6) / 0.8
+    if x < 0.8:
+        return 0.5
+    if x < 1.6:
+        return 0.5 + 0.7 * (x - 0.8) / 0.8
+    return 1.2
 
 
 def thesis_cases() -> dict[str, FormationCase]:
@@ -143,7 +167,11 @@ def thesis_cases() -> dict[str, FormationCase]:
         center=lambda t: np.array([0.0, 1.0, 2.0]) if t < 20 else np.array([0.0, -0.2, 1.6]),
         scale=lambda t: 1.0 if t < 10 else (1.3 if t < 20 else 1.0),
     )
+    posts = ObstacleMap(cylinders=(Cylinder((0.0, 1.0), 0.1, 2.5), Cylinder((0.0, -1.0), 0.1, 2.5)))
+    gate = MovingShape(Circle((0.0, 0.0, 0.0), 1.0), center=_gate_center, scale=_gate_radius)
+    gate_start = np.array([[-3.0 + 1.3 * np.cos(a), 1.3 * np.sin(a), 1.0] for a in (0.3, 2.4, 4.5)])
     return {
+        "gateposts-3": FormationCase("gateposts-3", gate, gate_start, duration=50.0, extra={"obstacles": posts}),
         "triangle-3": FormationCase("triangle-3", polygon(tri), line3),
         "triangle-5": FormationCase("triangle-5", polygon(tri), line5),
         "square-4": FormationCase(
@@ -152,7 +180,7 @@ def thesis_cases() -> dict[str, FormationCase]:
         "circle-3": FormationCase("circle-3", Circle((0.0, 0.0, 1.0), 1.0), circle3),
         "circle-5": FormationCase("circle-5", Circle((0.0, 0.0, 1.0), 1.2), circle5),
         "circle-6": FormationCase("circle-6", Circle((0.0, 0.0, 1.0), 1.2), circle6),
-        "sphere-5": FormationCase("sphere-5", sphere, sphere_start, duration=30.0, altitude=None),
+        "sphere-5": FormationCase("sphere-5", sphere, sphere_start, duration=50.0, altitude=None),
     }
 
 
