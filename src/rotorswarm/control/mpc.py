@@ -45,6 +45,36 @@ from rotorswarm.geometry import gram_schmidt_reference, yaw_of
 DAQP_OK = (1, 2)
 
 
+def acceleration_to_command(
+    model,
+    accel: np.ndarray,
+    est: StateEstimate,
+    yaw_ref: np.ndarray,
+    k_rot: float,
+    k_w: np.ndarray,
+    b_force: np.ndarray,
+    b_torque: np.ndarray,
+) -> tuple[Command, np.ndarray]:
+    """The MPC's net acceleration to thrust and torque, shared by chapters 4 and 5.
+
+    ``F' = m (ū[0]) − b̂_F`` with ū[0] = a + g e3 (4.5)/(4.24)/(5.19), ``T = ‖F'‖``, R_ref by Gram–Schmidt
+    (4.6)–(4.7), and the SO(3) attitude law with ``ω_ref = (0, 0, ψ_ref − ψ)`` (4.8)/(4.25)/(5.21).
+    Returns the command and R_ref.
+    """
+    m, g = model.mass, model.gravity
+    F = m * (accel + np.array([0.0, 0.0, g])) - b_force
+    F[:, 2] = np.maximum(F[:, 2], 0.05 * m * g)
+    T = np.linalg.norm(F, axis=1)
+    R_ref = gram_schmidt_reference(F / T[:, None], est.attitude)
+    n = len(T)
+    w_ref = np.zeros((n, 3))
+    w_ref[:, 2] = wrap_angle(yaw_ref - yaw_of(est.attitude))
+    torque, _ = attitude_torque(
+        model.inertia, est.attitude, est.angular_velocity, R_ref, w_ref, np.zeros((n, 3)), k_rot, k_w, b_torque
+    )
+    return Command(T, torque), R_ref
+
+
 def double_integrator(dt: float) -> tuple[np.ndarray, np.ndarray]:
     """``A`` and ``B`` of (4.3) for one axis."""
     return np.array([[1.0, dt], [0.0, 1.0]]), np.array([0.5 * dt * dt, dt])
@@ -392,7 +422,6 @@ class MPCPosition(Controller):
         self._acc[0] = u
 
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
-        m, g, J = self.model.mass, self.model.gravity, self.model.inertia
         self._est = est
         bF = np.zeros((self.n, 3))
         bT = np.zeros((self.n, 3))
@@ -401,22 +430,14 @@ class MPCPosition(Controller):
         if self._tick % self._every == 0:
             self._mpc_step(est, ref)
         self._tick += 1
-        F = m * (self._acc + np.array([0.0, 0.0, g])) - bF  # (4.5), (4.17), (4.24)
-        F[:, 2] = np.maximum(F[:, 2], 0.05 * m * g)
-        T = np.linalg.norm(F, axis=1)
-        R_ref = gram_schmidt_reference(F / T[:, None], est.attitude)
-        w_ref = np.zeros((self.n, 3))
-        w_ref[:, 2] = wrap_angle(ref.yaw - yaw_of(est.attitude))
-        torque, _ = attitude_torque(
-            J, est.attitude, est.angular_velocity, R_ref, w_ref, np.zeros((self.n, 3)), self._krot, self._kw, bT
-        )
+        cmd, R_ref = acceleration_to_command(self.model, self._acc, est, ref.yaw, self._krot, self._kw, bF, bT)
         self.telemetry = {
             "attitude_ref": R_ref,
             "force_estimate": bF.copy(),
             "torque_estimate": bT.copy(),
             "mpc_accel": self._acc.copy(),
         }
-        return Command(T, torque)
+        return cmd
 
     def applied(self, t: float, wrench: np.ndarray) -> None:
         if self.observer is not None and self._est is not None:

@@ -19,14 +19,11 @@ from typing import ClassVar
 import numpy as np
 
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
-from rotorswarm.control.mpc import AxisMPC, BlockMPC, MPCLimits
+from rotorswarm.control.mpc import AxisMPC, BlockMPC, MPCLimits, acceleration_to_command
 from rotorswarm.control.observer import WrenchObserver
-from rotorswarm.control.pid import wrap_angle
-from rotorswarm.control.robor import attitude_torque
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import cycle_neighbours, cycle_order, separation_velocity, swarm_velocity
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape
-from rotorswarm.geometry import gram_schmidt_reference, yaw_of
 
 
 @dataclass
@@ -126,7 +123,6 @@ class FormationController(Controller):
         return swarm_velocity(shape, x, None, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
 
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
-        m, g, J = self.model.mass, self.model.gravity, self.model.inertia
         self._est = est
         while self._next_switch < len(self.schedule) and t >= self.schedule[self._next_switch][0]:
             _, shape, alt = self.schedule[self._next_switch]
@@ -153,17 +149,11 @@ class FormationController(Controller):
                 self.failures += int((~ok).sum())
                 self._acc[~ok] = np.clip(-2.0 * est.velocity[~ok], -3.0, 3.0)  # hold: brake to a stop
         self._tick += 1
-        F = m * (self._acc + np.array([0.0, 0.0, g])) - bF  # (5.19), (5.23)
-        F[:, 2] = np.maximum(F[:, 2], 0.05 * m * g)
-        T = np.linalg.norm(F, axis=1)
-        R_ref = gram_schmidt_reference(F / T[:, None], est.attitude)
-        w_ref = np.zeros((self.n, 3))
-        w_ref[:, 2] = wrap_angle(ref.yaw - yaw_of(est.attitude))
-        torque, _ = attitude_torque(
-            J, est.attitude, est.angular_velocity, R_ref, w_ref, np.zeros((self.n, 3)), self.k_rot, self._kw, bT
-        )
+        cmd, _ = acceleration_to_command(
+            self.model, self._acc, est, ref.yaw, self.k_rot, self._kw, bF, bT
+        )  # (5.19)–(5.24)
         self.telemetry = {"v_des": self.v_des.copy()}
-        return Command(T, torque)
+        return cmd
 
     def applied(self, t: float, wrench: np.ndarray) -> None:
         if self.obs is not None and self._est is not None:
