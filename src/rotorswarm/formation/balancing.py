@@ -129,17 +129,18 @@ def swarm_velocity(
         nb = np.asarray(neighbours, int)
         if isinstance(base, ClosedCurve):  # arc lengths once, then the law in O(N·K)
             xl = shape._to_local(x, shape.t) if isinstance(shape, MovingShape) else x
-            rl, s = base.project(xl)
+            rl, s, seg = base.project_segment(xl)
+            tan = base.tangent_at(s) if seg is None else base._tan[seg]
             push = np.zeros((n, 3))
             for k in range(nb.shape[1]):
-                d, V = base.geodesic_from_arc(s, s[nb[:, k]])
+                d, V = base.geodesic_from_arc(s, s[nb[:, k]], tan)
                 if nb.shape[1] == 2:
                     # Cycle graph: agents on the same spot (several can retract to one corner) are told
                     # apart by their role — the previous agent is behind, the next one ahead.
                     tie = d < d_min
                     if tie.any():
                         sign = 1.0 if k == 0 else -1.0
-                        V[tie] = sign * base.tangent_at(s[tie])
+                        V[tie] = sign * tan[tie]
                 push += V / np.maximum(d, d_min)[:, None]
             if isinstance(shape, MovingShape):
                 R = shape.rotation(shape.t)

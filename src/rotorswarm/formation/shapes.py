@@ -103,25 +103,28 @@ class ClosedCurve(Shape):
 
     def project(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closest point ``r (N, 3)`` and its arc length ``s (N,)``."""
+        r, s, _ = self.project_segment(x)
+        return r, s
+
+    def project_segment(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Closest point, its arc length and the index of its segment (exact: the nearest dense sample's
+        segment and both neighbours are tried)."""
         x = np.asarray(x, float)
         if x.shape[-1] == 2:
             x = np.column_stack([x, np.zeros(len(x))])
         _, idx = self._tree.query(x)
         k0 = self._sample_seg[idx]
-        best_d = np.full(len(x), np.inf)
-        best_r = np.zeros_like(x)
-        best_s = np.zeros(len(x))
         m = len(self._len)
-        for off in (-1, 0, 1):  # the nearest sample's segment and its two neighbours
-            k = (k0 + off) % m
-            t = np.clip(np.einsum("ij,ij->i", x - self._p0[k], self._tan[k]), 0.0, self._len[k])
-            r = self._p0[k] + self._tan[k] * t[:, None]
-            d = np.linalg.norm(x - r, axis=1)
-            better = d < best_d
-            best_d = np.where(better, d, best_d)
-            best_r[better] = r[better]
-            best_s = np.where(better, self._s0[k] + t, best_s)
-        return best_r, np.mod(best_s, self.length)
+        K = np.stack([(k0 - 1) % m, k0, (k0 + 1) % m])  # (3, N) candidate segments
+        rel = x[None] - self._p0[K]
+        t = np.clip(np.einsum("cij,cij->ci", rel, self._tan[K]), 0.0, self._len[K])
+        off = rel - self._tan[K] * t[..., None]
+        best = np.argmin(np.einsum("cij,cij->ci", off, off), axis=0)
+        cols = np.arange(len(x))
+        k = K[best, cols]
+        tb = t[best, cols]
+        r = self._p0[k] + self._tan[k] * tb[:, None]
+        return r, np.mod(self._s0[k] + tb, self.length), k
 
     def retract(self, x: np.ndarray) -> np.ndarray:
         return self.project(x)[0]
@@ -129,12 +132,15 @@ class ClosedCurve(Shape):
     def arc(self, x: np.ndarray) -> np.ndarray:
         return self.project(x)[1]
 
-    def geodesic_from_arc(self, si: np.ndarray, sj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def geodesic_from_arc(
+        self, si: np.ndarray, sj: np.ndarray, tangent: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         L = self.length
         fwd = np.mod(sj - si, L)
         d = np.minimum(fwd, L - fwd)
         direction = np.where(fwd <= L - fwd, 1.0, -1.0)  # the shorter way from i to j
-        return d, -direction[:, None] * self.tangent_at(si)
+        T = self.tangent_at(si) if tangent is None else tangent
+        return d, -direction[:, None] * T
 
     def geodesic(self, ri: np.ndarray, rj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.geodesic_from_arc(self.arc(ri), self.arc(rj))
@@ -173,6 +179,10 @@ class Circle(ClosedCurve):
         ang = np.arctan2(v[:, 1], v[:, 0])
         s = np.mod(ang, 2 * math.pi) * self.radius
         return self.point_at(s), s
+
+    def project_segment(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, None]:
+        r, s = self.project(x)
+        return r, s, None
 
 
 def polygon(vertices: np.ndarray, corner_radius: float | None = None, per_corner: int = 8) -> ClosedCurve:
