@@ -83,6 +83,12 @@ def agent_velocity(
         return np.zeros(3)
     xi = _check(np.atleast_2d(xi))
     xn = _check(np.atleast_2d(neighbours))
+    if weights is None and len(xn) == 2:
+        # The cycle graph (previous, next): exactly the swarm law's row for this agent, computed from
+        # these three positions only.
+        X = np.vstack([xi, xn])
+        nbr = np.array([[1, 2], [0, 0], [0, 0]])
+        return swarm_velocity(shape, X, nbr, k_r=k_r, k_b=k_b, d_min=d_min, v_max=v_max)[0]
     w = np.ones(len(xn)) if weights is None else np.asarray(weights, float)
     ri = shape.retract(xi)
     rj = shape.retract(xn)

@@ -143,7 +143,9 @@ class ClosedCurve(Shape):
         return d, -direction[:, None] * T
 
     def geodesic(self, ri: np.ndarray, rj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.geodesic_from_arc(self.arc(ri), self.arc(rj))
+        _, si, seg = self.project_segment(ri)
+        tan = self.tangent_at(si) if seg is None else self._tan[seg]
+        return self.geodesic_from_arc(si, self.arc(rj), tan)
 
     def capacity(self, separation: float) -> int:
         return math.floor(self.length / separation + 1e-9)
