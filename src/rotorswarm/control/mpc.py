@@ -80,18 +80,26 @@ def double_integrator(dt: float) -> tuple[np.ndarray, np.ndarray]:
     return np.array([[1.0, dt], [0.0, 1.0]]), np.array([0.5 * dt * dt, dt])
 
 
-def condensed(dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``Ψ (2n×2)``, ``Φ (2n×n)``: stacked ξ[1..n] = Ψ ξ[0] + Φ a for the net accelerations a."""
-    A, B = double_integrator(dt)
-    Psi = np.zeros((2 * n, 2))
-    Phi = np.zeros((2 * n, n))
-    Ak = np.eye(2)
+def condense(A: np.ndarray, B: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``Ψ (dn×d)`` and ``Φ (dn×n)`` with the stacked states ξ[1..n] = Ψ ξ[0] + Φ u of ξ⁺ = Aξ + Bu
+    (single input): the states eliminated, as in every condensed MPC here."""
+    d = A.shape[0]
+    Psi = np.zeros((d * n, d))
+    Phi = np.zeros((d * n, n))
+    Ak = np.eye(d)
     for k in range(n):
         Ak = A @ Ak
-        Psi[2 * k : 2 * k + 2] = Ak
-        for j in range(k + 1):
-            Phi[2 * k : 2 * k + 2, j] = np.linalg.matrix_power(A, k - j) @ B
+        Psi[d * k : d * k + d] = Ak
+        AjB = B.copy()
+        for j in range(k, -1, -1):
+            Phi[d * k : d * k + d, j] = AjB
+            AjB = A @ AjB
     return Psi, Phi
+
+
+def condensed(dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``Ψ (2n×2)``, ``Φ (2n×n)``: stacked ξ[1..n] = Ψ ξ[0] + Φ a for the net accelerations a (4.3)."""
+    return condense(*double_integrator(dt), n)
 
 
 def lqr_gain(dt: float, q: tuple[float, float], r: float) -> np.ndarray:

@@ -198,6 +198,14 @@ class ObstacleNMPC:
             ok = False
         return SolveResult(a, eps, float(r["f"]), ok, dt, int(stats.get("iter_count", -1)))
 
+    def solve(
+        self, solver: str, xi0: np.ndarray, target: np.ndarray, sel: Selection, warm: np.ndarray | None = None
+    ) -> SolveResult:
+        """``solver`` is ``"ipopt"`` (the reference) or ``"sqp"`` (the fast path)."""
+        if solver == "ipopt":
+            return self.solve_ipopt(xi0, target, sel, warm)
+        return self.solve_sqp(xi0, target, sel, warm)
+
     # -- SQP with DAQP --------------------------------------------------------------------------
     def _build_qp_parts(self) -> None:
         n = self.n
@@ -469,15 +477,10 @@ class ObstacleMPC(MPCPosition):
         warm = None
         if self._plan is not None:
             warm = np.vstack([self._plan[1:], self._plan[-1:]])
-        res = (
-            self.nmpc.solve_ipopt(xi0, target, sel, warm)
-            if self.solver == "ipopt"
-            else self.nmpc.solve_sqp(xi0, target, sel, warm)
-        )
+        res = self.nmpc.solve(self.solver, xi0, target, sel, warm)
         self.solve_times.append(res.seconds)
         if not res.ok:
             return None
-        self.telemetry_extra = {"eps": res.eps, "decision": sel.decision}
         return res.accel
 
     def stats(self) -> dict[str, float | int]:
@@ -556,11 +559,7 @@ class ObstaclePlanner:
         sel = select_valid(obstacles.nominal(s.r_i, s.r_r), xi0[:, 0], target[:, 0], s)
         self.decisions.append(sel.decision)
         warm = None if self._t0 is None else np.vstack([self._a[1:], self._a[-1:]])
-        res = (
-            self.nmpc.solve_sqp(xi0, target, sel, warm)
-            if self.solver == "sqp"
-            else self.nmpc.solve_ipopt(xi0, target, sel, warm)
-        )
+        res = self.nmpc.solve(self.solver, xi0, target, sel, warm)
         self.solve_times.append(res.seconds)
         if not res.ok:
             self.failures += 1

@@ -93,20 +93,10 @@ def axis_model(dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def condensed_prediction(dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``Ψ (3n×3)`` and ``Φ (3n×n)`` with the stacked states ξ[1..n] = Ψ ξ[0] + Φ u."""
-    A, B = axis_model(dt)
-    Psi = np.zeros((3 * n, 3))
-    Phi = np.zeros((3 * n, n))
-    Ak = np.eye(3)
-    for k in range(n):
-        Ak = A @ Ak
-        Psi[3 * k : 3 * k + 3] = Ak
-    for k in range(n):
-        AjB = B.copy()
-        for j in range(k, -1, -1):
-            Phi[3 * k : 3 * k + 3, j] = AjB
-            AjB = A @ AjB
-    return Psi, Phi
+    """``Ψ (3n×3)`` and ``Φ (3n×n)`` with the stacked states ξ[1..n] = Ψ ξ[0] + Φ u (3.59)."""
+    from rotorswarm.control.mpc import condense
+
+    return condense(*axis_model(dt), n)
 
 
 Target = Callable[[float], Reference]
