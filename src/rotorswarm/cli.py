@@ -208,6 +208,158 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _swarm_config(path: str):
+    from rotorswarm.swarm.config import SwarmConfig
+
+    return SwarmConfig.load(path)
+
+
+def cmd_world(args: argparse.Namespace) -> int:
+    from rotorswarm.swarm.world import run_world
+
+    summary = run_world(_swarm_config(args.config), args.run)
+    return 1 if summary.get("interrupted") and args.run is None else 0
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from rotorswarm.swarm.agent import run_agent
+
+    return run_agent(_swarm_config(args.config), args.id, args.run)
+
+
+def _shape_spec(args: argparse.Namespace) -> dict[str, Any]:
+    if args.shape == "circle":
+        return {"type": "circle", "center": list(args.center[:2]), "radius": args.radius}
+    if args.shape == "sphere":
+        c = list(args.center) if len(args.center) == 3 else [*args.center[:2], args.altitude]
+        return {"type": "sphere", "center": c, "radius": args.radius}
+    if args.shape in ("triangle", "square", "hexagon"):
+        import numpy as np
+
+        k = {"triangle": 3, "square": 4, "hexagon": 6}[args.shape]
+        a = np.pi / 2 + 2 * np.pi * np.arange(k) / k + (np.pi / 4 if k == 4 else 0.0)
+        v = np.column_stack([args.center[0] + args.radius * np.cos(a), args.center[1] + args.radius * np.sin(a)])
+        return {"type": "polygon", "vertices": v.round(6).tolist()}
+    raise ConfigError("shape", f"unknown shape {args.shape!r}")
+
+
+def cmd_swarm(args: argparse.Namespace) -> int:
+    from rotorswarm.swarm.launch import swarm_down
+
+    if args.action == "down":
+        pids = swarm_down(args.run)
+        console.print(f"stopped {len(pids)} processes of {args.run}")
+        return 0
+    return _swarm_up(args)
+
+
+def _swarm_up(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from rotorswarm.swarm.config import SwarmConfig
+    from rotorswarm.swarm.launch import SwarmProcesses, default_start, free_base_port, number_along_shape
+
+    spec = _shape_spec(args)
+    start = default_start(args.agents, args.altitude, seed=args.seed)
+    base = args.base_port or free_base_port(args.agents)
+    cfg = SwarmConfig(
+        n=args.agents,
+        shape=spec,
+        altitude=args.altitude,
+        start=number_along_shape(spec, start).tolist(),
+        name=args.name,
+        base_port=base,
+        lockstep=args.lockstep,
+        duration=args.duration,
+        loss=args.loss,
+        delay=tuple(args.delay),
+        seed=args.seed,
+        airframe=args.airframe,
+    )
+    run = Path(args.run)
+    swarm = SwarmProcesses(cfg, run)
+    swarm.start()
+    console.print(
+        f"swarm [bold]{cfg.name}[/bold]: world + {cfg.n} agents on {cfg.host} ports {base}–{base + cfg.n}; "
+        f"logs in {run / 'logs'}; stop with Ctrl-C or `rotorswarm swarm down --run {run}`"
+    )
+    t0 = time.monotonic()
+    try:
+        with Progress(
+            TextColumn("[bold]flying"), BarColumn(), TextColumn("{task.fields[procs]}"), console=console, transient=True
+        ) as prog:
+            task = prog.add_task("fly", total=cfg.duration, procs="")
+            while swarm.wait_world(0.25) is None:
+                prog.update(task, completed=min(time.monotonic() - t0, cfg.duration), procs=f"{len(swarm.alive())} up")
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted: stopping every process[/yellow]")
+    codes = swarm.stop()
+    res = swarm.results()
+    world = res.get("world", {})
+    table = Table(title=f"swarm {cfg.name}: {cfg.n} agents, {'lock-step' if cfg.lockstep else 'real time'}")
+    for col in ("process", "exit", "mode", "missed deadlines", "neighbour age p50/p99 [ms]", "rejected"):
+        table.add_column(col)
+    for name, code in codes.items():
+        r = res.get(name, {})
+        age = r.get("neighbour_age_ms") or {}
+        table.add_row(
+            name,
+            str(code),
+            str(r.get("mode", "")),
+            f"{r.get('missed_fraction', 0) * 100:.2f} %" if "missed_fraction" in r else "",
+            f"{age.get('p50', float('nan')):.1f} / {age.get('p99', float('nan')):.1f}" if age else "",
+            str(sum(r.get("rejected", {}).values())) if r.get("rejected") is not None else "",
+        )
+    console.print(table)
+    for key in ("shape_error_m", "balance_error", "min_separation_m"):
+        if key in world:
+            console.print(f"{key}: {np.round(world[key], 4)}")
+    return 0
+
+
+def cmd_operator(args: argparse.Namespace) -> int:
+    import json
+
+    from rotorswarm.swarm.operator import Operator, parse_command, shape_command
+
+    cfg = _swarm_config(args.config)
+    if args.action == "shape":
+        cmd = shape_command(args.seq if args.seq is not None else int(time.time()), _shape_spec(args), args.altitude)
+        parse_command(json.dumps(cmd), cfg)  # refused here, with the reason, before it is sent
+    elif args.action == "land":
+        cmd = {"v": 1, "seq": args.seq if args.seq is not None else int(time.time()), "type": "land"}
+    else:
+        cmd = None
+    op = Operator(cfg)
+    try:
+        if cmd is not None:
+            time.sleep(0.5)  # let the links come up
+            op.send(cmd, check=False)
+            console.print(f"sent: {json.dumps(cmd)}")
+        op.wait_for(lambda o: len(o.status) >= cfg.n + (0 if cmd else 1), args.wait)
+        time.sleep(0.3)
+        table = Table(title=f"swarm {cfg.name}: status")
+        for col in ("who", "mode", "t [s]", "neighbours", "last command"):
+            table.add_column(col)
+        for who, st in sorted(op.status.items()):
+            table.add_row(
+                who, str(st.get("mode", "")), f"{st.get('t', 0):.2f}", str(st.get("neighbours")), str(st.get("command"))
+            )
+        console.print(table)
+        for ev in op.events:
+            console.print(f"{ev.get('who')}: {ev.get('event')} — {escape(str(ev.get('reason')))}")
+    finally:
+        op.close()
+    return 0
+
+
+def _shape_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--shape", default="circle", help="circle | triangle | square | hexagon | sphere (default circle)")
+    p.add_argument("--radius", type=float, default=1.2, help="radius, or circumradius of a polygon (m)")
+    p.add_argument("--center", type=float, nargs="+", default=[0.0, 0.0], metavar="X", help="centre x y [z] (m)")
+    p.add_argument("--altitude", type=float, default=1.0, help="altitude of a 2D shape (m)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rotorswarm",
@@ -260,6 +412,45 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="results/demo", metavar="DIR", help="results folder (default results/demo)")
     d.add_argument("--quiet", action="store_true", help="no progress bars")
     d.set_defaults(func=cmd_demo)
+    sw = sub.add_parser(
+        "swarm",
+        help="start (up) or stop (down) a world and N agent processes over Zenoh",
+        description="swarm up: write the swarm's config, start the world and one process per agent, fly, "
+        "print a summary; Ctrl-C stops every process. swarm down: stop the processes of a run.",
+    )
+    sw.add_argument("action", choices=["up", "down"])
+    sw.add_argument("--run", default="runs/swarm", metavar="DIR", help="run folder: config, logs, results")
+    sw.add_argument("--agents", type=int, default=6, help="number of UAVs (default 6)")
+    _shape_args(sw)
+    sw.add_argument("--duration", type=float, default=30.0, help="flight time (s)")
+    sw.add_argument("--lockstep", action="store_true", help="world waits for every agent each step (repeatable)")
+    sw.add_argument("--loss", type=float, default=0.0, help="injected loss between agents (0..1)")
+    sw.add_argument("--delay", type=float, nargs=2, default=[0.0, 0.0], metavar=("MIN", "MAX"), help="delay (s)")
+    sw.add_argument("--seed", type=int, default=0)
+    sw.add_argument("--name", default="swarm", help="swarm name (the key prefix)")
+    sw.add_argument("--airframe", default="hexarotor")
+    sw.add_argument("--base-port", type=int, help="first port (default: a free range)")
+    sw.set_defaults(func=cmd_swarm)
+    w = sub.add_parser("world", help="the simulator process of a swarm", description="Run the world of a swarm.")
+    w.add_argument("--config", required=True, help="the swarm's config.json")
+    w.add_argument("--run", metavar="DIR", help="run folder for logs and results")
+    w.set_defaults(func=cmd_world)
+    a = sub.add_parser("agent", help="one UAV's onboard process", description="Run agent --id I of a swarm.")
+    a.add_argument("--id", type=int, required=True, help="agent id (0..n-1, numbered along the shape)")
+    a.add_argument("--config", required=True, help="the swarm's config.json")
+    a.add_argument("--run", metavar="DIR", help="run folder for logs and results")
+    a.set_defaults(func=cmd_agent)
+    o = sub.add_parser(
+        "operator",
+        help="send formation commands to a swarm and read its status",
+        description="operator shape: fly a new shape; operator land; operator status.",
+    )
+    o.add_argument("action", choices=["shape", "land", "status"])
+    o.add_argument("--config", required=True, help="the swarm's config.json")
+    _shape_args(o)
+    o.add_argument("--seq", type=int, help="command sequence number (default: the time)")
+    o.add_argument("--wait", type=float, default=2.0, help="seconds to collect status reports")
+    o.set_defaults(func=cmd_operator)
     return p
 
 

@@ -86,6 +86,7 @@ class FormationController(Controller):
             np.array(L.position_max, float),
             np.array(L.velocity, float),
         )
+        self._box = (np.array(L.position_min, float) + 0.01, np.array(L.position_max, float) - 0.01)
         # Two QPs: 2D shapes also hold the altitude, 3D shapes track the law's velocity on all axes.
         self._blocks = {True: BlockMPC((vel, vel, alt), *bounds), False: BlockMPC((vel, vel, vel), *bounds)}
         self.obs = (
@@ -122,6 +123,13 @@ class FormationController(Controller):
             return swarm_velocity(shape, x, self.neighbours, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
         return swarm_velocity(shape, x, None, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
 
+    def _avoidance(self, x: np.ndarray) -> np.ndarray:
+        if self.min_separation <= 0 and self.obstacles is None:
+            return np.zeros_like(x)
+        return separation_velocity(
+            x, max(self.min_separation, 0.3), vertical_m=self.vertical_separation, obstacles=self.obstacles
+        )
+
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
         self._est = est
         while self._next_switch < len(self.schedule) and t >= self.schedule[self._next_switch][0]:
@@ -134,15 +142,13 @@ class FormationController(Controller):
             bF, bT = self.obs.update(t, est)
         if self._tick % self._every == 0:
             x = est.position
-            self.v_des = self._law(t, x)
-            if self.min_separation > 0 or self.obstacles is not None:
-                self.v_des = self.v_des + separation_velocity(
-                    x, max(self.min_separation, 0.3), vertical_m=self.vertical_separation, obstacles=self.obstacles
-                )
+            self.v_des = self._law(t, x) + self._avoidance(x)
             target = np.stack([np.zeros((self.n, 3)), self.v_des], axis=2)  # (N, 3, [p, v])
             if self.planar:
                 target[:, 2, 0] = self.altitude
-            xi0 = np.stack([x, est.velocity], axis=2)
+            # A vehicle outside the position box (e.g. still on the ground, z = 0 < z_min) is planned for
+            # from the box's edge: the QP stays feasible and the plan leads it back inside.
+            xi0 = np.stack([np.clip(x, self._box[0], self._box[1]), est.velocity], axis=2)
             plans, ok = self._blocks[self.planar].solve_batch(xi0, target)
             self._acc = plans[:, 0, :].copy()
             if not ok.all():

@@ -22,7 +22,7 @@ from rotorswarm.sensing.imu import IMU
 from rotorswarm.sensing.mocap import MotionCapture, VelocityFilter
 from rotorswarm.sim.runner import Disturbances, SimResult, Simulation
 from rotorswarm.trajectory import Hover
-from rotorswarm.vehicle.airframe import load_airframe
+from rotorswarm.vehicle.airframe import Airframe, load_airframe
 from rotorswarm.vehicle.allocation import Allocator
 from rotorswarm.vehicle.dynamics import Multirotors, PlantParameters, make_state
 
@@ -38,10 +38,20 @@ class FormationCase:
     realistic: bool = True
     nominal_mass_scale: float = 0.9
     seed: int = 0
+    rate_hz: float = 100.0  # attitude control and observer; the law and its MPC run at 50 Hz
     extra: dict[str, Any] = field(default_factory=dict)
 
 
 def build_formation(case: FormationCase) -> Simulation:
+    plant, ctrl, alloc, est, dist = formation_parts(case)
+    return Simulation(plant, ctrl, alloc, Hover(np.zeros(3)), est, dist)
+
+
+def formation_parts(
+    case: FormationCase,
+) -> tuple[Multirotors, FormationController, Allocator, Estimator | None, Disturbances]:
+    """The plant (with its mismatch), the formation stack, the nominal allocator, sensing and wind of a
+    case; the swarm runtime's world builds the same vehicles from the same seed."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the thesis's hexarotor inertia (see docs/model.md)
         af = load_airframe(case.airframe)
@@ -51,8 +61,8 @@ def build_formation(case: FormationCase) -> Simulation:
         af, n, com_offset=rng.normal(0, 0.003, (n, 3)) * [1, 1, 0], thrust_tilt=np.deg2rad(rng.normal(0, 1.0, (n, 2)))
     )
     plant = Multirotors(params, make_state(n, af.n_rotors, position=case.start, rotor_speed=af.hover_speed()))
-    model = VehicleModel(af.mass * case.nominal_mass_scale, af.inertia * 0.9)
-    ctrl = FormationController(model, n, 100.0, shape=case.shape, altitude=case.altitude, **case.extra)
+    model, alloc = onboard_model(case, af)
+    ctrl = FormationController(model, n, case.rate_hz, shape=case.shape, altitude=case.altitude, **case.extra)
     est = None
     if case.realistic:
         est = Estimator(
@@ -62,8 +72,18 @@ def build_formation(case: FormationCase) -> Simulation:
             ComplementaryFilter(n, 5.0, 0.5),
         )
     dist = Disturbances(wind=WindField(ConstantWind(np.array([0.3, 0.0, -0.3])), n=n))
-    alloc = Allocator(af.with_mass(model.mass).with_inertia(model.inertia))
-    return Simulation(plant, ctrl, alloc, Hover(np.zeros(3)), est, dist)
+    return plant, ctrl, alloc, est, dist
+
+
+def onboard_model(case: FormationCase, af: Airframe | None = None) -> tuple[VehicleModel, Allocator]:
+    """What each UAV's software believes about its vehicle: the nominal (wrong) mass and inertia, and the
+    allocator built on them."""
+    if af is None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            af = load_airframe(case.airframe)
+    model = VehicleModel(af.mass * case.nominal_mass_scale, af.inertia * 0.9)
+    return model, Allocator(af.with_mass(model.mass).with_inertia(model.inertia))
 
 
 def formation_metrics(

@@ -1,0 +1,173 @@
+"""``rotorswarm swarm up`` / ``swarm down``: start a world and N agents as separate processes, stop them all.
+
+Each process gets its own log (``<run>/logs/<name>.log``, and ``<name>.out`` for anything it prints);
+their pids are in ``<run>/pids.json`` so that ``swarm down --run <run>`` can stop them from another shell.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rotorswarm.errors import ConfigError
+from rotorswarm.formation.balancing import cycle_order
+from rotorswarm.swarm.config import SwarmConfig, is_planar, shape_from_spec
+
+
+def free_base_port(n: int, host: str = "127.0.0.1", start: int = 17400) -> int:
+    """A base port with ``n + 1`` free consecutive ports after it."""
+    rng = np.random.default_rng()
+    for _ in range(200):
+        base = int(start + rng.integers(0, 20000))
+        ok = True
+        for port in range(base, base + n + 1):
+            with socket.socket() as s:
+                try:
+                    s.bind((host, port))
+                except OSError:
+                    ok = False
+                    break
+        if ok:
+            return base
+    raise ConfigError("base_port", "no free range of ports found")
+
+
+def default_start(n: int, altitude: float, spacing: float = 1.0, seed: int = 0) -> np.ndarray:
+    """Vehicles on a jittered grid about the origin, ``spacing`` apart: where they wait before a formation."""
+    cols = int(np.ceil(np.sqrt(n)))
+    rng = np.random.default_rng(seed)
+    pts = [((k % cols) - (cols - 1) / 2, (k // cols) - (np.ceil(n / cols) - 1) / 2) for k in range(n)]
+    xy = np.array(pts) * spacing + rng.uniform(-0.1, 0.1, (n, 2))
+    return np.column_stack([xy, np.full(n, altitude)])
+
+
+def number_along_shape(spec: dict, start: np.ndarray) -> np.ndarray:
+    """Start positions reordered so that agent ids follow the shape (the cycle graph is then the ring of ids)."""
+    shape, _ = shape_from_spec(spec)
+    if not is_planar(shape):
+        return start
+    return start[cycle_order(shape, start)]
+
+
+class SwarmProcesses:
+    """The world and agent processes of one run (used by ``swarm up`` and by the integration tests)."""
+
+    def __init__(self, cfg: SwarmConfig, run_dir: str | Path) -> None:
+        self.cfg = cfg
+        self.run = Path(run_dir)
+        (self.run / "logs").mkdir(parents=True, exist_ok=True)
+        self.config_path = self.run / "config.json"
+        cfg.save(self.config_path)
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
+        out = open(self.run / "logs" / f"{name}.out", "ab")
+        cmd = [sys.executable, "-m", "rotorswarm.cli", *args, "--config", str(self.config_path), "--run", str(self.run)]
+        # One thread of numerical library per process: with many processes on few cores, idle BLAS or
+        # numba worker threads spinning for work cost more than the tiny matrices they would split.
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+        env.update(MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+        p = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        out.close()
+        self.procs[name] = p
+        self._write_pids()
+        return p
+
+    def _write_pids(self) -> None:
+        pids = {k: p.pid for k, p in self.procs.items() if p.poll() is None}
+        (self.run / "pids.json").write_text(json.dumps(pids, indent=2))
+
+    def start(self, agents: list[int] | None = None) -> None:
+        self._spawn("world", ["world"])
+        for i in range(self.cfg.n) if agents is None else agents:
+            self.start_agent(i)
+
+    def start_agent(self, i: int) -> subprocess.Popen:
+        return self._spawn(f"agent-{i}", ["agent", "--id", str(i)])
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        p = self.procs.get(name)
+        if p is not None and p.poll() is None:
+            p.send_signal(sig)
+            p.wait(10)
+        self._write_pids()
+
+    def wait_world(self, timeout: float | None = None) -> int | None:
+        try:
+            return self.procs["world"].wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def alive(self) -> list[str]:
+        return [k for k, p in self.procs.items() if p.poll() is None]
+
+    def stop(self, grace: float = 5.0) -> dict[str, int | None]:
+        """SIGTERM every process, wait ``grace`` seconds, SIGKILL whatever is left; returns exit codes."""
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        end = time.monotonic() + grace
+        for p in self.procs.values():
+            try:
+                p.wait(max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        self._write_pids()
+        return {k: p.returncode for k, p in self.procs.items()}
+
+    def results(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in sorted(self.run.glob("*.json")):
+            if f.name not in ("config.json", "pids.json"):
+                try:
+                    out[f.stem] = json.loads(f.read_text())
+                except json.JSONDecodeError:
+                    pass
+        return out
+
+
+def swarm_down(run_dir: str | Path, grace: float = 5.0) -> list[int]:
+    """Stop the processes listed in ``<run>/pids.json`` (SIGTERM, then SIGKILL after ``grace``)."""
+    path = Path(run_dir) / "pids.json"
+    if not path.exists():
+        raise ConfigError("run", f"no pids.json in {run_dir}: is a swarm running there?")
+    pids = [int(p) for p in json.loads(path.read_text()).values()]
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+    end = time.monotonic() + grace
+    left = list(pids)
+    while left and time.monotonic() < end:
+        left = [p for p in left if _alive(p)]
+        time.sleep(0.05)
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    path.write_text("{}")
+    return pids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (our own child not yet reaped) counts as gone
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"
+    except OSError:
+        return False

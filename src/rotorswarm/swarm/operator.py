@@ -1,0 +1,130 @@
+"""Operator commands: JSON on ``rs/<swarm>/operator/command``, checked by every agent before it flies them.
+
+A command::
+
+    {"v": 1, "seq": 7, "type": "shape", "shape": {<shape specification>}, "altitude": 1.2}
+    {"v": 1, "seq": 8, "type": "land"}
+
+(shape specifications: :mod:`rotorswarm.swarm.config`). A command that is not JSON, of another schema
+version, of an unknown type, with a malformed shape, a shape leaving the geofence, or a shape that
+cannot hold the swarm at the minimum separation is refused: each agent publishes the reason on its
+status channel and keeps flying its current formation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from rotorswarm.errors import ConfigError
+from rotorswarm.formation.shapes import Shape
+from rotorswarm.swarm.config import SwarmConfig, is_planar, shape_from_spec
+
+COMMAND_VERSION = 1
+
+
+@dataclass(frozen=True)
+class OperatorCommand:
+    seq: int
+    type: str  # "shape" or "land"
+    shape: Shape | None = None
+    altitude: float | None = None
+    spec: dict | None = None
+
+
+def parse_command(data: bytes | str | dict, cfg: SwarmConfig) -> OperatorCommand:
+    """Check a command against the swarm's configuration; raise ConfigError naming the field if it is bad."""
+    if isinstance(data, (bytes, bytearray)):
+        try:
+            data = data.decode()
+        except UnicodeDecodeError:
+            raise ConfigError("command", "is not UTF-8 text") from None
+    if isinstance(data, str):
+        try:
+            data = json.loads(data)
+        except json.JSONDecodeError as e:
+            raise ConfigError("command", f"is not JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError("command", f"must be a JSON object, got {type(data).__name__}")
+    if data.get("v") != COMMAND_VERSION:
+        raise ConfigError("command.v", f"schema version {data.get('v')!r}, agents speak {COMMAND_VERSION}")
+    seq = data.get("seq")
+    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+        raise ConfigError("command.seq", f"must be a non-negative integer, got {seq!r}")
+    kind = data.get("type")
+    if kind == "land":
+        return OperatorCommand(seq, "land")
+    if kind != "shape":
+        raise ConfigError("command.type", f"must be 'shape' or 'land', got {kind!r}")
+    altitude = data.get("altitude", cfg.altitude)
+    if altitude is not None and (
+        not isinstance(altitude, (int, float)) or isinstance(altitude, bool) or not math.isfinite(altitude)
+    ):
+        raise ConfigError("command.altitude", f"must be a number, got {altitude!r}")
+    shape, box = shape_from_spec(data.get("shape"), "command.shape", altitude)
+    planar = is_planar(shape)
+    if planar and altitude is None:
+        raise ConfigError("command.altitude", "a 2D shape needs an altitude")
+    cfg.geofence.check(box, altitude if planar else None, "command.shape")
+    if cfg.min_separation > 0:
+        cap = shape.capacity(cfg.min_separation)
+        if cap < cfg.n:
+            raise ConfigError(
+                "command.shape", f"holds {cap} agents at {cfg.min_separation} m separation, the swarm has {cfg.n}"
+            )
+    return OperatorCommand(seq, "shape", shape, float(altitude) if planar else None, data["shape"])
+
+
+def shape_command(seq: int, spec: dict, altitude: float | None = None) -> dict[str, Any]:
+    cmd: dict[str, Any] = {"v": COMMAND_VERSION, "seq": seq, "type": "shape", "shape": spec}
+    if altitude is not None:
+        cmd["altitude"] = altitude
+    return cmd
+
+
+class Operator:
+    """The ground station: sends commands to every agent and collects their status reports."""
+
+    def __init__(self, cfg: SwarmConfig) -> None:
+        from rotorswarm.swarm.transport import key, open_session
+
+        self.cfg = cfg
+        ends = [cfg.endpoint("world")] + [cfg.endpoint(i) for i in range(cfg.n)]
+        self.session = open_session(None, ends)
+        self.pub = self.session.declare_publisher(key(cfg.name, "operator", "command"))
+        self.status: dict[str, dict] = {}
+        self.events: list[dict] = []
+        self.sub = self.session.declare_subscriber(key(cfg.name, "status", "**"), self._on_status)
+
+    def _on_status(self, sample) -> None:
+        try:
+            msg = json.loads(sample.payload.to_bytes())
+        except (ValueError, UnicodeDecodeError):
+            return
+        if not isinstance(msg, dict):
+            return
+        if "event" in msg:
+            self.events.append(msg)
+        else:
+            self.status[str(msg.get("who"))] = msg
+
+    def send(self, command: dict | bytes | str, check: bool = True) -> None:
+        """Send a command; with ``check`` it is refused here first if the agents would refuse it."""
+        if check:
+            parse_command(command if not isinstance(command, dict) else json.dumps(command), self.cfg)
+        data = command if isinstance(command, (bytes, str)) else json.dumps(command)
+        self.pub.put(data.encode() if isinstance(data, str) else data)
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if predicate(self):
+                return True
+            time.sleep(0.05)
+        return predicate(self)
+
+    def close(self) -> None:
+        self.session.close()

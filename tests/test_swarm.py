@@ -1,0 +1,165 @@
+"""The swarm runtime's parts that need no network: wire format, inbox, ring healing, commands, config."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+
+from rotorswarm.errors import ConfigError
+from rotorswarm.swarm.agent import ring_neighbours
+from rotorswarm.swarm.config import SwarmConfig, shape_from_spec
+from rotorswarm.swarm.messages import SCHEMA_VERSION, Kind, MessageError, decode, encode, sensor_body, split_sensor
+from rotorswarm.swarm.operator import parse_command, shape_command
+from rotorswarm.swarm.transport import Inbox
+
+
+def _state(sender=1, seq=1, stamp=0.5, nonce=7, body=(1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0), sent=0.0) -> bytes:
+    return encode(Kind.STATE, sender, seq, stamp, sent, nonce, np.array(body))
+
+
+def test_messages_round_trip():
+    R = np.eye(3)[[1, 2, 0]]
+    body = sensor_body([1, 2, 3], [4, 5, 6], R, [7, 8, 9], [0.1, 0.2, 0.3])
+    msg = decode(encode(Kind.SENSOR, 3, 42, 1.25, 1e9, 0xDEADBEEF, body))
+    assert (msg.kind, msg.sender, msg.seq, msg.stamp, msg.nonce) == (Kind.SENSOR, 3, 42, 1.25, 0xDEADBEEF)
+    p, v, R2, w, a = split_sensor(msg.body)
+    assert np.array_equal(v, [4, 5, 6]) and np.array_equal(w, [7, 8, 9])
+    assert np.array_equal(R2, R) and np.array_equal(p, [1, 2, 3]) and np.array_equal(a, [0.1, 0.2, 0.3])
+    assert len(encode(Kind.SENSOR, 3, 42, 1.25, 1e9, 1, body)) == 30 + 21 * 8 + 4  # compact: no JSON
+
+
+@pytest.mark.parametrize(
+    "mangle, reason",
+    [
+        (lambda b: b[:20], "truncated"),
+        (lambda b: b[:-9] + b[-4:], "not a whole number"),
+        (lambda b: b[:40] + bytes([b[40] ^ 0xFF]) + b[41:], "checksum"),
+        (lambda b: b"XX" + b[2:], "not a rotorswarm message"),
+        (lambda b: b[:2] + bytes([SCHEMA_VERSION + 1]) + b[3:], "schema version"),
+        (lambda b: b[:3] + bytes([99]) + b[4:], "unknown message kind"),
+        (lambda b: b[:-12] + b[-4:], "expected 7"),
+    ],
+)
+def test_bad_messages_are_rejected_with_the_reason(mangle, reason):
+    with pytest.raises(MessageError, match=reason):
+        decode(mangle(_state()))
+
+
+def test_non_finite_numbers_are_rejected():
+    with pytest.raises(MessageError, match="non-finite"):
+        decode(_state(body=(np.nan, 0, 0, 0, 0, 0, 1)))
+
+
+def test_inbox_keeps_the_newest_and_counts_rejections():
+    seen = []
+    box = Inbox(lambda m: None if m.sender < 6 else f"unknown agent id {m.sender}", on_reject=seen.append)
+    box.push(_state(seq=2, stamp=0.2))
+    box.push(_state(seq=1, stamp=0.1))  # overtaken: the newer one stays
+    box.push(_state(sender=9))
+    box.push(b"garbage")
+    assert box.get(1)[0].stamp == 0.2
+    assert box.rejected == {"unknown agent id 9": 1, "truncated: 7 bytes, a header and checksum need 34": 1}
+    assert len(seen) == 2
+
+
+def test_inbox_injects_loss_and_delay():
+    now = [0.0]
+    box = Inbox(loss=0.2, delay=(0.05, 0.15), seed=1, clock=lambda: now[0])
+    for k in range(5000):
+        box.push(_state(seq=k + 1, stamp=k * 0.02))
+    assert 0.18 < box.dropped / box.received < 0.22
+    assert box.get(1) is None  # nothing is visible before its delay has passed
+    now[0] = 0.049
+    assert box.get(1) is None
+    now[0] = 0.151
+    assert box.get(1) is not None and box.get(1)[0].seq > 4000
+
+
+def test_ring_heals_around_a_lost_agent_within_reach():
+    live = {0, 2, 3, 4, 5}
+    assert ring_neighbours(1, 6, 2, live | {1}) == (0, 2)
+    assert ring_neighbours(2, 6, 2, {0, 1, 3, 4, 5}) == (1, 3)
+    assert ring_neighbours(1, 6, 2, {0, 3, 4, 5}) == (0, 3)  # 2 lost: 1 talks to 3 (second neighbour)
+    assert ring_neighbours(3, 6, 2, {0, 1, 4, 5}) == (1, 4)
+    assert ring_neighbours(1, 6, 2, {0, 4, 5}) is None  # 2 and 3 lost: nobody in reach ahead → hold
+    assert ring_neighbours(1, 6, 1, {0, 3, 4, 5}) is None  # reach 1 cannot heal
+
+
+def _cfg(**kw) -> SwarmConfig:
+    args = dict(n=6, shape={"type": "circle", "center": [0, 0], "radius": 1.2}, start=np.zeros((6, 3)).tolist())
+    args.update(kw)
+    return SwarmConfig(**args)
+
+
+def test_links_follow_the_communication_graph():
+    cfg = _cfg()
+    assert sorted(cfg.links(0)) == [1, 2, 4, 5]  # the ring with second neighbours, not the full mesh
+    assert sorted(_cfg(reach=1).links(3)) == [2, 4]
+    sphere = _cfg(shape={"type": "sphere", "center": [0, 0, 2], "radius": 1.0})
+    assert sorted(sphere.links(0)) == [1, 2, 3, 4, 5]  # complete graph
+    assert cfg.endpoint("world") == "tcp/127.0.0.1:7500" and cfg.endpoint(3) == "tcp/127.0.0.1:7504"
+
+
+@pytest.mark.parametrize(
+    "kw, field",
+    [
+        ({"n": 1}, "n"),
+        ({"reach": 6}, "reach"),
+        ({"loss": 1.5}, "loss"),
+        ({"lockstep": True, "loss": 0.2}, "lockstep"),
+        ({"start": [[0, 0, 1]]}, "start"),
+        ({"shape": {"type": "circle", "center": [0, 0], "radius": 9}}, "shape"),
+        ({"shape": {"type": "blob"}}, "shape.type"),
+        ({"delay": (0.2, 0.1)}, "delay"),
+        ({"duration": -1}, "duration"),
+    ],
+)
+def test_bad_swarm_configs_name_the_field(kw, field):
+    with pytest.raises(ConfigError) as e:
+        _cfg(**kw)
+    assert e.value.field == field
+
+
+@pytest.mark.parametrize(
+    "command, field",
+    [
+        (b"{not json", "command"),
+        (b"\xff\xfe", "command"),
+        ('{"v": 2, "seq": 1, "type": "shape"}', "command.v"),
+        ('{"v": 1, "seq": -1, "type": "shape"}', "command.seq"),
+        ('{"v": 1, "seq": 1, "type": "explode"}', "command.type"),
+        ('{"v": 1, "seq": 1, "type": "shape"}', "command.shape"),
+        ('{"v": 1, "seq": 1, "type": "shape", "shape": {"type": "circle", "center": [0, 0]}}', "command.shape.radius"),
+        ('{"v": 1, "seq": 1, "type": "shape", "shape": {"type": "circle", "center": [NaN, 0], "radius": 1}}', None),
+        (shape_command(1, {"type": "circle", "center": [4.5, 0], "radius": 1.0}), "command.shape"),  # geofence
+        (shape_command(1, {"type": "circle", "center": [0, 0], "radius": 0.4}), "command.shape"),  # capacity
+        (shape_command(1, {"type": "polygon", "vertices": [[0, 0], [1, 1], [2, 2]]}), "shape.vertices"),
+        (shape_command(1, {"type": "circle", "center": [0, 0], "radius": 1.0}, altitude=9.0), "command.shape"),
+    ],
+)
+def test_malformed_operator_commands_are_refused_with_the_reason(command, field):
+    import json
+
+    data = json.dumps(command) if isinstance(command, dict) else command
+    with pytest.raises(ConfigError) as e:
+        parse_command(data, _cfg())
+    if field is not None:
+        assert e.value.field == field
+
+
+def test_a_good_command_gives_the_shape_at_its_altitude():
+    cmd = parse_command(shape_command(3, {"type": "circle", "center": [1, 0], "radius": 1.5}, 1.4), _cfg())
+    assert cmd.seq == 3 and np.allclose(cmd.shape.center, [1, 0, 1.4]) and cmd.altitude == 1.4
+    moving, _ = shape_from_spec(
+        {"type": "circle", "center": [0, 0], "radius": 1.0, "motion": {"velocity": [0.5, 0, 0], "scale_rate": 0.1}},
+        altitude=1.0,
+    )
+    assert np.allclose(moving.center(2.0), [1.0, 0.0, 1.0]) and moving.scale(2.0) == pytest.approx(1.2)
+
+
+def test_header_layout_is_what_the_docs_say():
+    data = _state(sender=5, seq=9, stamp=2.5, nonce=11, sent=3.0)
+    magic, version, kind, sender, seq, stamp, sent, nonce = struct.unpack_from("<2sBBHIddI", data)
+    assert (magic, version, kind, sender, seq, stamp, sent, nonce) == (b"RS", 1, 2, 5, 9, 2.5, 3.0, 11)

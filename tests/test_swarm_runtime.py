@@ -1,0 +1,242 @@
+"""Integration tests of the swarm runtime: real processes (a world and one per agent) over Zenoh on
+loopback. Each test is bounded in time and ends every process it starts."""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rotorswarm.swarm.agent import case_of
+from rotorswarm.swarm.config import SwarmConfig
+from rotorswarm.swarm.launch import SwarmProcesses, default_start, free_base_port, number_along_shape
+from rotorswarm.swarm.messages import SCHEMA_VERSION, Kind, encode
+from rotorswarm.swarm.operator import Operator, shape_command
+from rotorswarm.swarm.transport import key
+from rotorswarm.swarm.world import swarm_metrics
+
+CIRCLE = {"type": "circle", "center": [0, 0], "radius": 1.2}
+
+
+def _config(n: int = 6, **kw) -> SwarmConfig:
+    start = number_along_shape(CIRCLE, default_start(n, 1.0))
+    args = dict(n=n, shape=CIRCLE, altitude=1.0, start=start.tolist(), base_port=free_base_port(n))
+    args.update(kw)
+    return SwarmConfig(**args)
+
+
+@pytest.fixture
+def swarm_factory(tmp_path):
+    started: list[SwarmProcesses] = []
+
+    def make(cfg: SwarmConfig, name: str = "run") -> SwarmProcesses:
+        sw = SwarmProcesses(cfg, tmp_path / name)
+        started.append(sw)
+        return sw
+
+    yield make
+    for sw in started:  # whatever happened, no process outlives the test
+        sw.stop(grace=3.0)
+        assert not sw.alive()
+
+
+def _wait_started(sw: SwarmProcesses, timeout: float = 60.0) -> None:
+    log = sw.run / "logs" / "world.log"
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if log.exists() and "started:" in log.read_text():
+            return
+        assert sw.procs["world"].poll() is None, (sw.run / "logs" / "world.out").read_text()
+        time.sleep(0.05)
+    raise TimeoutError("the world did not start")
+
+
+def _world_log(sw: SwarmProcesses) -> dict[str, np.ndarray]:
+    with open(sw.run / "world.csv") as fh:
+        rows = csv.reader(fh)
+        head = next(rows)
+        data = np.array([[float(v) for v in r] for r in rows])
+    n = sw.cfg.n
+    pos = np.stack([data[:, [head.index(f"position_{a}_{i}") for a in "xyz"]] for i in range(n)], axis=1)
+    return {"t": data[:, head.index("t")], "position": pos}
+
+
+def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
+    """7 processes in lock-step end within 5 cm of the single-process run; along the way they refuse
+    malformed operator commands and control-path messages, and a second agent with a taken id, and none
+    of it changes the flight."""
+    from rotorswarm.sim.formation import build_formation
+
+    cfg = _config(lockstep=True, duration=10.0)
+    sw = swarm_factory(cfg)
+    sw.start()
+    _wait_started(sw)
+    op = Operator(cfg)
+    try:
+        time.sleep(1.0)
+        bad_commands = [
+            b"{not json",
+            json.dumps({"v": 99, "seq": 1, "type": "shape"}),
+            json.dumps(shape_command(2, {"type": "circle", "center": [4.6, 0], "radius": 1.0})),  # geofence
+            json.dumps(shape_command(3, {"type": "circle", "center": [0, 0], "radius": 0.3})),  # capacity
+        ]
+        for c in bad_commands:
+            op.send(c, check=False)
+        good = np.array([0.0, 0, 0, 0, 0, 0, 1])
+        bad_version = bytearray(encode(Kind.STATE, 1, 10**6, 99.0, time.time(), 1, good))
+        bad_version[2] = SCHEMA_VERSION + 1
+        corrupted = bytearray(encode(Kind.STATE, 1, 10**6, 99.0, time.time(), 1, good))
+        corrupted[40] ^= 0x55
+        for data in (
+            bytes(bad_version),
+            bytes(corrupted),
+            encode(Kind.STATE, 1, 10**6, 99.0, time.time(), 1, good)[:25],  # truncated
+            encode(Kind.STATE, 40, 1, 99.0, time.time(), 1, good),  # unknown agent id
+        ):
+            op.session.put(key(cfg.name, "state", 1), data)
+        op.session.put(key(cfg.name, "motor", 7), encode(Kind.MOTOR, 7, 1, 0.0, time.time(), 1, np.ones(6)))
+        dup = sw._spawn("agent-3-second", ["agent", "--id", "3"])  # a second process with id 3
+        assert dup.wait(60) == 2
+        assert op.wait_for(lambda o: sum(e.get("event") == "refused" for e in o.events) >= 4 * cfg.n, 20)
+    finally:
+        op.close()
+    assert sw.wait_world(180) == 0
+    sw.stop()
+    res = sw.results()
+    world = res["world"]
+
+    case = case_of(cfg)
+    single = build_formation(case).run(cfg.duration)
+    P = np.array(world["final_position"])
+    Q = single.log["position"][-1]
+    gap = np.linalg.norm(P - Q, axis=1)
+    assert gap.max() < 0.05, gap
+    assert world["shape_error_m"] < 0.05 and world["balance_error"] < 0.03
+    # Every rejection was logged with its reason, and every agent flew to the end.
+    why = " | ".join(k for i in (0, 2) for k in res[f"agent-{i}"]["rejected"])
+    for reason in ("schema version", "checksum", "truncated", "unknown agent id 40"):
+        assert reason in why, why
+    assert "unknown agent id 7" in " ".join(world["rejected"])
+    assert all(res[f"agent-{i}"]["reason"] == "the world ended the run" for i in range(cfg.n))
+    assert "already running" in (sw.run / "logs" / "agent-3-second.out").read_text()
+
+
+def test_a_killed_agent_is_skipped_and_a_restarted_one_rejoins(swarm_factory):
+    cfg = _config(duration=30.0)
+    sw = swarm_factory(cfg)
+    sw.start()
+    _wait_started(sw)
+    time.sleep(7.0)
+    sw.kill("agent-2")
+    time.sleep(9.0)
+    sw.start_agent(2)
+    assert sw.wait_world(60) == 0
+    sw.stop()
+    res = sw.results()
+    world = res["world"]
+    events = {e["event"]: e for e in world["events"]}
+    t_landed, t_back = events["landed"]["t"], events["took off"]["t"]
+    log = _world_log(sw)
+    # The other five rebalance into an equidistant pentagon before agent 2 comes back...
+    five = np.array([True, True, False, True, True, True])
+    pent = swarm_metrics(cfg, log, five, since=t_landed, until=t_back - 0.2)
+    assert pent["shape_error_m"] < 0.05 and pent["balance_error"] < 0.03, pent
+    # ...its neighbours noticed within 0.5 s of its last message...
+    for j in (1, 3):
+        lost = [c for c in res[f"agent-{j}"]["ring_changes"] if c.get("lost") == 2]
+        assert lost and lost[0]["detected_after_s"] < 0.5, res[f"agent-{j}"]["ring_changes"]
+    # ...and after the restart all six are back in an equidistant hexagon.
+    assert world["flying"] == list(range(6))
+    assert world["shape_error_m"] < 0.05 and world["balance_error"] < 0.03, world
+    assert res["agent-1"]["ring_changes"][-1]["ring"] == [0, 2]
+
+
+def test_the_formation_converges_with_20_percent_loss_and_50_to_150_ms_delay(swarm_factory):
+    """...and the operator switches it to a triangle in flight."""
+    cfg = _config(duration=26.0, loss=0.2, delay=(0.05, 0.15))
+    sw = swarm_factory(cfg)
+    sw.start()
+    _wait_started(sw)
+    time.sleep(12.0)
+    op = Operator(cfg)
+    tri = {"type": "polygon", "vertices": [[0, 1.6], [-1.386, -0.8], [1.386, -0.8]]}
+    try:
+        time.sleep(0.5)
+        op.send(shape_command(1, tri, 1.2))
+        assert op.wait_for(lambda o: sum(e.get("event") == "accepted" for e in o.events) == cfg.n, 10)
+    finally:
+        op.close()
+    assert sw.wait_world(60) == 0
+    sw.stop()
+    res = sw.results()
+    world = res["world"]
+    log = _world_log(sw)
+    t_switch = world["shapes"][-1]["t"]
+    circle = swarm_metrics(cfg, log, np.ones(6, bool), until=t_switch)
+    assert circle["converged_at_s"] is not None and circle["shape_error_m"] < 0.05, circle
+    assert world["shapes"][-1]["shape"] == tri and world["converged_at_s"] is not None, world
+    assert world["shape_error_m"] < 0.05 and world["balance_error"] < 0.03
+    dropped = sum(res[f"agent-{i}"]["dropped_by_injection"] for i in range(6))
+    got = sum(res[f"agent-{i}"]["neighbour_messages"] for i in range(6))
+    assert 0.17 < dropped / got < 0.23
+    assert min(res[f"agent-{i}"]["neighbour_age_ms"]["p50"] for i in range(6)) > 50.0
+
+
+def test_agents_hold_then_land_when_the_world_goes_silent(swarm_factory):
+    cfg = _config(n=3, duration=60.0)
+    sw = swarm_factory(cfg)
+    sw.start()
+    _wait_started(sw)
+    time.sleep(2.0)
+    sw.kill("world")  # SIGKILL: no goodbye on the control key
+    t0 = time.monotonic()
+    for i in range(3):
+        assert sw.procs[f"agent-{i}"].wait(15) == 0
+    took = time.monotonic() - t0
+    res = sw.results()
+    for i in range(3):
+        assert res[f"agent-{i}"]["mode"] == "landed"
+        assert "no sensor data" in res[f"agent-{i}"]["reason"]
+        text = Path(sw.run / "logs" / f"agent-{i}.log").read_text()
+        assert text.index("holding") < text.index("landing")
+    assert cfg.sensor_timeout + cfg.hold_time < took < 10.0
+
+
+def test_swarm_up_and_swarm_down_from_the_command_line(tmp_path):
+    import subprocess
+    import sys
+
+    run = tmp_path / "cli"
+    up = subprocess.Popen(
+        [sys.executable, "-m", "rotorswarm.cli", "swarm", "up", "--agents", "3", "--duration", "60", "--run", str(run)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        end = time.monotonic() + 60
+        log = run / "logs" / "world.log"
+        while not (log.exists() and "started:" in log.read_text()):
+            assert time.monotonic() < end and up.poll() is None
+            time.sleep(0.1)
+        time.sleep(1.0)
+        pids = json.loads((run / "pids.json").read_text())
+        assert sorted(pids) == ["agent-0", "agent-1", "agent-2", "world"]
+        down = subprocess.run(
+            [sys.executable, "-m", "rotorswarm.cli", "swarm", "down", "--run", str(run)], capture_output=True, text=True
+        )
+        assert down.returncode == 0 and "stopped 4 processes" in down.stdout
+        out, _ = up.communicate(timeout=30)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 0, out
+    assert "agent-2" in out and "missed deadlines" in out
+    for pid in pids.values():
+        assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text().split()[2]
+    for i in range(3):
+        assert json.loads((run / f"agent-{i}.json").read_text())["steps"] > 0
