@@ -55,6 +55,14 @@ def _wait_started(sw: SwarmProcesses, timeout: float = 60.0) -> None:
     raise TimeoutError("the world did not start")
 
 
+def _finish(sw: SwarmProcesses, timeout: float) -> tuple[dict, dict]:
+    """Wait for the world to end the run, stop every process, and read what they wrote."""
+    assert sw.wait_world(timeout) == 0
+    sw.stop()
+    res = sw.results()
+    return res, res["world"]
+
+
 def _world_log(sw: SwarmProcesses) -> dict[str, np.ndarray]:
     with open(sw.run / "world.csv") as fh:
         rows = csv.reader(fh)
@@ -104,10 +112,7 @@ def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
         assert op.wait_for(lambda o: sum(e.get("event") == "refused" for e in o.events) >= 4 * cfg.n, 20)
     finally:
         op.close()
-    assert sw.wait_world(180) == 0
-    sw.stop()
-    res = sw.results()
-    world = res["world"]
+    res, world = _finish(sw, 180)
 
     case = case_of(cfg)
     single = build_formation(case).run(cfg.duration)
@@ -134,10 +139,7 @@ def test_a_killed_agent_is_skipped_and_a_restarted_one_rejoins(swarm_factory):
     sw.kill("agent-2")
     time.sleep(9.0)
     sw.start_agent(2)
-    assert sw.wait_world(60) == 0
-    sw.stop()
-    res = sw.results()
-    world = res["world"]
+    res, world = _finish(sw, 60)
     events = {e["event"]: e for e in world["events"]}
     t_landed, t_back = events["landed"]["t"], events["took off"]["t"]
     log = _world_log(sw)
@@ -170,10 +172,7 @@ def test_the_formation_converges_with_20_percent_loss_and_50_to_150_ms_delay(swa
         assert op.wait_for(lambda o: sum(e.get("event") == "accepted" for e in o.events) == cfg.n, 10)
     finally:
         op.close()
-    assert sw.wait_world(60) == 0
-    sw.stop()
-    res = sw.results()
-    world = res["world"]
+    res, world = _finish(sw, 60)
     log = _world_log(sw)
     t_switch = world["shapes"][-1]["t"]
     circle = swarm_metrics(cfg, log, np.ones(6, bool), until=t_switch)

@@ -115,16 +115,23 @@ class Simulation:
         self.estimator.on_imu(gyro, accel)
         self.estimator.on_mocap(t)
 
-    def _control(self, t: float) -> None:
+    def _estimated(self, t: float) -> StateEstimate:
+        """The estimator's state at ``t``, or the true state until the estimator is ready (or without one)."""
         p = self.plant
         if self.estimator is None or not self.estimator.ready:
-            est = perfect_estimate(p.position, p.velocity, p.attitude, p.angular_velocity, p.acceleration)
-        else:
-            est = self.estimator.estimate(t)
-        ref = self.trajectory(t)
-        if ref.position.shape[0] != p.n:
-            ref = _broadcast_reference(ref, p.n)
+            return perfect_estimate(p.position, p.velocity, p.attitude, p.angular_velocity, p.acceleration)
+        return self.estimator.estimate(t)
+
+    def _sense(self, t: float) -> tuple[StateEstimate, Reference]:
+        """Estimate and reference (one row per vehicle) at a control instant; kept for the logger."""
+        est, ref = self._estimated(t), self.trajectory(t)
+        if ref.position.shape[0] != self.plant.n:
+            ref = _broadcast_reference(ref, self.plant.n)
         self.estimate, self.reference = est, ref
+        return est, ref
+
+    def _control(self, t: float) -> None:
+        est, ref = self._sense(t)
         cmd = self.controller.safe_update(t, est, ref)
         self.command = cmd
         self.rotor_cmd = self.allocator(cmd.thrust, cmd.torque)
@@ -132,12 +139,7 @@ class Simulation:
         self.controller.applied(t, self.allocator.speeds_to_wrench(self.rotor_cmd))
 
     def _plan(self, t: float) -> None:
-        p = self.plant
-        if self.estimator is None or not self.estimator.ready:
-            est = perfect_estimate(p.position, p.velocity, p.attitude, p.angular_velocity, p.acceleration)
-        else:
-            est = self.estimator.estimate(t)
-        self.trajectory.update(t, est)  # type: ignore[attr-defined]
+        self.trajectory.update(t, self._estimated(t))  # type: ignore[attr-defined]
 
     # -- run ----------------------------------------------------------------------------------
     def run(self, duration: float, progress: Callable[[float], None] | None = None) -> SimResult:

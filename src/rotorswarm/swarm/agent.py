@@ -39,7 +39,7 @@ from rotorswarm.formation.balancing import agent_velocity
 from rotorswarm.formation.shapes import MovingShape
 from rotorswarm.formation.stack import FormationController
 from rotorswarm.swarm.config import SwarmConfig, is_planar
-from rotorswarm.swarm.messages import Kind, Message, Mode, encode, split_sensor
+from rotorswarm.swarm.messages import Kind, Message, MessageError, Mode, decode, encode, split_sensor
 from rotorswarm.swarm.operator import parse_command
 from rotorswarm.swarm.process import Status, quiet_gc
 from rotorswarm.swarm.transport import Inbox, key, open_session
@@ -189,10 +189,8 @@ class Agent:
 
     def _on_control(self, sample) -> None:
         try:
-            from rotorswarm.swarm.messages import decode
-
             msg = decode(sample.payload.to_bytes())
-        except Exception as e:
+        except MessageError as e:
             self.log.warning("control message rejected: %s", e)
             return
         if msg.kind == Kind.CONTROL and int(msg.body[0]) == 2:

@@ -29,7 +29,6 @@ import numpy as np
 from rotorswarm.control.base import Command, StateEstimate
 from rotorswarm.formation.balancing import balance_error, cycle_neighbours
 from rotorswarm.formation.shapes import MovingShape
-from rotorswarm.sensing.estimator import perfect_estimate
 from rotorswarm.sim.runner import Simulation
 from rotorswarm.swarm.config import SwarmConfig, is_planar
 from rotorswarm.swarm.messages import Kind, Message, encode, sensor_body
@@ -137,7 +136,7 @@ class World(Simulation):
 
     # -- the control instant -------------------------------------------------------------------------
     def _control(self, t: float) -> None:
-        cfg, p = self.cfg, self.plant
+        cfg = self.cfg
         self._t = t
         if self.wall0 is None:
             self.wall0 = time.monotonic()
@@ -151,15 +150,7 @@ class World(Simulation):
                 self.late_ticks += 1
                 self.wall0 -= lag
         self._ground()
-        if self.estimator is None or not self.estimator.ready:
-            est = perfect_estimate(p.position, p.velocity, p.attitude, p.angular_velocity, p.acceleration)
-        else:
-            est = self.estimator.estimate(t)
-        self.estimate, self.reference = est, self.trajectory(t)
-        if self.reference.position.shape[0] != p.n:
-            from rotorswarm.sim.runner import _broadcast_reference
-
-            self.reference = _broadcast_reference(self.reference, p.n)
+        est, _ = self._sense(t)
         self._publish(t, est)
         live = np.flatnonzero(~self.landed).tolist()
         if cfg.lockstep:
@@ -178,10 +169,7 @@ class World(Simulation):
         now = time.monotonic()
         for i in range(cfg.n):
             got = self.motors.get(i)
-            fresh = got is not None and now - self.last_cmd_wall[i] <= cfg.command_timeout
-            if cfg.lockstep and got is not None:
-                fresh = self._answered(i, t) or (now - self.last_cmd_wall[i] <= cfg.command_timeout)
-            if fresh:
+            if got is not None and now - self.last_cmd_wall[i] <= cfg.command_timeout:
                 if self.landed[i]:
                     self.landed[i] = False
                     self._event("took off", i, "its agent sends commands again")
