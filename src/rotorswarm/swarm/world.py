@@ -144,7 +144,7 @@ class World(Simulation):
             lag = self.wall0 + t - time.monotonic()
             if lag > 0:
                 time.sleep(lag)
-            elif lag < -0.02:
+            elif lag < -2.0 / cfg.control_hz:
                 # Behind by more than two control periods: let the clock slip instead of catching up in
                 # a burst (a burst would hand every agent a run of samples it cannot answer in time).
                 self.late_ticks += 1
