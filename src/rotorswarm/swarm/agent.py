@@ -12,7 +12,10 @@ Neighbours and healing (erratum 14): agent ids are numbered along the shape when
 the cycle graph is the ring of ids. An agent's previous (next) neighbour is the first *live* agent
 before (after) it within ``reach`` places; an agent is live while its newest state is younger than
 ``neighbour_timeout`` in world time. A lost agent is thereby skipped within that time, and a restarted
-one is taken back as soon as its states arrive again.
+one is taken back as soon as its states arrive again. The agent listens outwards on each side only up
+to the first live agent: normally to its two ring neighbours, and to a second neighbour only while the
+first one is gone (links to all agents within reach exist from the start; subscriptions follow need,
+which halves the state traffic of a healthy ring).
 
 Faults handled on board:
 
@@ -127,7 +130,13 @@ class Agent:
         self.last_command_seq = -1
         self.ring: tuple[int, int] | None = None
         self.ring_changes: list[dict[str, Any]] = []
-        self.stats: dict[str, Any] = {"steps": 0, "missed_deadlines": 0, "skipped_samples": 0, "step_s": []}
+        self.stats: dict[str, Any] = {
+            "steps": 0,
+            "missed_deadlines": 0,
+            "skipped_samples": 0,
+            "step_s": [],
+            "missed_at": [],
+        }
         self.hover_speed = float(np.sqrt(self.model.mass * self.model.gravity / self.allocator.B[0].sum()))
         # -- network --
         ends = [cfg.endpoint("world")] + [cfg.endpoint(j) for j in self.links]
@@ -150,8 +159,8 @@ class Agent:
         self._subs = [self.session.declare_subscriber(key(name, "sensor", agent_id), self.sensor)]
         import zenoh
 
-        for j in self.links:
-            self._subs.append(self.session.declare_subscriber(key(name, "state", j), self.peers))
+        self._peer_subs: dict[int, Any] = {}
+        self._listen_to(set(self.links))  # until the first neighbours are heard from
         # Our own key too, from other processes only: a second process with this id is noticed.
         self._subs.append(
             self.session.declare_subscriber(
@@ -259,9 +268,11 @@ class Agent:
             if self.planar:
                 nb = self.ring_neighbours(live)
                 stack.neighbour_positions = None if nb is None else np.array([live[j].body[:3] for j in nb])
-                if nb != self.ring and self.mode != Mode.STARTING:
-                    self._ring_changed(t, nb)
-                self.ring = nb
+                if nb is not None and nb != self.ring:
+                    if self.ring is not None:
+                        self._ring_changed(t, nb)
+                    self.ring = nb
+                self._listen_to(self._wanted(live))
             else:
                 stack.neighbour_positions = stack.nearby if len(live) else None
             holding = stack.neighbour_positions is None
@@ -275,7 +286,25 @@ class Agent:
         stack.applied(t, self.allocator.speeds_to_wrench(speeds))
         self._send_motor(t, speeds[0])
 
-    def _ring_changed(self, t: float, nb: tuple[int, int] | None) -> None:
+    def _wanted(self, live) -> set[int]:
+        """On each side of the ring, the agents up to and including the first live one (within reach)."""
+        want = set()
+        for side in (-1, 1):
+            for k in range(1, self.cfg.reach + 1):
+                j = (self.i + side * k) % self.cfg.n
+                want.add(j)
+                if j in live:
+                    break
+        return want
+
+    def _listen_to(self, want: set[int]) -> None:
+        for j in want - set(self._peer_subs):
+            self._peer_subs[j] = self.session.declare_subscriber(key(self.cfg.name, "state", j), self.peers)
+        for j in set(self._peer_subs) - want:
+            self._peer_subs.pop(j).undeclare()
+
+    def _ring_changed(self, t: float, nb: tuple[int, int]) -> None:
+        """Log a healed or restored ring: who was lost (and how long after its last message), who joined."""
         old = set(self.ring or ()) - set(nb or ())
         for j in sorted(old):
             got = self.peers.latest.get(j)
@@ -288,7 +317,7 @@ class Agent:
             self.log.info("t = %.2f s: agent %d is a neighbour; ring now %s", t, j, nb)
 
     def _wait_for_neighbours(self, t: float) -> None:
-        want = [j for j in self.links if j not in self.suspect]
+        want = [j for j in self._peer_subs if j not in self.suspect]
 
         def fresh(j: int) -> bool:
             got = self.peers.latest.get(j)
@@ -395,6 +424,8 @@ class Agent:
                     # Deadline: the command must be out within `deadline` of a period after the sample.
                     if time.time() - msg.sent > cfg.deadline * period:
                         self.stats["missed_deadlines"] += 1
+                        if len(self.stats["missed_at"]) < 200:
+                            self.stats["missed_at"].append(round(msg.stamp, 3))
                     continue
                 if last_sensor_wall is None:
                     if now - last_hello > 0.1:  # "I am here", at 10 Hz, before the start
@@ -440,6 +471,7 @@ class Agent:
             "steps": self.stats["steps"],
             "missed_deadlines": self.stats["missed_deadlines"],
             "missed_fraction": self.stats["missed_deadlines"] / n,
+            "missed_at_s": self.stats["missed_at"],
             "skipped_samples": self.stats["skipped_samples"],
             "neighbour_messages": self.peers.received,
             "dropped_by_injection": self.peers.dropped,

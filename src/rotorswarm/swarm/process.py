@@ -29,13 +29,14 @@ def setup_logging(name: str, log_dir: str | Path | None) -> logging.Logger:
 
 
 def quiet_gc() -> None:
-    """Move what start-up allocated out of the collector's sight and collect rarely: a control loop that
-    makes no reference cycles should not pause for full collections mid-step."""
+    """Move what start-up allocated (modules, compiled kernels, the stack) out of the collector's sight,
+    so that collections during flight walk only the young objects of the control loop. The thresholds
+    stay at their defaults: frequent small collections, not rare long ones that every process of a swarm
+    would run at the same moment."""
     import gc
 
     gc.collect()
     gc.freeze()
-    gc.set_threshold(50_000, 50, 100)
 
 
 def terminate_as_interrupt() -> None:
