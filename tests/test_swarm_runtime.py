@@ -239,3 +239,40 @@ def test_swarm_up_and_swarm_down_from_the_command_line(tmp_path):
         assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text().split()[2]
     for i in range(3):
         assert json.loads((run / f"agent-{i}.json").read_text())["steps"] > 0
+
+
+def test_the_web_page_backend_drives_a_running_swarm(swarm_factory):
+    """The draw-and-fly server's swarm backend: it sees the world's vehicles, its shape switch is flown by
+    the agents and converges, a shape outside the geofence is refused before it is sent, and stop lands."""
+    from rotorswarm.errors import ConfigError
+    from rotorswarm.web.live import SwarmFormation
+
+    cfg = _config(4, duration=40.0)
+    sw = swarm_factory(cfg)
+    sw.start()
+    _wait_started(sw)
+    live = SwarmFormation(cfg)
+    try:
+
+        def wait(pred, timeout):
+            end = time.monotonic() + timeout
+            while time.monotonic() < end:
+                s = live.state(with_outline=False)
+                if pred(s):
+                    return s
+                time.sleep(0.1)
+            raise AssertionError(f"timed out: {live.state(with_outline=False)}")
+
+        s = wait(lambda s: s["n"] == 4 and s["converged"], 30.0)
+        assert s["backend"] == "swarm" and set(s["status"]) == {"flying"}
+        square = {"type": "polygon", "vertices": [[1.5, 1.5], [-1.5, 1.5], [-1.5, -1.5], [1.5, -1.5]]}
+        with pytest.raises(ConfigError, match="flight area"):
+            live.set_shape({"type": "circle", "center": [4.5, 0.0], "radius": 1.0}, 1.0)
+        live.set_shape(square, 1.4)
+        s = wait(lambda s: s["measured_against"] == s["shape_version"] and s["converged"], 30.0)
+        z = np.array(s["positions"])[:, 2]
+        assert np.allclose(z, 1.4, atol=0.05) and s["min_separation_m"] > 0.6
+        live.stop()  # the operator's land command
+        wait(lambda s: set(s["status"]) <= {"landing", "landed", "silent"} or not s["running"], 15.0)
+    finally:
+        live.close()

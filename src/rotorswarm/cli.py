@@ -160,6 +160,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         f"plots and data in [bold]{out.resolve()}[/bold] (position.png, path3d.png, attitude.png, "
         f"timeseries.csv, metrics.json per run); took {time.perf_counter() - t0:.1f} s"
     )
+    console.print(
+        "next: draw a formation and fly it in the browser: [bold]rotorswarm ui[/bold] (or [bold]make ui[/bold]), "
+        "then open [bold]http://127.0.0.1:8765/[/bold]"
+    )
     return 0
 
 
@@ -360,6 +364,27 @@ def _shape_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--altitude", type=float, default=1.0, help="altitude of a 2D shape (m)")
 
 
+def cmd_ui(args: argparse.Namespace) -> int:
+    from rotorswarm.swarm.config import Geofence
+    from rotorswarm.web.live import SimFormation, SwarmFormation
+    from rotorswarm.web.server import serve
+
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        console.print(f"[yellow]warning:[/yellow] serving on {args.host}: anyone who reaches it can fly the swarm")
+    if args.swarm:
+        live = SwarmFormation(_swarm_config(args.swarm))
+        what = f"the running swarm of {args.swarm}"
+    else:
+        area = Geofence(tuple(args.area[:3]), tuple(args.area[3:])) if args.area else Geofence()
+        live = SimFormation(
+            area, args.min_separation, speed=args.speed, airframe=args.airframe, realistic=not args.ideal
+        )
+        what = f"the in-process simulation ({args.airframe}s, {args.speed:g} × real time)"
+    console.print(f"rotorswarm ui: open [bold]http://{args.host}:{args.port}/[/bold] (driving {what}); Ctrl-C stops")
+    serve(live, args.host, args.port, args.ws_hz)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rotorswarm",
@@ -451,6 +476,28 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--seq", type=int, help="command sequence number (default: the time)")
     o.add_argument("--wait", type=float, default=2.0, help="seconds to collect status reports")
     o.set_defaults(func=cmd_operator)
+    ui = sub.add_parser(
+        "ui",
+        help="the draw-and-fly web page: draw a shape, fly it, watch the swarm",
+        description="Serve the draw-and-fly page: draw the formation's shape, start, watch the UAVs live, change "
+        "the shape in flight. Drives the in-process formation simulation, or a running swarm with --swarm.",
+    )
+    ui.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1, this machine only)")
+    ui.add_argument("--port", type=int, default=8765, help="port (default 8765)")
+    ui.add_argument("--swarm", metavar="CONFIG", help="drive the running swarm of this config.json (swarm up)")
+    ui.add_argument("--speed", type=float, default=1.0, help="simulation speed, × real time (default 1)")
+    ui.add_argument("--airframe", default="hexarotor", help="hexarotor (the thesis's) or quadrotor")
+    ui.add_argument("--ideal", action="store_true", help="perfect state instead of motion capture, IMU, estimator")
+    ui.add_argument(
+        "--area",
+        type=float,
+        nargs=6,
+        metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+        help="simulation: the flight area's corners (m; default -5 -5 0.2 5 5 4)",
+    )
+    ui.add_argument("--min-separation", type=float, default=0.6, help="simulation: between UAVs (m, default 0.6)")
+    ui.add_argument("--ws-hz", type=float, default=30.0, help="live updates per second (default 30)")
+    ui.set_defaults(func=cmd_ui)
     return p
 
 

@@ -199,6 +199,20 @@ def balance_error(shape: Shape, x: np.ndarray, neighbours: np.ndarray) -> float:
     return float((d.max() - d.min()) / d.mean())
 
 
+def sphere_balance_error(shape: Shape, x: np.ndarray) -> float:
+    """Balance on a 3D shape with the complete graph: the configuration is balanced where the gradient of
+    φ vanishes, so this is the largest net spacing push (Σ_j V_ij / d_ij) relative to the sum of its parts."""
+    x = _check(x)
+    n = len(x)
+    r = shape.retract(x)
+    d, V = shape.geodesic(np.repeat(r, n, axis=0), np.tile(r, (n, 1)))
+    d = d.reshape(n, n)
+    V = V.reshape(n, n, 3)
+    inv = np.where(np.eye(n, dtype=bool), 0.0, 1.0 / np.maximum(d, 1e-6))
+    net = np.linalg.norm(np.einsum("ij,ijk->ik", inv, V), axis=1)
+    return float(net.max() / inv.sum(axis=1).max())
+
+
 def shape_error(shape: Shape, x: np.ndarray) -> float:
     """Largest distance of an agent from the shape (m)."""
     x = _check(x)

@@ -25,6 +25,13 @@ from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import cycle_neighbours, cycle_order, separation_velocity, swarm_velocity
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape
 
+FORMATION_VELOCITY = (1.5, 1.5, 1.0)  # m/s, the velocity box of the formation MPC (5.17)
+
+
+def formation_limits(position_min: tuple = (-4.0, -4.0, 0.2), position_max: tuple = (4.0, 4.0, 3.5)) -> MPCLimits:
+    """The formation MPC's bounds with the position box set to a flight area (a swarm's geofence)."""
+    return MPCLimits(velocity=FORMATION_VELOCITY, position_min=tuple(position_min), position_max=tuple(position_max))
+
 
 @dataclass
 class FormationController(Controller):
@@ -40,7 +47,7 @@ class FormationController(Controller):
     input_weight: float = 0.05
     velocity_weight: float = 20.0
     altitude_weight: float = 20.0
-    limits: MPCLimits = field(default_factory=lambda: MPCLimits(velocity=(1.5, 1.5, 1.0)))
+    limits: MPCLimits = field(default_factory=formation_limits)
     k_rot: float = 12.0
     k_omega: np.ndarray | float = (14.0, 14.0, 8.0)
     k_force: float = 5.0

@@ -13,7 +13,7 @@ import numpy as np
 from rotorswarm.control.base import VehicleModel
 from rotorswarm.control.obstacles import Cylinder, ObstacleMap
 from rotorswarm.disturbance.wind import ConstantWind, WindField
-from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order
+from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order, sphere_balance_error
 from rotorswarm.formation.shapes import Circle, ClosedCurve, MovingShape, Shape, Sphere, polygon
 from rotorswarm.formation.stack import FormationController
 from rotorswarm.sensing.attitude import ComplementaryFilter
@@ -102,24 +102,17 @@ def formation_metrics(
     for k in range(len(t)):
         s = shape.at(t[k]) if isinstance(shape, MovingShape) else shape
         x = P[k]
-        r = s.retract(x)
-        e = np.linalg.norm(r - x, axis=1)
+        d = s.retract(x) - x
+        e = np.linalg.norm(d, axis=1)
+        if planar and case.altitude is not None:
+            # Horizontal distance from the curve and height error from the altitude (not counted twice).
+            e = np.hypot(np.linalg.norm(d[:, :2], axis=1), x[:, 2] - case.altitude)
         if planar:
-            e = np.hypot(e, x[:, 2] - (case.altitude or 0.0)) if case.altitude is not None else e
             if nb is None:
                 nb = cycle_neighbours(cycle_order(s, P[0]))
             bal[k] = balance_error(s, x, nb)
         else:
-            # 3D (complete graph): the configuration is balanced where the gradient of φ vanishes, so the
-            # balance error is the largest net spacing push relative to the sum of its parts.
-            ri = np.repeat(r, n, axis=0)
-            rj = np.tile(r, (n, 1))
-            dd, V = s.geodesic(ri, rj)
-            dd = dd.reshape(n, n)
-            V = V.reshape(n, n, 3)
-            inv = np.where(np.eye(n, dtype=bool), 0.0, 1.0 / np.maximum(dd, 1e-6))
-            net = np.linalg.norm(np.einsum("ij,ijk->ik", inv, V), axis=1)
-            bal[k] = float(net.max() / inv.sum(axis=1).max())
+            bal[k] = sphere_balance_error(s, x)
         shape_err[k] = e.max()
         per_agent[k] = e
     d_all = np.linalg.norm(P[:, :, None, :] - P[:, None, :, :], axis=3)

@@ -40,7 +40,7 @@ from rotorswarm.control.base import Reference, StateEstimate
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import agent_velocity
 from rotorswarm.formation.shapes import MovingShape
-from rotorswarm.formation.stack import FormationController
+from rotorswarm.formation.stack import FormationController, formation_limits
 from rotorswarm.swarm.config import SwarmConfig, is_planar
 from rotorswarm.swarm.messages import Kind, Message, MessageError, Mode, decode, encode, split_sensor
 from rotorswarm.swarm.operator import parse_command
@@ -83,7 +83,7 @@ def case_of(cfg: SwarmConfig):
         realistic=cfg.realistic,
         seed=cfg.seed,
         rate_hz=cfg.control_hz,
-        extra={"min_separation": cfg.min_separation},
+        extra={"min_separation": cfg.min_separation, "limits": formation_limits(cfg.geofence.low, cfg.geofence.high)},
     )
 
 
@@ -115,6 +115,7 @@ class Agent:
             shape=case.shape,
             altitude=case.altitude,
             min_separation=cfg.min_separation,
+            limits=case.extra["limits"],
         )
         self.links = cfg.links(agent_id)
         self.planar = is_planar(case.shape)

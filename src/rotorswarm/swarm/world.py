@@ -252,10 +252,11 @@ def swarm_metrics(
     def errors(k: int) -> tuple[float, float]:
         x = P[k, ids]
         s = shape.at(float(t[k])) if isinstance(shape, MovingShape) else shape
-        e = np.linalg.norm(s.retract(x) - x, axis=1)
+        d = s.retract(x) - x
         if planar and altitude is not None:
-            return float(np.hypot(e, x[:, 2] - altitude).max()), balance_error(s, x, ring)
-        return float(e.max()), 0.0
+            e = np.hypot(np.linalg.norm(d[:, :2], axis=1), x[:, 2] - altitude)  # vertical error counted once
+            return float(e.max()), balance_error(s, x, ring)
+        return float(np.linalg.norm(d, axis=1).max()), 0.0
 
     out["shape_error_m"], bal = errors(len(t) - 1)
     if planar:

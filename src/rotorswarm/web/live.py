@@ -1,0 +1,543 @@
+"""What the draw-and-fly page drives: a live formation, either simulated here or a running Zenoh swarm.
+
+Both backends take the same operator requests — start with a shape and a number of UAVs, switch the
+shape in flight, glide the shape's centre and size (the time-varying mode), stop — checked as the swarm's
+agents check operator commands (:func:`rotorswarm.swarm.operator.parse_command`: the shape
+specification, the flight area, the capacity at the minimum separation). Both hand out snapshots: the
+UAVs' positions, their status, and the formation's shape and balance errors against the current shape.
+
+* :class:`SimFormation` runs the single-process formation simulation of chapter 5
+  (:func:`rotorswarm.sim.formation.formation_parts`: the full vehicle simulation with its mismatch,
+  wind, motion capture, IMU and estimator) in a thread, paced to the wall clock (``speed`` × real time).
+* :class:`SwarmFormation` talks to a swarm started by ``rotorswarm swarm up``: it sends operator commands
+  and listens to the world's sensor messages and the agents' status reports.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from rotorswarm.errors import ConfigError
+from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order, sphere_balance_error
+from rotorswarm.formation.shapes import Circle, ClosedCurve, MovingShape, Shape, Sphere
+from rotorswarm.swarm.config import Geofence, SwarmConfig, is_planar, shape_from_spec
+from rotorswarm.swarm.operator import parse_command, shape_command
+
+CONVERGED_SHAPE_M = 0.05  # the formation's convergence test of [formation]: shape error < 5 cm …
+CONVERGED_BALANCE = 0.03  # … and balance error < 3 %
+
+
+# -- the time-varying mode: a shape that glides towards the operator's centre and size -------------------
+class Glide:
+    """Centre and scale that move from where they are towards the operator's targets at bounded rates.
+
+    Between two requests both are pure functions of time (straight ramps, then rest), so the formation law
+    can differentiate the shape's motion for its feedforward (:meth:`MovingShape.feedforward`).
+    """
+
+    def __init__(self, center: np.ndarray, speed: float = 0.5, scale_rate: float = 0.25) -> None:
+        c = np.asarray(center, float)
+        self.speed, self.scale_rate = speed, scale_rate
+        # (t0, c0, c_target, s0, s_target): replaced as one tuple, so a reader never sees half an update.
+        self._ramp = (0.0, c, c, 1.0, 1.0)
+
+    def center(self, t: float) -> np.ndarray:
+        t0, c0, c1, _, _ = self._ramp
+        d = c1 - c0
+        dist = float(np.linalg.norm(d))
+        if dist < 1e-12:
+            return c1
+        return c0 + d * min(1.0, self.speed * max(t - t0, 0.0) / dist)
+
+    def scale(self, t: float) -> float:
+        t0, _, _, s0, s1 = self._ramp
+        step = self.scale_rate * max(t - t0, 0.0)
+        return s1 if abs(s1 - s0) <= step else s0 + math.copysign(step, s1 - s0)
+
+    def retarget(self, t: float, center: np.ndarray | None, scale: float | None) -> None:
+        c_now, s_now = self.center(t), self.scale(t)
+        _, _, c1, _, s1 = self._ramp
+        c1 = c1 if center is None else np.asarray(center, float)
+        s1 = s1 if scale is None else float(scale)
+        self._ramp = (t, c_now, c1, s_now, s1)
+
+    def targets(self) -> tuple[np.ndarray, float]:
+        return self._ramp[2], self._ramp[4]
+
+
+def spec_center(spec: dict, altitude: float | None = None) -> np.ndarray:
+    """The centre of a shape specification, as the page shows it: a circle's or sphere's centre, the mean
+    of a polygon's vertices or of a curve's points (z: the altitude of a 2D shape)."""
+    if spec["type"] in ("circle", "sphere"):
+        c = np.asarray(spec["center"], float)
+    else:
+        c = np.asarray(spec["vertices" if spec["type"] == "polygon" else "points"], float).mean(axis=0)
+    return c if len(c) == 3 else np.append(c, 0.0 if altitude is None else altitude)
+
+
+def gliding(shape: Shape, center: np.ndarray) -> tuple[MovingShape, Glide]:
+    """The shape about ``center``, carried by a :class:`Glide` that starts at rest where it is drawn."""
+    c = np.asarray(center, float)
+    if isinstance(shape, Circle):
+        local: Shape = Circle(np.zeros(3), shape.radius)
+    elif isinstance(shape, Sphere):
+        local = Sphere(np.zeros(3), shape.radius)
+    else:
+        assert isinstance(shape, ClosedCurve)
+        local = ClosedCurve(shape.points - c)
+    glide = Glide(c)
+    return MovingShape(local, center=glide.center, scale=glide.scale), glide
+
+
+def outline(shape: Shape, t: float, n: int = 180) -> list[list[float]]:
+    """Points to draw the shape with at time ``t``: the curve, or the sphere's equator and a meridian."""
+    s = shape.at(t) if isinstance(shape, MovingShape) else shape
+    base = s.shape if isinstance(s, MovingShape) else s
+    if isinstance(base, ClosedCurve):
+        u = np.linspace(0.0, base.length, n, endpoint=False)
+        pts = base.point_at(u)
+        if isinstance(s, MovingShape):
+            pts = s._to_world(pts, s.t)
+        return np.round(pts, 4).tolist()
+    a = np.linspace(0, 2 * np.pi, n // 2, endpoint=False)
+    ring = np.column_stack([np.cos(a), np.sin(a), np.zeros_like(a)])
+    meridian = np.column_stack([np.cos(a), np.zeros_like(a), np.sin(a)])
+    unit = np.vstack([ring, meridian])
+    assert isinstance(base, Sphere)
+    pts = base.center + base.radius * unit
+    if isinstance(s, MovingShape):
+        pts = s._to_world(pts, s.t)
+    return np.round(pts, 4).tolist()
+
+
+def formation_errors(shape: Shape, t: float, x: np.ndarray, altitude: float | None) -> tuple[float, float]:
+    """(shape error in m, balance error) of positions ``x`` against ``shape`` at ``t``, as [formation] defines
+    them: the largest distance from the shape (altitude included for 2D shapes), and the spread of the
+    neighbour gaps along the cycle (2D) or the largest net spacing push (sphere, complete graph)."""
+    s = shape.at(t) if isinstance(shape, MovingShape) else shape
+    if len(x) < 2:
+        return float("nan"), float("nan")
+    d = s.retract(x) - x
+    if is_planar(shape):
+        # Horizontal distance from the curve, and height error from the altitude flown.
+        e = np.linalg.norm(d[:, :2], axis=1)
+        if altitude is not None:
+            e = np.hypot(e, x[:, 2] - altitude)
+        return float(e.max()), balance_error(s, x, cycle_neighbours(cycle_order(s, x)))
+    return float(np.linalg.norm(d, axis=1).max()), sphere_balance_error(s, x)
+
+
+@dataclass
+class Snapshot:
+    t: float
+    positions: np.ndarray  # (N, 3)
+    status: list[str]
+    shape_error: float
+    balance_error: float
+    converged_for: float  # s for which both errors have stayed within tolerance (0 if not now)
+    min_separation: float
+    shape_version: int  # the shape the errors are measured against
+
+
+class LiveFormation:
+    """The operator's side of a live formation: requests are checked here, then flown by a backend."""
+
+    kind = "abstract"
+
+    def __init__(self, area: Geofence, min_separation: float, max_uavs: int) -> None:
+        self.area = area
+        self.min_separation = min_separation
+        self.max_uavs = max_uavs
+        self.lock = threading.RLock()
+        self.spec: dict | None = None
+        self.altitude: float | None = None
+        self.shape: Shape | None = None
+        self.shape_version = 0
+        self.message = ""
+        self.snapshot: Snapshot | None = None
+        self.frames = 0
+        self._ok_since: float | None = None
+        self._ok_version = -1
+
+    # -- checks ------------------------------------------------------------------------------------------
+    def check(self, spec: Any, altitude: Any, n: int) -> tuple[Shape, float | None]:
+        """The shape of a request, or ConfigError naming the field (as an agent would refuse the command)."""
+        probe = SwarmConfig(
+            n=max(n, 2),
+            shape={"type": "circle", "center": [0, 0], "radius": 1},
+            altitude=1.0,
+            start=np.zeros((max(n, 2), 3)).tolist(),
+            geofence=self.area,
+            min_separation=self.min_separation,
+            base_port=1024,
+        )
+        cmd = {"v": 1, "seq": 0, "type": "shape", "shape": spec}
+        if altitude is not None:
+            cmd["altitude"] = altitude
+        parsed = parse_command(cmd, probe)
+        assert parsed.shape is not None
+        return parsed.shape, parsed.altitude
+
+    # -- snapshots ------------------------------------------------------------------------------------------
+    def _snap(self, t: float, x: np.ndarray, status: list[str]) -> None:
+        with self.lock:
+            shape, alt, version = self.shape, self.altitude, self.shape_version
+        if version != self._ok_version:  # a new shape: convergence is judged afresh
+            self._ok_since, self._ok_version = None, version
+        if shape is None or len(x) < 2:
+            e = b = float("nan")
+        else:
+            e, b = formation_errors(shape, t, x, alt)
+        ok = e < CONVERGED_SHAPE_M and b < CONVERGED_BALANCE
+        if not ok:
+            self._ok_since = None
+        elif self._ok_since is None:
+            self._ok_since = t
+        d = np.linalg.norm(x[:, None] - x[None, :], axis=2)
+        iu = np.triu_indices(len(x), 1)
+        sep = float(d[iu].min()) if len(x) > 1 else float("nan")
+        held = 0.0 if self._ok_since is None else t - self._ok_since
+        self.snapshot = Snapshot(t, x.copy(), status, e, b, held, sep, version)
+        self.frames += 1
+
+    def state(self, with_outline: bool = True) -> dict[str, Any]:
+        """A JSON-ready view of the formation now."""
+        snap = self.snapshot
+        with self.lock:
+            shape, spec, version = self.shape, self.spec, self.shape_version
+            out: dict[str, Any] = {
+                "backend": self.kind,
+                "running": self.running(),
+                "message": self.message,
+                "shape_version": version,
+                "spec": spec,
+                "altitude": self.altitude,
+            }
+        if snap is None:
+            out.update(t=0.0, n=0, positions=[], status=[], converged=False)
+            return out
+
+        def num(v: float) -> float | None:
+            return None if not math.isfinite(v) else round(v, 5)
+
+        out.update(
+            t=round(snap.t, 3),
+            n=len(snap.positions),
+            positions=np.round(snap.positions, 3).tolist(),
+            status=snap.status,
+            shape_error_m=num(snap.shape_error),
+            balance_error=num(snap.balance_error),
+            measured_against=snap.shape_version,
+            converged=snap.shape_version == version and snap.converged_for >= 1.0,
+            converged_for_s=round(snap.converged_for, 2),
+            min_separation_m=num(snap.min_separation),
+        )
+        if with_outline and shape is not None:
+            out["outline"] = outline(shape, snap.t)
+        return out
+
+    # -- requests (implemented by the backends) ------------------------------------------------------------
+    def running(self) -> bool:
+        raise NotImplementedError
+
+    def start(self, spec: dict, n: int, altitude: float | None) -> None:
+        raise NotImplementedError
+
+    def set_shape(self, spec: dict, altitude: float | None) -> None:
+        raise NotImplementedError
+
+    def move(self, center: list[float] | None, scale: float | None) -> None:
+        raise NotImplementedError
+
+    def stop(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self.stop()
+
+    def _accept(self, spec: dict, shape: Shape, altitude: float | None) -> None:
+        # A copy of a moving shape for the snapshots: ``at(t)`` sets its time, and the controller's own
+        # object is evaluated at the controller's times in the simulation thread.
+        with self.lock:
+            self.spec, self.shape, self.altitude = spec, copy.copy(shape), altitude
+            self.shape_version += 1
+
+
+def _moved_spec(spec: dict, center: np.ndarray, scale: float) -> dict:
+    """``spec`` translated so that its centre is ``center`` (x, y[, z]) and scaled by ``scale`` about it."""
+    c0 = spec_center(spec)
+    kind = spec["type"]
+    out = dict(spec)
+    dims = 3 if kind == "sphere" else 2
+    c_new = np.asarray(center, float)[:dims]
+    if len(c_new) < dims:
+        c_new = np.append(c_new, c0[2])
+    if kind in ("circle", "sphere"):
+        out["center"] = np.round(c_new, 4).tolist()
+        out["radius"] = round(float(spec["radius"]) * scale, 4)
+        return out
+    key = "vertices" if kind == "polygon" else "points"
+    pts = np.asarray(spec[key], float)
+    d = pts.shape[1]
+    out[key] = np.round(c_new[:d] + scale * (pts - c0[:d]), 4).tolist()
+    return out
+
+
+# -- the in-process simulation ---------------------------------------------------------------------------
+class _Stopped(Exception):
+    pass
+
+
+class SimFormation(LiveFormation):
+    """The formation simulation of chapter 5, run in a thread at ``speed`` × real time."""
+
+    kind = "simulation"
+
+    def __init__(
+        self,
+        area: Geofence | None = None,
+        min_separation: float = 0.6,
+        speed: float = 1.0,
+        airframe: str = "hexarotor",
+        realistic: bool = True,
+        frame_hz: float = 30.0,
+        max_uavs: int = 200,
+        duration: float = 3600.0,
+        seed: int = 0,
+    ) -> None:
+        area = area or Geofence()
+        lo, hi = np.asarray(area.low, float), np.asarray(area.high, float)
+        if lo.shape != (3,) or hi.shape != (3,) or not np.isfinite([lo, hi]).all() or (lo >= hi).any():
+            raise ConfigError("area", f"needs low < high on every axis, got {list(area.low)} to {list(area.high)}")
+        if lo[2] <= 0:
+            raise ConfigError("area", f"its floor must be above the ground (z > 0), got {lo[2]}")
+        if not (math.isfinite(min_separation) and min_separation >= 0):
+            raise ConfigError("min_separation", f"must be ≥ 0 m, got {min_separation}")
+        super().__init__(area, min_separation, max_uavs)
+        if not (math.isfinite(speed) and 0.05 <= speed <= 20):
+            raise ConfigError("speed", f"must be 0.05..20 × real time, got {speed}")
+        self.speed, self.airframe, self.realistic = speed, airframe, realistic
+        self.frame_hz, self.duration, self.seed = frame_hz, duration, seed
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._pending: tuple[Shape, float | None] | None = None
+        self.glide: Glide | None = None
+        self.sim: Any = None
+        self.realtime_factor = float("nan")
+        self.error: str | None = None
+
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self, spec: dict, n: int, altitude: float | None) -> None:
+        from rotorswarm.formation.stack import formation_limits
+        from rotorswarm.sim.formation import FormationCase, formation_parts
+        from rotorswarm.sim.runner import Simulation
+        from rotorswarm.swarm.launch import default_start
+        from rotorswarm.trajectory import Hover
+
+        if not isinstance(n, int) or isinstance(n, bool) or not 2 <= n <= self.max_uavs:
+            raise ConfigError("n", f"must be 2..{self.max_uavs} UAVs, got {n!r}")
+        shape, alt = self.check(spec, altitude, n)
+        self.stop()
+        c = spec_center(spec, alt)
+        moving, glide = gliding(shape, c)
+        start = default_start(n, float(c[2]), spacing=max(1.0, self.min_separation + 0.3), seed=self.seed)
+        start[:, :2] += c[:2]  # the vehicles wait on a grid under the shape's centre
+        case = FormationCase(
+            "ui",
+            moving,
+            start,
+            duration=self.duration,
+            altitude=alt,
+            airframe=self.airframe,
+            realistic=self.realistic,
+            seed=self.seed,
+            extra={"min_separation": self.min_separation, "limits": formation_limits(self.area.low, self.area.high)},
+        )
+        plant, ctrl, alloc, est, dist = formation_parts(case)
+        live = self
+
+        class Paced(Simulation):
+            """The runner's loop with the wall clock, the operator's requests and the snapshots added."""
+
+            def _control(self, t: float) -> None:
+                if live._stop.is_set():
+                    raise _Stopped
+                lag = live._wall0 + t / live.speed - time.monotonic()
+                if lag > 0:
+                    time.sleep(lag)
+                elif lag < -0.25:
+                    live._wall0 -= lag  # too slow for this speed: the clock slips rather than bursts
+                pending, live._pending = live._pending, None
+                if pending is not None:
+                    self.controller.set_shape(*pending)
+                super()._control(t)
+                if t >= live._next_frame:
+                    live._next_frame = t + live.speed / live.frame_hz
+                    live._snap(t, self.plant.position, ["flying"] * self.plant.n)
+
+        self.sim = Paced(plant, ctrl, alloc, Hover(np.zeros(3)), est, dist, log_rate_hz=1.0)
+        self.glide = glide
+        self._accept(spec, moving, alt)
+        self._stop.clear()
+        self._next_frame = 0.0
+        self._wall0 = time.monotonic()
+        self.error = None
+        self.message = f"flying {n} UAVs"
+        self._thread = threading.Thread(target=self._run, name="simulation", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        wall0 = time.monotonic()
+        try:
+            self.sim.run(self.duration)
+            self.message = "flight ended"
+        except _Stopped:
+            self.message = "stopped"
+        except Exception as e:  # shown on the page rather than lost in a thread
+            self.error = f"{type(e).__name__}: {e}"
+            self.message = f"simulation failed: {self.error}"
+        snap = self.snapshot
+        if snap is not None:
+            self.realtime_factor = snap.t / max(time.monotonic() - wall0, 1e-9)
+
+    def _require_flight(self) -> None:
+        if not self.running() or self.snapshot is None:
+            raise ConfigError("flight", "nothing is flying: start a formation first")
+
+    def set_shape(self, spec: dict, altitude: float | None) -> None:
+        self._require_flight()
+        n = len(self.snapshot.positions)  # type: ignore[union-attr]
+        shape, alt = self.check(spec, altitude, n)
+        moving, glide = gliding(shape, spec_center(spec, alt))
+        self.glide = glide
+        self._accept(spec, moving, alt)
+        self._pending = (moving, alt)
+        self.message = f"new shape: {spec['type']}"
+
+    def move(self, center: list[float] | None, scale: float | None) -> None:
+        self._require_flight()
+        with self.lock:
+            spec, alt, glide = self.spec, self.altitude, self.glide
+        assert spec is not None and glide is not None
+        c_target, s_target = glide.targets()
+        c_new = c_target.copy()
+        if center is not None:
+            c_new[: len(center)] = center
+        s_new = s_target if scale is None else float(scale)
+        n = len(self.snapshot.positions)  # type: ignore[union-attr]
+        self.check(_moved_spec(spec, c_new, s_new), alt, n)  # where the glide ends must be allowed
+        glide.retarget(self.snapshot.t, c_new, s_new)  # type: ignore[union-attr]
+        self.message = "gliding to centre " + ", ".join(f"{v:.2f}" for v in c_new[:2]) + f", size × {s_new:.2f}"
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+
+# -- a running Zenoh swarm -------------------------------------------------------------------------------
+class SwarmFormation(LiveFormation):
+    """A swarm started by ``rotorswarm swarm up``: commands out, the world's sensor messages in."""
+
+    kind = "swarm"
+
+    def __init__(self, cfg: SwarmConfig, frame_hz: float = 30.0) -> None:
+        from rotorswarm.swarm.messages import Kind, MessageError, decode, split_sensor
+        from rotorswarm.swarm.operator import Operator
+        from rotorswarm.swarm.transport import key
+
+        super().__init__(cfg.geofence, cfg.min_separation, cfg.n)
+        self.cfg = cfg
+        self.frame_hz = frame_hz
+        self.operator = Operator(cfg)
+        self.seq = int(time.time()) % 1_000_000  # later than any earlier operator's commands
+        self.positions = np.full((cfg.n, 3), np.nan)
+        self.heard = np.full(cfg.n, -np.inf)
+        self.t = 0.0
+        shape, _ = shape_from_spec(cfg.shape, altitude=cfg.altitude)
+        self._accept(cfg.shape, shape, cfg.altitude if is_planar(shape) else None)
+        self._last_move = 0.0
+        self._base = cfg.shape  # what the operator last set; moves are relative to it
+
+        def on_sensor(sample) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes())
+            except MessageError:
+                return
+            if msg.kind != Kind.SENSOR or not 0 <= msg.sender < cfg.n:
+                return
+            self.positions[msg.sender] = split_sensor(msg.body)[0]
+            self.heard[msg.sender] = time.monotonic()
+            self.t = max(self.t, msg.stamp)
+
+        self._sub = self.operator.session.declare_subscriber(key(cfg.name, "sensor", "*"), on_sensor)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._frames, name="swarm-frames", daemon=True)
+        self._thread.start()
+
+    def _frames(self) -> None:
+        while not self._stop.wait(1.0 / self.frame_hz):
+            now = time.monotonic()
+            live = np.isfinite(self.positions).all(axis=1) & (now - self.heard < 1.0)
+            if not live.any():
+                continue
+            status = []
+            for i in range(self.cfg.n):
+                rep = self.operator.status.get(f"agent/{i}", {})
+                status.append(rep.get("mode", "unknown") if live[i] else "silent")
+            self._snap(self.t, self.positions[live].copy(), [s for s, ok in zip(status, live) if ok])
+
+    def running(self) -> bool:
+        return self.snapshot is not None and time.monotonic() - float(np.max(self.heard)) < 1.0
+
+    def _send(self, spec: dict, altitude: float | None) -> None:
+        shape, alt = self.check(spec, altitude, self.cfg.n)
+        self.seq += 1
+        self.operator.send(shape_command(self.seq, spec, alt))
+        self._accept(spec, shape, alt)
+
+    def start(self, spec: dict, n: int, altitude: float | None) -> None:
+        if n != self.cfg.n:
+            raise ConfigError("n", f"the running swarm has {self.cfg.n} UAVs, not {n}")
+        self._send(spec, altitude)
+        self._base = spec
+        self.message = f"sent the shape to {self.cfg.n} agents"
+
+    def set_shape(self, spec: dict, altitude: float | None) -> None:
+        self._send(spec, altitude)
+        self._base = spec
+        self.message = f"new shape sent: {spec['type']}"
+
+    def move(self, center: list[float] | None, scale: float | None) -> None:
+        # The swarm's command schema has no gliding target, so the shape is sent where the operator holds
+        # it, at most 5 times a second (each command is a small step of the shape).
+        now = time.monotonic()
+        if now - self._last_move < 0.2:
+            return
+        self._last_move = now
+        with self.lock:
+            spec, alt = self._base, self.altitude
+        c = spec_center(spec, alt)
+        if center is not None:
+            c[: len(center)] = center
+        self._send(_moved_spec(spec, c, 1.0 if scale is None else float(scale)), alt)
+
+    def stop(self) -> None:
+        self.seq += 1
+        self.operator.send(json.dumps({"v": 1, "seq": self.seq, "type": "land"}), check=False)
+        self.message = "landing"
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.operator.close()
