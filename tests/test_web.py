@@ -22,7 +22,7 @@ def circle_stroke(c=(0.0, 0.0), r=1.0, k=60, close=True):
 
 @pytest.fixture
 def client():
-    live = SimFormation(speed=20.0, realistic=False)
+    live = SimFormation(speed=5.0, realistic=False)
     with TestClient(create_app(live)) as c:
         yield c, live
     live.close()
@@ -157,9 +157,16 @@ def test_start_converge_glide_switch_and_stop_through_the_api(client):
     # Time-varying: glide the circle 1 m along x; the formation follows it and converges there.
     assert c.post("/api/move", json={"center": [1.0, 0.0]}).status_code == 200
     t0 = s["t"]
-    s = wait(lambda s: s["t"] > t0 + 0.6)
-    ring = np.array(s["outline"])
-    assert 0.05 < ring[:, 0].mean() < 1.0  # on its way, not jumped (0.5 m/s)
+    track = []  # (t, the shape's centre x) of every snapshot while the circle glides 1 m
+    while not track or track[-1][1] < 1.0 - 1e-6:
+        s = c.get("/api/state").json()
+        if not track or s["t"] > track[-1][0]:
+            track.append((s["t"], np.array(s["outline"])[:, 0].mean()))
+        assert s["t"] < t0 + 10, "the glide did not arrive"
+        time.sleep(0.01)
+    tk, xk = np.array(track).T
+    assert ((0.05 < xk) & (xk < 0.95)).sum() >= 2  # seen on its way: it glides, it does not jump …
+    assert (np.diff(xk) / np.diff(tk)).max() <= 0.5 + 0.02  # … at no more than 0.5 m/s
     s = wait(lambda s: s["t"] > t0 + 4 and s["converged"])
     assert np.allclose(np.array(s["positions"])[:, :2].mean(axis=0), [1.0, 0.0], atol=0.05)
     # A shape outside the flight area is refused in flight too, and the formation keeps flying.
