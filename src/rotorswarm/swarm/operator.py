@@ -21,7 +21,7 @@ from typing import Any
 
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.shapes import Shape
-from rotorswarm.swarm.config import SwarmConfig, is_planar, shape_from_spec
+from rotorswarm.swarm.config import Geofence, SwarmConfig, is_planar, shape_from_spec
 
 COMMAND_VERSION = 1
 
@@ -59,23 +59,34 @@ def parse_command(data: bytes | str | dict, cfg: SwarmConfig) -> OperatorCommand
         return OperatorCommand(seq, "land")
     if kind != "shape":
         raise ConfigError("command.type", f"must be 'shape' or 'land', got {kind!r}")
-    altitude = data.get("altitude", cfg.altitude)
+    shape, altitude = check_shape(
+        data.get("shape"), data.get("altitude", cfg.altitude), cfg.geofence, cfg.min_separation, cfg.n
+    )
+    return OperatorCommand(seq, "shape", shape, altitude, data["shape"])
+
+
+def check_shape(
+    spec: Any, altitude: Any, geofence: Geofence, min_separation: float, n: int, where: str = "command"
+) -> tuple[Shape, float | None]:
+    """A shape for ``n`` agents: well formed, inside the geofence, holding them at ``min_separation``.
+    Returns the shape and the altitude a 2D shape flies at (None for 3D); raises ConfigError naming the
+    field. Every agent checks operator commands with it, and so does the web page's server."""
     if altitude is not None and (
         not isinstance(altitude, (int, float)) or isinstance(altitude, bool) or not math.isfinite(altitude)
     ):
-        raise ConfigError("command.altitude", f"must be a number, got {altitude!r}")
-    shape, box = shape_from_spec(data.get("shape"), "command.shape", altitude)
+        raise ConfigError(f"{where}.altitude", f"must be a number, got {altitude!r}")
+    shape, box = shape_from_spec(spec, f"{where}.shape", altitude)
     planar = is_planar(shape)
     if planar and altitude is None:
-        raise ConfigError("command.altitude", "a 2D shape needs an altitude")
-    cfg.geofence.check(box, altitude if planar else None, "command.shape")
-    if cfg.min_separation > 0:
-        cap = shape.capacity(cfg.min_separation)
-        if cap < cfg.n:
+        raise ConfigError(f"{where}.altitude", "a 2D shape needs an altitude")
+    geofence.check(box, altitude if planar else None, f"{where}.shape")
+    if min_separation > 0:
+        cap = shape.capacity(min_separation)
+        if cap < n:
             raise ConfigError(
-                "command.shape", f"holds {cap} agents at {cfg.min_separation} m separation, the swarm has {cfg.n}"
+                f"{where}.shape", f"holds {cap} agents at {min_separation} m separation, the swarm has {n}"
             )
-    return OperatorCommand(seq, "shape", shape, float(altitude) if planar else None, data["shape"])
+    return shape, float(altitude) if planar else None
 
 
 def shape_command(seq: int, spec: dict, altitude: float | None = None) -> dict[str, Any]:

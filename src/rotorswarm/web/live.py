@@ -29,7 +29,7 @@ from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order, sphere_balance_error
 from rotorswarm.formation.shapes import Circle, ClosedCurve, MovingShape, Shape, Sphere
 from rotorswarm.swarm.config import Geofence, SwarmConfig, is_planar, shape_from_spec
-from rotorswarm.swarm.operator import parse_command, shape_command
+from rotorswarm.swarm.operator import check_shape, shape_command
 
 CONVERGED_SHAPE_M = 0.05  # the formation's convergence test of [formation]: shape error < 5 cm …
 CONVERGED_BALANCE = 0.03  # … and balance error < 3 %
@@ -170,21 +170,7 @@ class LiveFormation:
     # -- checks ------------------------------------------------------------------------------------------
     def check(self, spec: Any, altitude: Any, n: int) -> tuple[Shape, float | None]:
         """The shape of a request, or ConfigError naming the field (as an agent would refuse the command)."""
-        probe = SwarmConfig(
-            n=max(n, 2),
-            shape={"type": "circle", "center": [0, 0], "radius": 1},
-            altitude=1.0,
-            start=np.zeros((max(n, 2), 3)).tolist(),
-            geofence=self.area,
-            min_separation=self.min_separation,
-            base_port=1024,
-        )
-        cmd = {"v": 1, "seq": 0, "type": "shape", "shape": spec}
-        if altitude is not None:
-            cmd["altitude"] = altitude
-        parsed = parse_command(cmd, probe)
-        assert parsed.shape is not None
-        return parsed.shape, parsed.altitude
+        return check_shape(spec, 1.0 if altitude is None else altitude, self.area, self.min_separation, max(n, 2))
 
     # -- snapshots ------------------------------------------------------------------------------------------
     def _snap(self, t: float, x: np.ndarray, status: list[str]) -> None:
@@ -331,7 +317,6 @@ class SimFormation(LiveFormation):
         self._pending: tuple[Shape, float | None] | None = None
         self.glide: Glide | None = None
         self.sim: Any = None
-        self.realtime_factor = float("nan")
         self.error: str | None = None
 
     def running(self) -> bool:
@@ -397,7 +382,6 @@ class SimFormation(LiveFormation):
         self._thread.start()
 
     def _run(self) -> None:
-        wall0 = time.monotonic()
         try:
             self.sim.run(self.duration)
             self.message = "flight ended"
@@ -406,9 +390,6 @@ class SimFormation(LiveFormation):
         except Exception as e:  # shown on the page rather than lost in a thread
             self.error = f"{type(e).__name__}: {e}"
             self.message = f"simulation failed: {self.error}"
-        snap = self.snapshot
-        if snap is not None:
-            self.realtime_factor = snap.t / max(time.monotonic() - wall0, 1e-9)
 
     def _require_flight(self) -> None:
         if not self.running() or self.snapshot is None:
