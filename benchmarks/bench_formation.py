@@ -1,10 +1,11 @@
 """Formation law speed (issue [formation], partial).
 
 1. The balancing law (5.4) with the cycle graph for 10,000 agents on a closed curve given as 200 points
-   (nearest-segment search with a k-d tree): time per step of the whole swarm.
+   (exact closest-point search over blocks of segments): time per step of the whole swarm, for agents
+   scattered in a 50 m cube ("far", the start of a formation) and near the curve ("near").
 2. The complete graph on a sphere for 1,000 agents (all pairs, numpy): time per step.
 3. The whole-swarm simulation (1 kHz physics, capture and IMU, per-UAV velocity-mode MPC at 50 Hz,
-   attitude control and observer at 100 Hz, the law with collision avoidance) of 100 and 1,000
+   attitude control and observer at 100 Hz, the law with the collision-avoidance filter) of 100 and 1,000
    hexarotors on a circle: real-time factor.
 Baseline in the same run: 100 agents, to show the scaling.
 

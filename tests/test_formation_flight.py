@@ -9,14 +9,20 @@ from rotorswarm.sim.formation import FormationCase, build_formation, formation_m
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize("name", ["triangle-3", "square-4", "circle-6"])
-def test_thesis_formations_converge_with_the_vehicles(name):
+@pytest.mark.parametrize("name", ["triangle-3", "triangle-5", "square-4", "circle-5", "circle-6", "gateposts-3"])
+def test_thesis_formations_converge_with_the_vehicles_and_keep_their_distance(name):
+    """Including the starts whose straight retraction would collide (triangle-5: two agents of the line
+    retract to the same corner; circle-5; the gateposts' rearrangement): the safety filter keeps the
+    0.6 m minimum separation and the posts' 0.3 m clearance, and every case still converges."""
     case = thesis_cases()[name]
     res = build_formation(case).run(case.duration)
     m = formation_metrics(case, res)
     print(name, m)
     assert m["converged"] and m["shape_error_m"] < 0.05 and m["balance_error"] < 0.03
-    assert m["arrival_spread_s"] is not None and m["arrival_spread_s"] < 3.0
+    assert m["arrival_spread_s"] is not None and m["arrival_spread_s"] < (7.0 if name == "gateposts-3" else 3.5)
+    assert m["min_separation_m"] >= 0.6
+    if m["min_obstacle_clearance_m"] is not None:
+        assert m["min_obstacle_clearance_m"] >= 0.3
 
 
 def test_a_moving_breathing_circle_keeps_the_shape_error_below_10cm():

@@ -22,10 +22,12 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
-from scipy.spatial import cKDTree
 
 from rotorswarm.errors import ConfigError
+
+_BLOCK = 8  # consecutive segments per bounding ball in the closest-point search
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -56,7 +58,6 @@ class ClosedCurve(Shape):
     """A closed curve through ``points`` (M × 2 or M × 3, not repeating the first point at the end)."""
 
     points: np.ndarray
-    samples_per_m: float = 5.0  # k-d tree samples; the exact closest point is then found on the segments
     _seg: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -84,12 +85,18 @@ class ClosedCurve(Shape):
         self._s0 = np.concatenate([[0.0], np.cumsum(lens)[:-1]])
         self.length = float(lens.sum())
         self._tan = seg / lens[:, None]
-        # Dense samples for a fast nearest-segment search (a k-d tree), refined exactly on the segments.
-        n = max(int(self.length * self.samples_per_m), 4 * len(p))
-        s = np.linspace(0.0, self.length, n, endpoint=False)
-        self._samples = self.point_at(s)
-        self._sample_seg = np.searchsorted(self._s0, s, side="right") - 1
-        self._tree = cKDTree(self._samples)
+        # Bounding balls of blocks of consecutive segments for the exact closest-point search: a ball
+        # around a block's vertices holds its segments, so ‖x − c‖ − ρ bounds their distance from below.
+        starts = np.arange(0, len(p), _BLOCK)
+        ends = np.minimum(starts + _BLOCK, len(p))
+        ends_pt = np.roll(p, -1, axis=0)
+        self._block_c = np.empty((len(starts), 3))
+        self._block_r = np.empty(len(starts))
+        for b, (i, j) in enumerate(zip(starts, ends, strict=True)):
+            v = np.vstack([p[i:j], ends_pt[i:j]])
+            c = 0.5 * (v.min(axis=0) + v.max(axis=0))
+            self._block_c[b] = c
+            self._block_r[b] = np.linalg.norm(v - c, axis=1).max()
 
     def point_at(self, s: np.ndarray) -> np.ndarray:
         s = np.mod(np.asarray(s, float), self.length)
@@ -107,24 +114,17 @@ class ClosedCurve(Shape):
         return r, s
 
     def project_segment(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Closest point, its arc length and the index of its segment (exact: the nearest dense sample's
-        segment and both neighbours are tried)."""
+        """Closest point, its arc length and the index of its segment: exact, by a search over blocks of
+        segments that skips every block whose bounding ball is farther than the best point found."""
         x = np.asarray(x, float)
         if x.shape[-1] == 2:
             x = np.column_stack([x, np.zeros(len(x))])
-        _, idx = self._tree.query(x)
-        k0 = self._sample_seg[idx]
-        m = len(self._len)
-        K = np.stack([(k0 - 1) % m, k0, (k0 + 1) % m])  # (3, N) candidate segments
-        rel = x[None] - self._p0[K]
-        t = np.clip(np.einsum("cij,cij->ci", rel, self._tan[K]), 0.0, self._len[K])
-        off = rel - self._tan[K] * t[..., None]
-        best = np.argmin(np.einsum("cij,cij->ci", off, off), axis=0)
-        cols = np.arange(len(x))
-        k = K[best, cols]
-        tb = t[best, cols]
-        r = self._p0[k] + self._tan[k] * tb[:, None]
-        return r, np.mod(self._s0[k] + tb, self.length), k
+        x = np.ascontiguousarray(x.reshape(-1, 3))
+        k = np.empty(len(x), np.int64)
+        t = np.empty(len(x))
+        _closest_segments(x, self._p0, self._tan, self._len, self._block_c, self._block_r, _BLOCK, k, t)
+        r = self._p0[k] + self._tan[k] * t[:, None]
+        return r, np.mod(self._s0[k] + t, self.length), k
 
     def retract(self, x: np.ndarray) -> np.ndarray:
         return self.project(x)[0]
@@ -149,6 +149,63 @@ class ClosedCurve(Shape):
 
     def capacity(self, separation: float) -> int:
         return math.floor(self.length / separation + 1e-9)
+
+
+@nb.njit(cache=True)
+def _closest_segments(x, p0, tan, length, block_c, block_r, block, k_out, t_out):  # pragma: no cover
+    """For each point the segment (k) and the arc length along it (t) of the closest point on a polyline.
+
+    The block with the nearest ball is searched first; any other block only if its ball could hold a
+    point closer than the best so far (exact, and about one block's work for a point near the curve)."""
+    nb_ = block_c.shape[0]
+    m = p0.shape[0]
+    lb = np.empty(nb_)
+    for i in range(x.shape[0]):
+        for b in range(nb_):
+            dx = x[i, 0] - block_c[b, 0]
+            dy = x[i, 1] - block_c[b, 1]
+            dz = x[i, 2] - block_c[b, 2]
+            g = np.sqrt(dx * dx + dy * dy + dz * dz) - block_r[b]
+            lb[b] = g * g if g > 0.0 else 0.0
+        first = 0
+        for b in range(1, nb_):
+            if lb[b] < lb[first]:
+                first = b
+        best = np.inf
+        bk = 0
+        bt = 0.0
+        for q in range(-1, nb_):
+            b = first if q < 0 else q
+            if (q >= 0 and b == first) or lb[b] >= best:
+                continue
+            for j in range(b * block, min(b * block + block, m)):
+                rx = x[i, 0] - p0[j, 0]
+                ry = x[i, 1] - p0[j, 1]
+                rz = x[i, 2] - p0[j, 2]
+                tj = rx * tan[j, 0] + ry * tan[j, 1] + rz * tan[j, 2]
+                tj = min(max(tj, 0.0), length[j])
+                ox = rx - tan[j, 0] * tj
+                oy = ry - tan[j, 1] * tj
+                oz = rz - tan[j, 2] * tj
+                dd = ox * ox + oy * oy + oz * oz
+                if dd < best:
+                    best = dd
+                    bk = j
+                    bt = tj
+        k_out[i] = bk
+        t_out[i] = bt
+
+
+def compile_kernels() -> None:
+    """Compile (or load from numba's cache) the closest-point search now, not at the first switch to a
+    curve in flight, where a control step that stalls for the compilation would upset the vehicle."""
+    x = np.zeros((1, 3))
+    p0 = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    tan = np.roll(p0, -1, axis=0) - p0
+    ln = np.linalg.norm(tan, axis=1)
+    _closest_segments(
+        x, p0, tan / ln[:, None], ln, np.zeros((1, 3)), np.ones(1), _BLOCK, np.empty(1, np.int64), np.empty(1)
+    )
 
 
 class Circle(ClosedCurve):

@@ -22,8 +22,9 @@ from rotorswarm.control.base import Command, Controller, Reference, StateEstimat
 from rotorswarm.control.mpc import AxisMPC, BlockMPC, MPCLimits, acceleration_to_command
 from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.balancing import cycle_neighbours, cycle_order, separation_velocity, swarm_velocity
-from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape
+from rotorswarm.formation.avoidance import Separation, safe_velocity
+from rotorswarm.formation.balancing import cycle_neighbours, cycle_order, swarm_velocity
+from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, compile_kernels
 
 FORMATION_VELOCITY = (1.5, 1.5, 1.0)  # m/s, the velocity box of the formation MPC (5.17)
 
@@ -53,9 +54,11 @@ class FormationController(Controller):
     k_force: float = 5.0
     k_torque: float = 10.0
     observer: bool = True
-    min_separation: float = 0.6  # m; collision avoidance below it (beyond the thesis); 0 turns it off
-    vertical_separation: float = 0.0  # m; for 3D shapes, push stacked agents apart (downwash)
+    min_separation: float = 0.6  # m; the safety filter keeps agents this far apart (0 turns it off)
+    vertical_separation: float = 0.0  # m; between stacked agents (downwash); 0 means min_separation
     obstacles: object | None = None  # an ObstacleMap to keep away from (e.g. the gateposts)
+    obstacle_clearance: float = 0.3  # m, from the obstacles' surfaces
+    separation_rate: float = 1.5  # 1/s, γ of the barrier functions (formation/avoidance.py)
     schedule: tuple = ()  # ((t_s, shape, altitude), ...): switch the target shape in flight
     name: ClassVar[str] = "formation"
 
@@ -75,6 +78,7 @@ class FormationController(Controller):
             b = sh.shape if isinstance(sh, MovingShape) else sh
             if isinstance(b, ClosedCurve) and sh_alt is None and self.altitude is None:
                 raise ConfigError("formation.schedule", "a 2D shape in the schedule needs an altitude")
+        compile_kernels()  # any shape may be switched to in flight
         if self.planar and self.altitude is None:
             raise ConfigError("formation.altitude", "a 2D shape needs the altitude to fly it at")
         if self.min_separation > 0:
@@ -84,6 +88,11 @@ class FormationController(Controller):
                     "formation.n",
                     f"{self.n} agents do not fit on the shape at {self.min_separation} m separation (it holds {cap})",
                 )
+        self._sep = None
+        if self.min_separation > 0 or self.obstacles is not None:
+            self._sep = Separation(
+                max(self.min_separation, 0.0), self.vertical_separation, self.obstacle_clearance, self.separation_rate
+            )
         g = self.model.gravity
         L = self.limits
         bounds = (
@@ -108,6 +117,7 @@ class FormationController(Controller):
         self._acc = np.zeros((self.n, 3))
         self.neighbours: np.ndarray | None = None
         self.failures = 0
+        self.avoidance = {"filtered": 0, "slack": 0, "failed": 0}  # agent-steps the safety filter changed
         self.v_des = np.zeros((self.n, 3))
         self._est: StateEstimate | None = None
         if self.obs is not None:
@@ -130,12 +140,14 @@ class FormationController(Controller):
             return swarm_velocity(shape, x, self.neighbours, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
         return swarm_velocity(shape, x, None, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
 
-    def _avoidance(self, x: np.ndarray) -> np.ndarray:
-        if self.min_separation <= 0 and self.obstacles is None:
-            return np.zeros_like(x)
-        return separation_velocity(
-            x, max(self.min_separation, 0.3), vertical_m=self.vertical_separation, obstacles=self.obstacles
-        )
+    def _safe(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The law's velocities through the collision-avoidance filter (formation/avoidance.py)."""
+        if self._sep is None:
+            return v
+        v, counts = safe_velocity(x, v, self._sep, self.obstacles)
+        for k, c in counts.items():
+            self.avoidance[k] += c
+        return v
 
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
         self._est = est
@@ -149,7 +161,7 @@ class FormationController(Controller):
             bF, bT = self.obs.update(t, est)
         if self._tick % self._every == 0:
             x = est.position
-            self.v_des = self._law(t, x) + self._avoidance(x)
+            self.v_des = self._safe(x, self._law(t, x))
             target = np.stack([np.zeros((self.n, 3)), self.v_des], axis=2)  # (N, 3, [p, v])
             if self.planar:
                 target[:, 2, 0] = self.altitude

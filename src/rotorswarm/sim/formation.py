@@ -118,6 +118,12 @@ def formation_metrics(
     d_all = np.linalg.norm(P[:, :, None, :] - P[:, None, :, :], axis=3)
     iu = np.triu_indices(n, 1)
     min_sep = float(d_all[:, iu[0], iu[1]].min())
+    # The balance is a property of the formation, not of one instant: the vehicles' hover jitter (about
+    # 1 cm with the simulated IMU noise) moves the instantaneous figure by up to ±2 % on a sphere, whose
+    # gradient measure is the most sensitive. So the balance is its mean over the last second; the
+    # instantaneous peak is reported beside it.
+    bal_inst = bal
+    bal = _trailing_mean(t, bal, 1.0)
     ok = (shape_err < shape_tol) & (bal < balance_tol)
     # Converged at the first time from which both errors stay within tolerance.
     conv_idx = None
@@ -140,10 +146,19 @@ def formation_metrics(
         "time_s": float(t[conv_idx]) if conv_idx is not None else None,
         "shape_error_m": float(shape_err[last].max()),
         "balance_error": float(bal[last].max()),
+        "balance_error_peak": float(bal_inst[last].max()),
         "min_separation_m": min_sep,
         "arrival_times_s": arrivals,
         "arrival_spread_s": float(max(arr) - min(arr)) if len(arr) == n else None,
     }
+
+
+def _trailing_mean(t: np.ndarray, y: np.ndarray, window_s: float) -> np.ndarray:
+    """The mean of ``y`` over the ``window_s`` seconds up to each sample (fewer at the start)."""
+    c = np.concatenate([[0.0], np.cumsum(y)])
+    lo = np.searchsorted(t, t - window_s, side="left")
+    idx = np.arange(len(t))
+    return (c[idx + 1] - c[lo]) / (idx + 1 - lo)
 
 
 def _gate_center(t: float) -> np.ndarray:

@@ -38,6 +38,7 @@ import numpy as np
 
 from rotorswarm.control.base import Reference, StateEstimate
 from rotorswarm.errors import ConfigError
+from rotorswarm.formation.avoidance import safe_velocity
 from rotorswarm.formation.balancing import agent_velocity
 from rotorswarm.formation.shapes import MovingShape
 from rotorswarm.formation.stack import FormationController, formation_limits
@@ -63,10 +64,13 @@ class OnboardFormation(FormationController):
         v = agent_velocity(shape, x[0], self.neighbour_positions, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
         return v[None, :]
 
-    def _avoidance(self, x: np.ndarray) -> np.ndarray:
-        if not len(self.nearby):
-            return np.zeros_like(x)
-        return super()._avoidance(np.vstack([x, self.nearby]))[:1]
+    def _safe(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        if self._sep is None or (not len(self.nearby) and self.obstacles is None):
+            return v
+        v, counts = safe_velocity(np.vstack([x, self.nearby]), v, self._sep, self.obstacles, agents=np.array([0]))
+        for k, c in counts.items():
+            self.avoidance[k] += c
+        return v
 
 
 def case_of(cfg: SwarmConfig):
