@@ -3,10 +3,13 @@
 1. Linear MPC (4.4): solve time of the block QP (3 axes × 12 accelerations, DAQP) over the closed-loop
    solves of the Table 4.1 square, for nominal, tube and robust MPC; p50 and p99.
 2. Obstacle NMPC (4.26)–(4.30) with i_N = 5 slots: every problem met in closed loop in scenarios 1 and 3
-   (flown with the fast path) is solved again by IPOPT from the same initial guess (the shifted previous
-   plan). The NLP is non-convex (left or right of an obstacle), so the comparison is between the
-   solvers, not between two different homotopy classes. Reported: p50/p99 of both, the speed-up, failed solves, and the largest
-   relative difference of the optimal costs.
+   (flown with the fast path) is solved again by IPOPT, timed as it runs in closed loop (primal warm start
+   from the shifted previous plan and the previous solve's multipliers). The optimum is compared with
+   IPOPT given exactly what the SQP gets, the same primal start without multipliers: the NLP is
+   non-convex (inside a keep-out disc with the slack active there are several local optima), and the
+   multipliers alone can steer IPOPT to another one, so the comparison is between the solvers from the
+   same start. The gap to the closed-loop IPOPT is reported as well. Reported: p50/p99 of both, the
+   speed-up, failed solves, the relative differences of the optimal costs.
 
 Run: ``python benchmarks/bench_mpc.py`` (or ``make bench``).
 """
@@ -34,6 +37,13 @@ def linear_mpc() -> dict:
             "failed": sim.controller.failures,
         }
     return out
+
+
+def cost_at(nmpc, r, xi0: np.ndarray, tgt: np.ndarray) -> float:
+    """The NLP's cost at a solution, its slack ε taken at the bound ε ≥ 0 where a solver returns it a hair
+    below: IPOPT relaxes bounds by 1e-8 (``bound_relax_factor``), which with the slack's weight of 1e5
+    would credit it up to 1e-3 of cost it did not earn."""
+    return nmpc.cost(r.accel, max(r.eps, 0.0), xi0, tgt)
 
 
 def obstacle_nmpc() -> dict:
@@ -65,8 +75,9 @@ def obstacle_nmpc() -> dict:
 
         ctrl.nmpc.solve_sqp = record
         sim.run(f.duration)
-    nmpc = ex.build(
-        ex.Flight(
+
+    def fresh_nmpc():
+        flight = ex.Flight(
             "obstacle-mpc",
             "goal",
             0,
@@ -78,18 +89,23 @@ def obstacle_nmpc() -> dict:
             obstacles=maps["1"],
             controller_params=dict(ex.OBSTACLE_WEIGHTS),
         )
-    ).controller.nmpc
-    ipopt_times, rel, fails_i, fails_s = [], [], 0, 0
+        return ex.build(flight).controller.nmpc
+
+    nmpc, ref = fresh_nmpc(), fresh_nmpc()  # closed-loop IPOPT (carries multipliers) and the reference
+    ipopt_times, rel, rel_seq, fails_i, fails_s = [], [], [], 0, 0
     for xi0, tgt, sel, warm, rs in problems:
+        # Timed: IPOPT as it runs in closed loop, warm-started with the previous solve's multipliers too.
         ri = nmpc.solve_ipopt(xi0, tgt, sel, warm)
         ipopt_times.append(ri.seconds)
-        fails_i += not ri.ok
+        # The reference for the optimum: IPOPT given what the SQP gets, the same primal warm start only.
+        rr = ref.solve_ipopt(xi0, tgt, sel, warm, use_duals=False)
+        fails_i += not (ri.ok and rr.ok)
         fails_s += not rs.ok
-        if ri.ok and rs.ok:
-            ci = nmpc.cost(ri.accel, ri.eps, xi0, tgt)
-            cs = nmpc.cost(rs.accel, rs.eps, xi0, tgt)
-            rel.append((cs - ci) / max(1.0, abs(ci)))
-    rel = np.array(rel)
+        if ri.ok and rr.ok and rs.ok:
+            cs, cr, ci = (cost_at(nmpc, r, xi0, tgt) for r in (rs, rr, ri))
+            rel.append((cs - cr) / max(1.0, abs(cr)))
+            rel_seq.append((cs - ci) / max(1.0, abs(ci)))
+    rel, rel_seq = np.array(rel), np.array(rel_seq)
     return {
         "solves": len(problems),
         "ipopt_ms_p50": 1e3 * pct(ipopt_times, 50),
@@ -102,6 +118,13 @@ def obstacle_nmpc() -> dict:
         "max_rel_cost_gap_sqp_minus_ipopt": float(rel.max()),
         "min_rel_cost_gap": float(rel.min()),
         "share_within_1e-3": float(np.mean(np.abs(rel) <= 1e-3)),
+        # Against IPOPT warm-started with multipliers as well: a different local optimum at times.
+        "closed_loop_ipopt": {
+            "max_rel_cost_gap": float(rel_seq.max()),
+            "min_rel_cost_gap": float(rel_seq.min()),
+            "share_within_1e-3": float(np.mean(np.abs(rel_seq) <= 1e-3)),
+            "outside_1e-3": int(np.sum(np.abs(rel_seq) > 1e-3)),
+        },
     }
 
 
@@ -119,7 +142,12 @@ def main() -> dict:
         f"p99 {o['ipopt_ms_p99']:.2f} ms; SQP+DAQP p50 {o['sqp_ms_p50']:.2f} ms, p99 {o['sqp_ms_p99']:.2f} ms "
         f"({o['speedup_p50']:.1f}x); failed: IPOPT {o['failed_ipopt']}, SQP {o['failed_sqp']}; cost gap "
         f"(SQP − IPOPT)/max(1, |IPOPT|) in [{o['min_rel_cost_gap']:.1e}, {o['max_rel_cost_gap_sqp_minus_ipopt']:.1e}],"
-        f" {100 * o['share_within_1e-3']:.1f} % within 1e-3"
+        f" {100 * o['share_within_1e-3']:.1f} % within 1e-3 of IPOPT from the same start"
+    )
+    c = o["closed_loop_ipopt"]
+    print(
+        f"  against IPOPT warm-started with the previous multipliers too: gap in [{c['min_rel_cost_gap']:.1e}, "
+        f"{c['max_rel_cost_gap']:.1e}], {c['outside_1e-3']} problems outside 1e-3 (other local optima)"
     )
     save("bench_mpc", out)
     return out

@@ -171,8 +171,16 @@ class ObstacleNMPC:
         self._ipopt = (solver, np.concatenate(lbg), np.concatenate(ubg), lbx, ubx)
 
     def solve_ipopt(
-        self, xi0: np.ndarray, target: np.ndarray, sel: Selection, warm: np.ndarray | None = None
+        self,
+        xi0: np.ndarray,
+        target: np.ndarray,
+        sel: Selection,
+        warm: np.ndarray | None = None,
+        use_duals: bool = True,
     ) -> SolveResult:
+        """IPOPT from the primal warm start ``warm`` and, if ``use_duals``, the previous solve's multipliers
+        (fewer iterations in closed loop; on this nonconvex problem the multipliers can also steer IPOPT
+        to a different local optimum than the same primal start alone)."""
         if self._ipopt is None:
             self._build_ipopt()
         solver, lbg, ubg, lbx, ubx = self._ipopt
@@ -181,7 +189,7 @@ class ObstacleNMPC:
         par = np.concatenate([xi0.ravel(), target.ravel(), sel.around.ravel(order="F"), sel.over])
         x0 = np.concatenate([(np.zeros((self.n, 3)) if warm is None else warm).ravel(order="F"), [0.0, 0.0]])
         kw = {"x0": x0, "p": par, "lbg": lbg, "ubg": ubg, "lbx": lbx, "ubx": ubx}
-        if self._warm is not None and warm is not None:
+        if use_duals and self._warm is not None and warm is not None:
             kw["lam_g0"] = self._warm["lam_g"]
             kw["lam_x0"] = self._warm["lam_x"]
         t0 = time.perf_counter()
