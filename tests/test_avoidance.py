@@ -111,6 +111,14 @@ def test_obstacles_are_kept_at_their_clearance():
     assert posts.clearance(x)[0] >= 0.3 - 0.01
 
 
+def test_unknown_positions_of_others_are_left_out_and_own_nan_is_refused():
+    x = np.array([[0.0, 0, 1], [0.5, 0, 1], [np.nan, 0, 1]])
+    v, counts = safe_velocity(x, np.array([[1.0, 0, 0]]), Separation(0.6), agents=np.array([0]))
+    assert np.isfinite(v).all() and counts["filtered"] == 1 and v[0, 0] < 0.0  # backs away from agent 1
+    with pytest.raises(ConfigError, match="positions"):
+        safe_velocity(x, np.zeros((1, 3)), Separation(0.6), agents=np.array([2]))
+
+
 @pytest.mark.parametrize(
     "kw, field",
     [

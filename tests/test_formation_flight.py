@@ -9,11 +9,14 @@ from rotorswarm.sim.formation import FormationCase, build_formation, formation_m
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize("name", ["triangle-3", "triangle-5", "square-4", "circle-5", "circle-6", "gateposts-3"])
+@pytest.mark.parametrize(
+    "name", ["triangle-3", "triangle-5", "square-4", "circle-3", "circle-5", "circle-6", "gateposts-3", "sphere-5"]
+)
 def test_thesis_formations_converge_with_the_vehicles_and_keep_their_distance(name):
     """Including the starts whose straight retraction would collide (triangle-5: two agents of the line
     retract to the same corner; circle-5; the gateposts' rearrangement): the safety filter keeps the
-    0.6 m minimum separation and the posts' 0.3 m clearance, and every case still converges."""
+    0.6 m minimum separation and the posts' 0.3 m clearance, and every case still converges (on the
+    sphere after its centre and radius last change, at 20 s)."""
     case = thesis_cases()[name]
     res = build_formation(case).run(case.duration)
     m = formation_metrics(case, res)

@@ -115,6 +115,14 @@ def safe_velocity(
     n = len(x)
     agents = np.arange(n) if agents is None else np.asarray(agents, int)
     v_nom = np.asarray(v_nom, float).reshape(len(agents), 3)
+    finite = np.isfinite(x).all(axis=1)
+    if not finite[agents].all() or not np.isfinite(v_nom).all():
+        raise ConfigError("positions", "the agents to filter need finite positions and velocities")
+    if not finite.all():  # others' unknown positions cannot be avoided: leave them out, never a NaN
+        keep = np.flatnonzero(finite)
+        where = np.full(n, -1)
+        where[keep] = np.arange(len(keep))
+        return safe_velocity(x[keep], v_nom, sep, obstacles, where[agents])
     v = v_nom.copy()
     counts = {"filtered": 0, "slack": 0, "failed": 0}
     if not len(agents):
