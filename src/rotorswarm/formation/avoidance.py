@@ -97,6 +97,22 @@ def _obstacle_rows(obstacles, x: np.ndarray, sep: Separation, reach: float) -> t
     return idx, grad, -sep.rate * (c[idx] - sep.obstacle_clearance)
 
 
+def _close_pairs(x: np.ndarray, agents: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Directed pairs (a, j): ``agents[a]`` and another agent j within ``radius`` of it. Few agents (one
+    UAV on board and the ones it hears) by direct distances, a swarm by a k-d tree."""
+    if len(agents) * len(x) <= 4096:
+        d = np.linalg.norm(x[agents][:, None, :] - x[None, :, :], axis=2)
+        d[np.arange(len(agents)), agents] = np.inf
+        return np.nonzero(d < radius)
+    pairs = cKDTree(x).query_pairs(radius, output_type="ndarray")
+    slot = np.full(len(x), -1)
+    slot[agents] = np.arange(len(agents))
+    a = np.concatenate([slot[pairs[:, 0]], slot[pairs[:, 1]]])
+    j = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    keep = a >= 0
+    return a[keep], j[keep]
+
+
 def safe_velocity(
     x: np.ndarray,
     v_nom: np.ndarray,
@@ -129,18 +145,12 @@ def safe_velocity(
         return v, counts
     # A constraint can only bind if ‖v‖ > (γ/2)·h: look no farther than that.
     reach = 2.0 * float(np.linalg.norm(v_nom, axis=1).max()) / sep.rate
-    slot = np.full(n, -1)
-    slot[agents] = np.arange(len(agents))
     owner, G, b = [np.zeros(0, int)], [np.zeros((0, 3))], [np.zeros(0)]
     if sep.distance > 0 and n > 1:
-        pairs = cKDTree(x).query_pairs((sep.distance + reach) / float(sep.scale.min()), output_type="ndarray")
-        if len(pairs):
-            i = np.concatenate([pairs[:, 0], pairs[:, 1]])
-            j = np.concatenate([pairs[:, 1], pairs[:, 0]])
-            keep = slot[i] >= 0
-            i, j = i[keep], j[keep]
-            h, g = barrier(sep, x[i] - x[j])
-            owner.append(slot[i])
+        a, j = _close_pairs(x, agents, (sep.distance + reach) / float(sep.scale.min()))
+        if len(a):
+            h, g = barrier(sep, x[agents[a]] - x[j])
+            owner.append(a)
             G.append(g)
             b.append(-0.5 * sep.rate * h)  # (A.1)
     if obstacles is not None and getattr(obstacles, "shapes", ()):
