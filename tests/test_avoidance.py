@@ -95,6 +95,23 @@ def test_closing_agents_never_come_closer_than_the_separation():
         assert worst >= 0.6 - 0.01  # Euler steps of 10 ms may cross by at most a few mm
 
 
+def test_stacked_agents_are_pushed_out_of_each_others_downwash():
+    """With D_z = 1 m, two agents 0.7 m apart one above the other (h < 0) move apart until they are
+    outside each other's ellipsoid (1 m stacked, 0.6 m side by side), while side by side 0.7 m is
+    already safe."""
+    sep = Separation(0.6, vertical=1.0, rate=2.0)
+    x = np.array([[0.0, 0.0, 1.0], [0.0, 0.05, 1.7]])
+    h0 = barrier(sep, (x[1] - x[0])[None])[0][0]
+    for _ in range(600):
+        v, _ = safe_velocity(x, np.zeros((2, 3)), sep)
+        x = x + 0.01 * v
+    h = barrier(sep, (x[1] - x[0])[None])[0][0]
+    assert h0 < -0.15 and h > -0.002
+    side = np.array([[0.0, 0.0, 1.0], [0.7, 0.0, 1.0]])
+    v, counts = safe_velocity(side, np.zeros((2, 3)), sep)
+    assert counts["filtered"] == 0 and not v.any()
+
+
 def test_a_squeezed_agent_uses_the_slack_and_never_a_nan():
     x = np.array([[0.0, 0, 1], [0.3, 0, 1], [-0.3, 0, 1]])  # agent 0 already too close to both
     out, counts = safe_velocity(x, np.zeros((1, 3)), Separation(0.6), agents=np.array([0]))
