@@ -48,6 +48,8 @@ def test_a_moving_breathing_circle_keeps_the_shape_error_below_10cm():
 
 
 def test_switching_shapes_in_flight_converges_each_time_without_close_calls():
+    """Circle → triangle → sphere → circle with 0.6 m separation and 1 m between stacked vehicles
+    (downwash): each shape converges and no pair ever enters the other's separation ellipsoid."""
     from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order
     from rotorswarm.formation.shapes import Sphere, polygon
 
@@ -58,7 +60,13 @@ def test_switching_shapes_in_flight_converges_each_time_without_close_calls():
     sph = Sphere(np.array([0, 0, 1.8]), 1.2)
     phases = [(circle, 0.0, 12.0), (tri, 12.0, 12.0), (sph, 24.0, 20.0), (circle, 44.0, 12.0)]
     sched = tuple((t0, s, None if s is sph else 1.0) for s, t0, _ in phases[1:])
-    case = FormationCase("switch", circle, start, duration=56.0, extra={"schedule": sched, "min_separation": 0.6})
+    case = FormationCase(
+        "switch",
+        circle,
+        start,
+        duration=56.0,
+        extra={"schedule": sched, "min_separation": 0.6, "vertical_separation": 1.0},
+    )
     res = build_formation(case).run(case.duration)
     t, P = res.log["t"], res.log["position"]
     iu = np.triu_indices(6, 1)
@@ -67,7 +75,9 @@ def test_switching_shapes_in_flight_converges_each_time_without_close_calls():
         x = P[sel[-1]]
         err = float(np.max(np.linalg.norm(shape.retract(x) - x, axis=1)))
         sep = float(np.linalg.norm(P[sel][:, :, None] - P[sel][:, None], axis=3)[:, iu[0], iu[1]].min())
-        print(type(shape).__name__, f"shape error {err:.3f} m, min separation {sep:.2f} m")
-        assert err < 0.05 and sep >= 0.6
+        dx = P[sel][:, :, None] - P[sel][:, None]
+        ell = float(np.linalg.norm(dx * [1.0, 1.0, 0.6], axis=3)[:, iu[0], iu[1]].min())  # ‖EΔ‖, D/D_z = 0.6
+        print(type(shape).__name__, f"shape error {err:.3f} m, min separation {sep:.2f} m, ellipsoid {ell:.2f} m")
+        assert err < 0.05 and sep >= 0.6 and ell >= 0.6 - 0.01
         if shape is not sph:
             assert balance_error(shape, x, cycle_neighbours(cycle_order(shape, x))) < 0.03
