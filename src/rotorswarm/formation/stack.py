@@ -140,11 +140,12 @@ class FormationController(Controller):
             return swarm_velocity(shape, x, self.neighbours, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
         return swarm_velocity(shape, x, None, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
 
-    def _safe(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """The law's velocities through the collision-avoidance filter (formation/avoidance.py)."""
+    def _safe(self, x: np.ndarray, v: np.ndarray, agents: np.ndarray | None = None) -> np.ndarray:
+        """The law's velocities of ``agents`` (default all) through the collision-avoidance filter
+        (formation/avoidance.py), given the positions ``x`` of every agent to keep away from."""
         if self._sep is None:
             return v
-        v, counts = safe_velocity(x, v, self._sep, self.obstacles)
+        v, counts = safe_velocity(x, v, self._sep, self.obstacles, agents)
         for k, c in counts.items():
             self.avoidance[k] += c
         return v

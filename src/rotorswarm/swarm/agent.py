@@ -38,7 +38,6 @@ import numpy as np
 
 from rotorswarm.control.base import Reference, StateEstimate
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.avoidance import safe_velocity
 from rotorswarm.formation.balancing import agent_velocity
 from rotorswarm.formation.shapes import MovingShape
 from rotorswarm.formation.stack import FormationController, formation_limits
@@ -64,13 +63,10 @@ class OnboardFormation(FormationController):
         v = agent_velocity(shape, x[0], self.neighbour_positions, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
         return v[None, :]
 
-    def _safe(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
-        if self._sep is None or (not len(self.nearby) and self.obstacles is None):
+    def _safe(self, x: np.ndarray, v: np.ndarray, agents: np.ndarray | None = None) -> np.ndarray:
+        if not len(self.nearby) and self.obstacles is None:
             return v
-        v, counts = safe_velocity(np.vstack([x, self.nearby]), v, self._sep, self.obstacles, agents=np.array([0]))
-        for k, c in counts.items():
-            self.avoidance[k] += c
-        return v
+        return super()._safe(np.vstack([x, self.nearby]), v, agents=np.array([0]))  # this vehicle only
 
 
 def case_of(cfg: SwarmConfig):
