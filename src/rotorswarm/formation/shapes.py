@@ -151,6 +151,23 @@ class ClosedCurve(Shape):
         return math.floor(self.length / separation + 1e-9)
 
 
+@nb.njit(cache=True, inline="always")
+def _search_block(x, i, p0, tan, length, lo, hi, best, bk, bt):  # pragma: no cover
+    """The closest of segments lo..hi−1 to point x[i] if closer than ``best`` (squared distance)."""
+    for j in range(lo, hi):
+        rx = x[i, 0] - p0[j, 0]
+        ry = x[i, 1] - p0[j, 1]
+        rz = x[i, 2] - p0[j, 2]
+        tj = min(max(rx * tan[j, 0] + ry * tan[j, 1] + rz * tan[j, 2], 0.0), length[j])
+        ox = rx - tan[j, 0] * tj
+        oy = ry - tan[j, 1] * tj
+        oz = rz - tan[j, 2] * tj
+        dd = ox * ox + oy * oy + oz * oz
+        if dd < best:
+            best, bk, bt = dd, j, tj
+    return best, bk, bt
+
+
 @nb.njit(cache=True)
 def _closest_segments(x, p0, tan, length, block_c, block_r, block, k_out, t_out):  # pragma: no cover
     """For each point the segment (k) and the arc length along it (t) of the closest point on a polyline.
@@ -161,37 +178,21 @@ def _closest_segments(x, p0, tan, length, block_c, block_r, block, k_out, t_out)
     m = p0.shape[0]
     lb = np.empty(nb_)
     for i in range(x.shape[0]):
+        first = 0
         for b in range(nb_):
             dx = x[i, 0] - block_c[b, 0]
             dy = x[i, 1] - block_c[b, 1]
             dz = x[i, 2] - block_c[b, 2]
             g = np.sqrt(dx * dx + dy * dy + dz * dz) - block_r[b]
             lb[b] = g * g if g > 0.0 else 0.0
-        first = 0
-        for b in range(1, nb_):
             if lb[b] < lb[first]:
                 first = b
-        best = np.inf
-        bk = 0
-        bt = 0.0
-        for q in range(-1, nb_):
-            b = first if q < 0 else q
-            if (q >= 0 and b == first) or lb[b] >= best:
-                continue
-            for j in range(b * block, min(b * block + block, m)):
-                rx = x[i, 0] - p0[j, 0]
-                ry = x[i, 1] - p0[j, 1]
-                rz = x[i, 2] - p0[j, 2]
-                tj = rx * tan[j, 0] + ry * tan[j, 1] + rz * tan[j, 2]
-                tj = min(max(tj, 0.0), length[j])
-                ox = rx - tan[j, 0] * tj
-                oy = ry - tan[j, 1] * tj
-                oz = rz - tan[j, 2] * tj
-                dd = ox * ox + oy * oy + oz * oz
-                if dd < best:
-                    best = dd
-                    bk = j
-                    bt = tj
+        best, bk, bt = _search_block(
+            x, i, p0, tan, length, first * block, min(first * block + block, m), np.inf, 0, 0.0
+        )
+        for b in range(nb_):
+            if b != first and lb[b] < best:
+                best, bk, bt = _search_block(x, i, p0, tan, length, b * block, min(b * block + block, m), best, bk, bt)
         k_out[i] = bk
         t_out[i] = bt
 
