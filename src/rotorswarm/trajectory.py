@@ -2,17 +2,47 @@
 
 Each trajectory is a callable ``traj(t) -> Reference`` for one vehicle (batch of 1) and reports the
 times at which a new waypoint was given (``switch_times``), which the RMSE windows of the thesis use.
+
+A :class:`Planner` is a trajectory that re-plans online from the vehicle's estimate at its own rate (the
+jerk MPC planner of 3.5, the obstacle NMPC used as a planner of 4.6); the runner calls its ``update``.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from rotorswarm.control.base import Reference
+from rotorswarm.control.base import Reference, StateEstimate
 from rotorswarm.errors import ConfigError
+
+
+@runtime_checkable
+class Trajectory(Protocol):
+    """A reference at any time, and the times at which a new waypoint was given."""
+
+    def __call__(self, t: float) -> Reference: ...
+
+    def switch_times(self) -> list[float]: ...
+
+
+@runtime_checkable
+class Planner(Trajectory, Protocol):
+    """A trajectory re-planned online from the estimate, at ``rate_hz``, towards ``target``.
+
+    ``update`` returns whether the new plan was feasible (a failed solve keeps the last feasible plan);
+    ``stats`` reports the planner's counters (solve times, failures) for the run's summary.
+    """
+
+    rate_hz: float
+
+    def update(self, t: float, est: StateEstimate) -> bool: ...
+
+    def target(self, t: float) -> Reference: ...
+
+    def stats(self) -> dict[str, float | int]: ...
 
 
 def _ref(p, v, a, j, s, yaw=0.0, dyaw=0.0, ddyaw=0.0) -> Reference:

@@ -13,7 +13,9 @@ import numpy as np
 from rotorswarm.control.base import VehicleModel
 from rotorswarm.control.obstacles import Cylinder, ObstacleMap
 from rotorswarm.disturbance.wind import ConstantWind, WindField
-from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order, sphere_balance_error
+from rotorswarm.formation import metrics
+from rotorswarm.formation.case import FormationCase, case_airframe, onboard_model
+from rotorswarm.formation.metrics import BALANCE_TOLERANCE, SHAPE_TOLERANCE_M
 from rotorswarm.formation.shapes import Circle, ClosedCurve, MovingShape, Shape, Sphere, polygon
 from rotorswarm.formation.stack import FormationController
 from rotorswarm.sensing.attitude import ComplementaryFilter
@@ -25,21 +27,6 @@ from rotorswarm.trajectory import Hover
 from rotorswarm.vehicle.airframe import Airframe, load_airframe
 from rotorswarm.vehicle.allocation import Allocator
 from rotorswarm.vehicle.dynamics import Multirotors, PlantParameters, make_state
-
-
-@dataclass
-class FormationCase:
-    name: str
-    shape: Shape
-    start: np.ndarray  # (N, 3)
-    duration: float = 20.0
-    altitude: float | None = 1.0
-    airframe: str = "hexarotor"
-    realistic: bool = True
-    nominal_mass_scale: float = 0.9
-    seed: int = 0
-    rate_hz: float = 100.0  # attitude control and observer; the law and its MPC run at 50 Hz
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def build_formation(case: FormationCase) -> Simulation:
@@ -75,90 +62,20 @@ def formation_parts(
     return plant, ctrl, alloc, est, dist
 
 
-def onboard_model(case: FormationCase, af: Airframe | None = None) -> tuple[VehicleModel, Allocator]:
-    """What each UAV's software believes about its vehicle: the nominal (wrong) mass and inertia, and the
-    allocator built on them."""
-    if af is None:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            af = load_airframe(case.airframe)
-    model = VehicleModel(af.mass * case.nominal_mass_scale, af.inertia * 0.9)
-    return model, Allocator(af.with_mass(model.mass).with_inertia(model.inertia))
-
-
 def formation_metrics(
-    case: FormationCase, res: SimResult, shape_tol: float = 0.05, balance_tol: float = 0.03
+    case: FormationCase, res: SimResult, shape_tol: float = SHAPE_TOLERANCE_M, balance_tol: float = BALANCE_TOLERANCE
 ) -> dict[str, Any]:
+    """The formation metrics of a flown case (:func:`rotorswarm.formation.metrics.formation_metrics`)."""
     log = res.log
-    t = log["t"]
-    P = log["position"]  # (T, N, 3)
-    shape = case.shape
-    n = P.shape[1]
-    shape_err = np.zeros(len(t))
-    bal = np.zeros(len(t))
-    per_agent = np.zeros((len(t), n))
-    planar = isinstance(shape.shape if isinstance(shape, MovingShape) else shape, ClosedCurve)
-    nb = None
-    for k in range(len(t)):
-        s = shape.at(t[k]) if isinstance(shape, MovingShape) else shape
-        x = P[k]
-        d = s.retract(x) - x
-        e = np.linalg.norm(d, axis=1)
-        if planar and case.altitude is not None:
-            # Horizontal distance from the curve and height error from the altitude (not counted twice).
-            e = np.hypot(np.linalg.norm(d[:, :2], axis=1), x[:, 2] - case.altitude)
-        if planar:
-            if nb is None:
-                nb = cycle_neighbours(cycle_order(s, P[0]))
-            bal[k] = balance_error(s, x, nb)
-        else:
-            bal[k] = sphere_balance_error(s, x)
-        shape_err[k] = e.max()
-        per_agent[k] = e
-    d_all = np.linalg.norm(P[:, :, None, :] - P[:, None, :, :], axis=3)
-    iu = np.triu_indices(n, 1)
-    min_sep = float(d_all[:, iu[0], iu[1]].min())
-    # The balance is a property of the formation, not of one instant: the vehicles' hover jitter (about
-    # 1 cm with the simulated IMU noise) moves the instantaneous figure by up to ±2 % on a sphere, whose
-    # gradient measure is the most sensitive. So the balance is its mean over the last second; the
-    # instantaneous peak is reported beside it.
-    bal_inst = bal
-    bal = _trailing_mean(t, bal, 1.0)
-    ok = (shape_err < shape_tol) & (bal < balance_tol)
-    # Converged at the first time from which both errors stay within tolerance.
-    conv_idx = None
-    for k in range(len(t)):
-        if ok[k:].all():
-            conv_idx = k
-            break
-    arrivals = []
-    for i in range(n):
-        inside = per_agent[:, i] < shape_tol
-        idx = next((k for k in range(len(t)) if inside[k:].all()), None)
-        arrivals.append(float(t[idx]) if idx is not None else None)
-    arr = [a for a in arrivals if a is not None]
-    last = t >= t[-1] - 2.0
-    obstacles = case.extra.get("obstacles")
-    clearance = float(obstacles.clearance(P.reshape(-1, 3)).min()) if obstacles is not None else None
-    return {
-        "min_obstacle_clearance_m": clearance,
-        "converged": conv_idx is not None,
-        "time_s": float(t[conv_idx]) if conv_idx is not None else None,
-        "shape_error_m": float(shape_err[last].max()),
-        "balance_error": float(bal[last].max()),
-        "balance_error_peak": float(bal_inst[last].max()),
-        "min_separation_m": min_sep,
-        "arrival_times_s": arrivals,
-        "arrival_spread_s": float(max(arr) - min(arr)) if len(arr) == n else None,
-    }
-
-
-def _trailing_mean(t: np.ndarray, y: np.ndarray, window_s: float) -> np.ndarray:
-    """The mean of ``y`` over the ``window_s`` seconds up to each sample (fewer at the start)."""
-    c = np.concatenate([[0.0], np.cumsum(y)])
-    lo = np.searchsorted(t, t - window_s, side="left")
-    idx = np.arange(len(t))
-    return (c[idx + 1] - c[lo]) / (idx + 1 - lo)
+    return metrics.formation_metrics(
+        log["t"],
+        log["position"],
+        case.shape,
+        case.altitude,
+        obstacles=case.extra.get("obstacles"),
+        shape_tol=shape_tol,
+        balance_tol=balance_tol,
+    )
 
 
 def _gate_center(t: float) -> np.ndarray:

@@ -25,10 +25,11 @@ from rotorswarm.disturbance.wrench import ScheduledWrench
 from rotorswarm.errors import ConfigError
 from rotorswarm.geometry import rotation_to_euler, tilt_angle
 from rotorswarm.sensing.estimator import Estimator, perfect_estimate
+from rotorswarm.sim.clock import Clock, SimulatedClock
+from rotorswarm.trajectory import Planner, Trajectory
 from rotorswarm.vehicle.allocation import Allocator
 from rotorswarm.vehicle.dynamics import Multirotors
 
-Trajectory = Callable[[float], Reference]
 
 
 @dataclass
@@ -86,6 +87,7 @@ class Simulation:
         estimator: Estimator | None = None,
         disturbances: Disturbances | None = None,
         log_rate_hz: float = 100.0,
+        clock: Clock | None = None,
     ) -> None:
         self.plant = plant
         self.controller = controller
@@ -98,6 +100,11 @@ class Simulation:
         self.command = None
         self.estimate: StateEstimate | None = None
         self.reference: Reference | None = None
+        self.clock: Clock = clock or SimulatedClock()
+        # Called with t at each control instant: before the clock is paced and the controller runs (e.g. to
+        # apply an operator's request, or to stop the run by raising), and after the command is out.
+        self.before_control: list[Callable[[float], None]] = []
+        self.after_control: list[Callable[[float], None]] = []
 
     # -- tasks --------------------------------------------------------------------------------
     def _disturb(self, t: float) -> None:
@@ -130,6 +137,14 @@ class Simulation:
         self.estimate, self.reference = est, ref
         return est, ref
 
+    def _control_instant(self, t: float) -> None:
+        for hook in self.before_control:
+            hook(t)
+        self.clock.pace(t)
+        self._control(t)
+        for hook in self.after_control:
+            hook(t)
+
     def _control(self, t: float) -> None:
         est, ref = self._sense(t)
         cmd = self.controller.safe_update(t, est, ref)
@@ -139,7 +154,8 @@ class Simulation:
         self.controller.applied(t, self.allocator.speeds_to_wrench(self.rotor_cmd))
 
     def _plan(self, t: float) -> None:
-        self.trajectory.update(t, self._estimated(t))  # type: ignore[attr-defined]
+        assert isinstance(self.trajectory, Planner)
+        self.trajectory.update(t, self._estimated(t))
 
     # -- run ----------------------------------------------------------------------------------
     def run(self, duration: float, progress: Callable[[float], None] | None = None) -> SimResult:
@@ -153,9 +169,9 @@ class Simulation:
         if self.estimator is not None:
             tasks.append(_Task("mocap", self.estimator.mocap.rate_hz, self._mocap, dt))
             tasks.append(_Task("imu", self.estimator.imu.rate_hz, self._imu, dt))
-        if hasattr(self.trajectory, "update") and hasattr(self.trajectory, "rate_hz"):
-            tasks.append(_Task("planner", self.trajectory.rate_hz, self._plan, dt))  # type: ignore[attr-defined]
-        tasks.append(_Task("control", self.controller.rate_hz, self._control, dt))
+        if isinstance(self.trajectory, Planner):
+            tasks.append(_Task("planner", self.trajectory.rate_hz, self._plan, dt))
+        tasks.append(_Task("control", self.controller.rate_hz, self._control_instant, dt))
         logger = _Logger(p, int(duration * self.log_rate_hz) + 2)
         tasks.append(_Task("log", self.log_rate_hz, lambda t: logger.record(t, self), dt))
         wall0 = time.perf_counter()

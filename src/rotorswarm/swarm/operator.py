@@ -89,6 +89,14 @@ def check_shape(
     return shape, float(altitude) if planar else None
 
 
+def next_command_seq(last: int = 0) -> int:
+    """The sequence number of an operator's next command — the one rule every operator (the CLI, the web
+    page, a script) follows: milliseconds since the epoch, and always above ``last``. Agents accept a
+    command only if its number is above the last one they accepted, so the newest command of any operator
+    wins, and one operator's commands never fall behind another's."""
+    return max(int(last) + 1, time.time_ns() // 1_000_000)
+
+
 def shape_command(seq: int, spec: dict, altitude: float | None = None) -> dict[str, Any]:
     cmd: dict[str, Any] = {"v": COMMAND_VERSION, "seq": seq, "type": "shape", "shape": spec}
     if altitude is not None:

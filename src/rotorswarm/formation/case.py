@@ -1,0 +1,59 @@
+"""A formation flight's description, and what each UAV's software believes about its vehicle.
+
+This module sits below both the simulation and the swarm runtime: the single-process simulation
+(:mod:`rotorswarm.sim.assembly`) builds its vehicles from a :class:`FormationCase`, and each swarm agent
+builds its onboard model and allocator with :func:`onboard_model` — the UAV's software imports nothing
+from :mod:`rotorswarm.sim`.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rotorswarm.control.base import VehicleModel
+from rotorswarm.formation.shapes import Shape
+from rotorswarm.vehicle.airframe import Airframe, load_airframe
+from rotorswarm.vehicle.allocation import Allocator
+
+
+@dataclass
+class FormationCase:
+    """N vehicles flying to ``shape`` from ``start`` ``(N, 3)``.
+
+    ``extra`` holds further :class:`~rotorswarm.formation.stack.FormationController` parameters
+    (``min_separation``, ``limits``, ``obstacles``, ``schedule``, …).
+    """
+
+    name: str
+    shape: Shape
+    start: np.ndarray  # (N, 3)
+    duration: float = 20.0
+    altitude: float | None = 1.0
+    airframe: str = "hexarotor"
+    realistic: bool = True
+    nominal_mass_scale: float = 0.9
+    seed: int = 0
+    rate_hz: float = 100.0  # attitude control and observer; the law and its MPC run at 50 Hz
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def case_airframe(name: str) -> Airframe:
+    """The case's airframe; the thesis's hexarotor inertia warning is silenced (see docs/model.md)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return load_airframe(name)
+
+
+NOMINAL_INERTIA_SCALE = 0.9  # the formation vehicles' software believes an inertia 10 % low
+
+
+def onboard_model(case: FormationCase, af: Airframe | None = None) -> tuple[VehicleModel, Allocator]:
+    """What each UAV's software believes about its vehicle: the nominal (wrong) mass and inertia, and the
+    allocator built on them."""
+    af = case_airframe(case.airframe) if af is None else af
+    model = VehicleModel(af.mass * case.nominal_mass_scale, af.inertia * NOMINAL_INERTIA_SCALE)
+    return model, Allocator(af.with_mass(model.mass).with_inertia(model.inertia))

@@ -1,0 +1,157 @@
+"""How well N agents form a shape: the one definition of the formation's errors (thesis 5.4).
+
+The simulation (:mod:`rotorswarm.experiments.formations`), the swarm's world process and the draw-and-fly
+page all report these figures, so that the same positions give the same numbers everywhere:
+
+* **shape error** (m): the largest distance of an agent from the shape. For a 2D shape flown at an
+  altitude it is ``hypot(horizontal distance from the curve, z − altitude)`` (the vertical error is counted
+  once); otherwise the 3D distance to the retraction r(x).
+* **balance error**: for a closed curve, the spread of the neighbour gaps along the cycle relative to their
+  mean, ``(max − min)/mean`` (:func:`~rotorswarm.formation.balancing.balance_error`), with the cycle order
+  taken once — at the first sample judged — unless the caller gives it; for a 3D shape (complete graph),
+  the largest net spacing push relative to the sum of its parts
+  (:func:`~rotorswarm.formation.balancing.sphere_balance_error`).
+* over a run: the balance is its mean over the trailing ``window_s`` (the vehicles' hover jitter moves the
+  instantaneous figure by up to ±2 % on a sphere), and the formation has **converged** at the first sample
+  from which both errors stay within ``shape_tol`` and ``balance_tol``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order, sphere_balance_error
+from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape
+
+SHAPE_TOLERANCE_M = 0.05  # converged: shape error below 5 cm …
+BALANCE_TOLERANCE = 0.03  # … and balance error below 3 %
+BALANCE_WINDOW_S = 1.0  # the balance is judged as its mean over this trailing window
+
+
+def is_planar(shape: Shape) -> bool:
+    """True for a closed curve (flown on the cycle graph at an altitude), also when it moves."""
+    base = shape.shape if isinstance(shape, MovingShape) else shape
+    return isinstance(base, ClosedCurve)
+
+
+def shape_at(shape: Shape, t: float) -> Shape:
+    """The shape as it is at time ``t`` (a moving shape is evaluated; a fixed one returned as it is)."""
+    return shape.at(t) if isinstance(shape, MovingShape) else shape
+
+
+def agent_errors(shape: Shape, t: float, x: np.ndarray, altitude: float | None) -> np.ndarray:
+    """Each agent's distance from ``shape`` at ``t`` (m), ``(N,)``: see the module docstring."""
+    s = shape_at(shape, t)
+    d = s.retract(x) - x
+    if is_planar(shape) and altitude is not None:
+        return np.hypot(np.linalg.norm(d[:, :2], axis=1), x[:, 2] - altitude)
+    return np.linalg.norm(d, axis=1)
+
+
+def cycle_of(shape: Shape, t: float, x: np.ndarray) -> np.ndarray:
+    """The cycle graph's neighbours ``(N, 2)`` of agents at ``x`` on a closed curve: their order along it."""
+    return cycle_neighbours(cycle_order(shape_at(shape, t), x))
+
+
+def balance(shape: Shape, t: float, x: np.ndarray, neighbours: np.ndarray | None = None) -> float:
+    """The balance error of ``x`` at ``t``; a closed curve's cycle is ``neighbours`` or the order of ``x``."""
+    s = shape_at(shape, t)
+    if is_planar(shape):
+        nb = cycle_of(shape, t, x) if neighbours is None else neighbours
+        return balance_error(s, x, nb)
+    return sphere_balance_error(s, x)
+
+
+def formation_errors(
+    shape: Shape, t: float, x: np.ndarray, altitude: float | None, neighbours: np.ndarray | None = None
+) -> tuple[float, float]:
+    """(shape error in m, balance error) of positions ``x`` ``(N, 3)`` against ``shape`` at ``t``."""
+    x = np.asarray(x, float)
+    if len(x) < 2:
+        return float("nan"), float("nan")
+    return float(agent_errors(shape, t, x, altitude).max()), balance(shape, t, x, neighbours)
+
+
+def min_separation(P: np.ndarray) -> float:
+    """The smallest distance between two agents over positions ``(T, N, 3)`` or ``(N, 3)`` (m)."""
+    P = np.asarray(P, float)
+    if P.ndim == 2:
+        P = P[None]
+    n = P.shape[1]
+    if n < 2:
+        return float("nan")
+    iu = np.triu_indices(n, 1)
+    return float(np.linalg.norm(P[:, iu[0]] - P[:, iu[1]], axis=2).min())
+
+
+def trailing_mean(t: np.ndarray, y: np.ndarray, window_s: float) -> np.ndarray:
+    """The mean of ``y`` over the ``window_s`` seconds up to each sample (fewer at the start)."""
+    c = np.concatenate([[0.0], np.cumsum(y)])
+    lo = np.searchsorted(t, t - window_s, side="left")
+    idx = np.arange(len(t))
+    return (c[idx + 1] - c[lo]) / (idx + 1 - lo)
+
+
+def _first_from_which(ok: np.ndarray) -> int | None:
+    """The first index from which ``ok`` holds to the end, or None."""
+    bad = np.flatnonzero(~ok)
+    first = 0 if not len(bad) else int(bad[-1]) + 1
+    return first if first < len(ok) else None
+
+
+def formation_metrics(
+    t: np.ndarray,
+    P: np.ndarray,
+    shape: Shape,
+    altitude: float | None,
+    neighbours: np.ndarray | None = None,
+    obstacles: Any = None,
+    shape_tol: float = SHAPE_TOLERANCE_M,
+    balance_tol: float = BALANCE_TOLERANCE,
+    window_s: float = BALANCE_WINDOW_S,
+    final_s: float = 2.0,
+) -> dict[str, Any]:
+    """The formation over a run: positions ``P`` ``(T, N, 3)`` at times ``t`` against ``shape``.
+
+    Returns whether and when it converged, the shape and balance errors over the last ``final_s`` (their
+    largest values; the balance as its trailing mean, with the instantaneous peak beside it), the minimum
+    separation, each agent's arrival time on the shape and their spread, and the clearance from
+    ``obstacles`` (an :class:`~rotorswarm.control.obstacles.ObstacleMap`) if given.
+    """
+    t = np.asarray(t, float)
+    P = np.asarray(P, float)
+    n = P.shape[1]
+    shape_err = np.zeros(len(t))
+    bal_inst = np.zeros(len(t))
+    per_agent = np.zeros((len(t), n))
+    nb = neighbours
+    for k in range(len(t)):
+        x = P[k]
+        if nb is None and is_planar(shape):
+            nb = cycle_of(shape, float(t[k]), x)
+        e = agent_errors(shape, float(t[k]), x, altitude)
+        bal_inst[k] = balance(shape, float(t[k]), x, nb)
+        shape_err[k] = e.max()
+        per_agent[k] = e
+    bal = trailing_mean(t, bal_inst, window_s)
+    conv = _first_from_which((shape_err < shape_tol) & (bal < balance_tol))
+    arrivals = []
+    for i in range(n):
+        k = _first_from_which(per_agent[:, i] < shape_tol)
+        arrivals.append(float(t[k]) if k is not None else None)
+    arr = [a for a in arrivals if a is not None]
+    last = t >= t[-1] - final_s
+    clearance = float(obstacles.clearance(P.reshape(-1, 3)).min()) if obstacles is not None else None
+    return {
+        "min_obstacle_clearance_m": clearance,
+        "converged": conv is not None,
+        "time_s": float(t[conv]) if conv is not None else None,
+        "shape_error_m": float(shape_err[last].max()),
+        "balance_error": float(bal[last].max()),
+        "balance_error_peak": float(bal_inst[last].max()),
+        "min_separation_m": min_separation(P),
+        "arrival_times_s": arrivals,
+        "arrival_spread_s": float(max(arr) - min(arr)) if len(arr) == n else None,
+    }
