@@ -112,7 +112,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    from rotorswarm.control import CONTROLLER_DESCRIPTIONS
+    from rotorswarm.control import controller_descriptions
     from rotorswarm.sim.scenario import builtin_scenario_dir, list_scenarios
     from rotorswarm.vehicle.airframe import list_airframes, load_airframe
 
@@ -126,7 +126,7 @@ def cmd_list(args: argparse.Namespace) -> int:
     t = Table(title="controllers")
     t.add_column("name")
     t.add_column("description")
-    for name, desc in sorted(CONTROLLER_DESCRIPTIONS.items()):
+    for name, desc in sorted(controller_descriptions().items()):
         t.add_row(name, desc)
     console.print(t)
     t = Table(title=f"scenarios ({builtin_scenario_dir()})")

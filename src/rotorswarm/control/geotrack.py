@@ -17,14 +17,15 @@ the reference jerk, f̈ the reference snap with the tracking error's second deri
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import ClassVar
 
 import numpy as np
 
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
+from rotorswarm.control.registry import register_controller
 from rotorswarm.geometry import E3, attitude_from_thrust_and_yaw, cross, hat, vee
 
 
+@register_controller("geotrack", "geometric tracking on SE(3), thesis 2.2.3 (Lee et al. 2010)")
 @dataclass
 class GeoTrack(Controller):
     """Geometric tracking controller. Gains are per axis; defaults scale with the model."""
@@ -34,7 +35,6 @@ class GeoTrack(Controller):
     kR: np.ndarray | float | None = None
     kW: np.ndarray | float | None = None
     min_thrust_fraction: float = 0.05
-    name: ClassVar[str] = "geotrack"
     _Kx: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:

@@ -29,7 +29,6 @@ import dataclasses
 import functools
 import time
 from dataclasses import dataclass, field
-from typing import ClassVar
 
 import daqp
 import numpy as np
@@ -38,6 +37,7 @@ from scipy.linalg import solve_discrete_are
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
 from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.control.pid import wrap_angle
+from rotorswarm.control.registry import register_controller
 from rotorswarm.control.robor import attitude_torque
 from rotorswarm.errors import ConfigError
 from rotorswarm.geometry import gram_schmidt_reference, yaw_of
@@ -315,7 +315,6 @@ class MPCPosition(Controller):
     lqr_r: float = 1.0
     k_force: float = 5.0
     k_torque: float = 10.0
-    name: ClassVar[str] = "mpc"
 
     def __post_init__(self) -> None:
         if isinstance(self.limits, dict):  # from a scenario file
@@ -452,19 +451,19 @@ class MPCPosition(Controller):
             self.observer.applied(t, self._est, wrench)
 
 
+@register_controller("mpc", "MPC position control at 50 Hz, N = 12, SO(3) attitude control, thesis 4.2-4.3")
 @dataclass
 class NominalMPC(MPCPosition):
     mode: str = "nominal"
-    name: ClassVar[str] = "mpc"
 
 
+@register_controller("tube-mpc", "tube MPC: LQR feedback, mRPI-tightened constraints, thesis 4.4")
 @dataclass
 class TubeMPC(MPCPosition):
     mode: str = "tube"
-    name: ClassVar[str] = "tube-mpc"
 
 
+@register_controller("robust-mpc", "MPC with the 6D wrench observer in both loops, thesis 4.5")
 @dataclass
 class RobustMPC(MPCPosition):
     mode: str = "robust"
-    name: ClassVar[str] = "robust-mpc"

@@ -35,13 +35,13 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import ClassVar
 
 import daqp
 import numpy as np
 
 from rotorswarm.control.mpc import MPCLimits, MPCPosition, condensed
 from rotorswarm.control.obstacles import FAR, AvoidanceSettings, ObstacleMap, Selection, select_valid
+from rotorswarm.control.registry import register_controller
 from rotorswarm.errors import ConfigError
 
 
@@ -410,6 +410,7 @@ class GlobalGuide:
 ObstacleSource = Callable[[float], ObstacleMap]
 
 
+@register_controller("obstacle-mpc", "robust MPC with obstacle avoidance (IPOPT or SQP/DAQP), thesis 4.6")
 @dataclass
 class ObstacleMPC(MPCPosition):
     """Robust MPC (observer) with obstacle avoidance, (4.24)–(4.30), at 50 Hz with N = 12.
@@ -424,7 +425,6 @@ class ObstacleMPC(MPCPosition):
     stall_s: float = 2.0
     settings: AvoidanceSettings = field(default_factory=AvoidanceSettings)
     obstacles: ObstacleSource | None = None
-    name: ClassVar[str] = "obstacle-mpc"
 
     def __post_init__(self) -> None:
         if self.solver not in ("ipopt", "sqp"):

@@ -14,11 +14,11 @@ mapped through the allocation). Small-angle by design: it degrades beyond about 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
 
 import numpy as np
 
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
+from rotorswarm.control.registry import register_controller
 from rotorswarm.geometry import rotation_to_euler
 
 
@@ -27,6 +27,7 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+@register_controller("pid", "cascaded small-angle PID, thesis 2.2.2 (Michael et al. 2010)")
 @dataclass
 class CascadedPID(Controller):
     """Near-hover cascaded PID. Position gains in 1/s², 1/s³, 1/s; attitude gains in 1/s², 1/s."""
@@ -38,7 +39,6 @@ class CascadedPID(Controller):
     k_rate: np.ndarray | float = (18.0, 18.0, 10.0)
     integral_limit: float = 2.0
     max_tilt_deg: float = 60.0
-    name: ClassVar[str] = "pid"
 
     def __post_init__(self) -> None:
         self._kp = positive_gain("pid.kp", self.kp)

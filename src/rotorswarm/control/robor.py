@@ -35,13 +35,13 @@ RobOR+ (3.41)–(3.42): b̂_F and b̂_τ from :class:`~rotorswarm.control.observ
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import ClassVar
 
 import numpy as np
 
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
 from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.control.pid import wrap_angle
+from rotorswarm.control.registry import register_controller
 from rotorswarm.geometry import E3, cross, gram_schmidt_reference, hat, vee, yaw_of
 
 
@@ -140,6 +140,9 @@ def attitude_torque(
     return alpha @ J.T + cross(omega, Jw) - b_tau, e_w
 
 
+@register_controller(
+    "backstepping", "backstepping position + SO(3) output-regulation attitude, thesis 3.2, no estimate"
+)
 @dataclass
 class OutputRegulation(Controller):
     """Backstepping position + output-regulation attitude control, (3.3)–(3.29), no disturbance estimate.
@@ -153,7 +156,6 @@ class OutputRegulation(Controller):
     k_rot: float = 12.0
     k_omega: np.ndarray | float = (14.0, 14.0, 8.0)
     thrust: str = "norm"
-    name: ClassVar[str] = "backstepping"
     _b: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -204,12 +206,12 @@ class OutputRegulation(Controller):
         return Command(thrust, torque)
 
 
+@register_controller("robor", "RobOR: 3.2 plus the integral force-disturbance estimate, thesis 3.3")
 @dataclass
 class RobOR(OutputRegulation):
     """RobOR: the integral force-disturbance estimate ``ḃ_est = m K_b e_v`` (3.31), erratum 6."""
 
     kb: np.ndarray | float = (0.6, 0.6, 0.8)
-    name: ClassVar[str] = "robor"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -228,13 +230,13 @@ class RobOR(OutputRegulation):
         self._last_t = t
 
 
+@register_controller("robor+", "RobOR+: 3.2 plus the 6D momentum-residual wrench observer in both loops, thesis 3.4")
 @dataclass
 class RobORPlus(OutputRegulation):
     """RobOR+: the 6D momentum-residual wrench observer compensating both loops, (3.41)–(3.42)."""
 
     k_force: np.ndarray | float = 5.0  # 1/s: 0.2 s time constant; larger gains pass more sensor noise
     k_torque: np.ndarray | float = 10.0
-    name: ClassVar[str] = "robor+"
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -5,18 +5,16 @@
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from rotorswarm.control.base import VehicleModel
 from rotorswarm.control.obstacles import Cylinder, ObstacleMap
 from rotorswarm.disturbance.wind import ConstantWind, WindField
 from rotorswarm.formation import metrics
-from rotorswarm.formation.case import FormationCase, case_airframe, onboard_model
+from rotorswarm.formation.case import FormationCase, onboard_model
 from rotorswarm.formation.metrics import BALANCE_TOLERANCE, SHAPE_TOLERANCE_M
-from rotorswarm.formation.shapes import Circle, ClosedCurve, MovingShape, Shape, Sphere, polygon
+from rotorswarm.formation.shapes import Circle, MovingShape, Sphere, polygon
 from rotorswarm.formation.stack import FormationController
 from rotorswarm.sensing.attitude import ComplementaryFilter
 from rotorswarm.sensing.estimator import Estimator
@@ -24,7 +22,7 @@ from rotorswarm.sensing.imu import IMU
 from rotorswarm.sensing.mocap import MotionCapture, VelocityFilter
 from rotorswarm.sim.runner import Disturbances, SimResult, Simulation
 from rotorswarm.trajectory import Hover
-from rotorswarm.vehicle.airframe import Airframe, load_airframe
+from rotorswarm.vehicle.airframe import load_airframe
 from rotorswarm.vehicle.allocation import Allocator
 from rotorswarm.vehicle.dynamics import Multirotors, PlantParameters, make_state
 

@@ -31,7 +31,6 @@ from rotorswarm.vehicle.allocation import Allocator
 from rotorswarm.vehicle.dynamics import Multirotors
 
 
-
 @dataclass
 class Disturbances:
     wind: WindField = field(default_factory=WindField)

@@ -1,0 +1,114 @@
+"""The controller registry: the one place a controller is added.
+
+A controller class registers itself where it is defined::
+
+    @register_controller("geotrack", "geometric tracking on SE(3), thesis 2.2.3")
+    @dataclass
+    class GeoTrack(Controller): ...
+
+and is then available to scenarios (``controller = "geotrack"``), ``rotorswarm fly --controller``,
+``rotorswarm list``, the experiments and the conformance test (``tests/test_controller_conformance.py``).
+A controller from outside the package registers the same way; ``rotorswarm --plugin MODULE`` imports
+such a module before the command runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from rotorswarm.errors import ConfigError
+
+C = TypeVar("C", bound=type)
+
+
+@dataclass(frozen=True)
+class ControllerEntry:
+    """A registered controller: its name, class and one-line description."""
+
+    name: str
+    cls: type
+    description: str
+
+
+class _Registry(Mapping[str, type]):
+    """Name → controller class, read-only except through :func:`register_controller`."""
+
+    def __init__(self) -> None:
+        self._entries: dict[str, ControllerEntry] = {}
+
+    def __getitem__(self, name: str) -> type:
+        return self._entries[name].cls
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._entries)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def entry(self, name: str) -> ControllerEntry:
+        if name not in self._entries:
+            raise ConfigError("controller", f"unknown controller {name!r}; available: {', '.join(sorted(self))}")
+        return self._entries[name]
+
+    def add(self, entry: ControllerEntry) -> None:
+        if entry.name in self._entries:
+            raise ConfigError(
+                "controller",
+                f"a controller named {entry.name!r} is registered already ({self._entries[entry.name].cls.__qualname__})",
+            )
+        self._entries[entry.name] = entry
+
+    def remove(self, name: str) -> None:
+        """Unregister ``name`` (for tests and plugins that clean up after themselves)."""
+        self._entries.pop(name, None)
+
+
+CONTROLLERS = _Registry()
+
+
+def register_controller(name: str, description: str) -> Callable[[C], C]:
+    """Class decorator: register a :class:`~rotorswarm.control.base.Controller` dataclass under ``name``.
+
+    A name that is taken already is refused with a :class:`~rotorswarm.errors.ConfigError`.
+    """
+    if not isinstance(name, str) or not name or not name.strip() == name:
+        raise ConfigError("controller", f"a controller's name must be a non-empty word, got {name!r}")
+
+    def deco(cls: C) -> C:
+        from rotorswarm.control.base import Controller
+
+        if not (isinstance(cls, type) and issubclass(cls, Controller)):
+            raise ConfigError("controller", f"{name!r}: {cls!r} is not a Controller subclass")
+        CONTROLLERS.add(ControllerEntry(name, cls, description))
+        cls.name = name  # type: ignore[attr-defined]
+        return cls
+
+    return deco
+
+
+def controller_descriptions() -> dict[str, str]:
+    """Name → description of every registered controller, in registration order."""
+    return {name: CONTROLLERS.entry(name).description for name in CONTROLLERS}
+
+
+def controller_parameters(name: str) -> set[str]:
+    """The parameters a scenario may set for controller ``name`` (its dataclass fields, less the plumbing)."""
+    cls = CONTROLLERS.entry(name).cls
+    return {f.name for f in dataclasses.fields(cls) if f.init} - {"model", "n", "rate_hz"}
+
+
+def make_controller(name: str, model: Any, n: int = 1, params: dict[str, Any] | None = None, rate_hz: float = 100.0):
+    """Instantiate a registered controller by name; unknown names and parameters are refused."""
+    cls = CONTROLLERS.entry(name).cls
+    params = dict(params or {})
+    allowed = controller_parameters(name)
+    for key in params:
+        if key not in allowed:
+            raise ConfigError(
+                f"controller_params.{key}",
+                f"not a parameter of {name} (allowed: {', '.join(sorted(allowed))})",
+            )
+    return cls(model=model, n=n, rate_hz=rate_hz, **params)
