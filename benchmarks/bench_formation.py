@@ -51,9 +51,10 @@ def main() -> dict:
         x = rng.normal(size=(n, 3)) * 5
         ts = timed(lambda x=x: swarm_velocity(sph, x), 7)
         out[f"sphere_complete_{n}"] = {"ms_p50": 1e3 * pct(ts, 50), "ms_p99": 1e3 * pct(ts, 99)}
-    from rotorswarm.control.mpc import MPCLimits
+    from rotorswarm.formation.case import FormationCase
     from rotorswarm.formation.shapes import Circle
-    from rotorswarm.sim.formation import FormationCase, build_formation
+    from rotorswarm.mpc.limits import MPCLimits
+    from rotorswarm.sim.formation import build_formation
 
     lim = MPCLimits(velocity=(1.5, 1.5, 1.0), position_min=(-500, -500, 0.2), position_max=(500, 500, 10))
     for n, R, dur in ((100, 15.0, 5.0), (1000, 120.0, 1.0)):

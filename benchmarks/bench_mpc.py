@@ -18,16 +18,19 @@ from __future__ import annotations
 
 import numpy as np
 
-import rotorswarm.sim.experiments as ex
 from common import pct, save
+from rotorswarm.experiments.flights import CONDITIONS_CH4, Flight, build, fly
+from rotorswarm.experiments.mpc_square import MPC_CONTROLLERS
+from rotorswarm.experiments.obstacles import OBSTACLE_GOAL, OBSTACLE_START, obstacle_scenarios
+from rotorswarm.mpc.limits import OBSTACLE_WEIGHTS
 
 
 def linear_mpc() -> dict:
     out = {}
-    for c in ex.MPC_CONTROLLERS:
-        f = ex.Flight(c, "square", 0, seed=5000, duration=25.0, conditions=ex.CONDITIONS_CH4, start=(-1.0, -1.0, 1.0))
-        ex.fly(f)  # warm up
-        sim = ex.build(f)
+    for c in MPC_CONTROLLERS:
+        f = Flight(c, "square", 0, seed=5000, duration=25.0, conditions=CONDITIONS_CH4, start=(-1.0, -1.0, 1.0))
+        fly(f)  # warm up
+        sim = build(f)
         sim.run(f.duration)
         st = np.array(sim.controller.solve_times)
         out[c] = {
@@ -43,27 +46,27 @@ def cost_at(nmpc, r, xi0: np.ndarray, tgt: np.ndarray) -> float:
     """The NLP's cost at a solution, its slack ε taken at the bound ε ≥ 0 where a solver returns it a hair
     below: IPOPT relaxes bounds by 1e-8 (``bound_relax_factor``), which with the slack's weight of 1e5
     would credit it up to 1e-3 of cost it did not earn."""
-    return nmpc.cost(r.accel, max(r.eps, 0.0), xi0, tgt)
+    return nmpc.cost(r.plan, max(r.slack, 0.0), xi0, tgt)
 
 
 def obstacle_nmpc() -> dict:
-    maps = ex.obstacle_scenarios()
+    maps = obstacle_scenarios()
     problems = []
     sqp_times = []
     for name in ("1", "3"):
-        f = ex.Flight(
+        f = Flight(
             "obstacle-mpc",
             "goal",
             0,
             seed=6000,
             duration=20.0,
-            conditions=ex.CONDITIONS_CH4,
-            start=ex.OBSTACLE_START,
-            goal=ex.OBSTACLE_GOAL,
+            conditions=CONDITIONS_CH4,
+            start=OBSTACLE_START,
+            goal=OBSTACLE_GOAL,
             obstacles=maps[name],
-            controller_params={"solver": "sqp", **ex.OBSTACLE_WEIGHTS},
+            controller_params={"solver": "sqp", **OBSTACLE_WEIGHTS},
         )
-        sim = ex.build(f)
+        sim = build(f)
         ctrl = sim.controller
         orig = ctrl.nmpc.solve_sqp
 
@@ -77,19 +80,19 @@ def obstacle_nmpc() -> dict:
         sim.run(f.duration)
 
     def fresh_nmpc():
-        flight = ex.Flight(
+        flight = Flight(
             "obstacle-mpc",
             "goal",
             0,
             seed=1,
             duration=1.0,
-            conditions=ex.CONDITIONS_CH4,
-            start=ex.OBSTACLE_START,
-            goal=ex.OBSTACLE_GOAL,
+            conditions=CONDITIONS_CH4,
+            start=OBSTACLE_START,
+            goal=OBSTACLE_GOAL,
             obstacles=maps["1"],
-            controller_params=dict(ex.OBSTACLE_WEIGHTS),
+            controller_params=dict(OBSTACLE_WEIGHTS),
         )
-        return ex.build(flight).controller.nmpc
+        return build(flight).controller.nmpc
 
     nmpc, ref = fresh_nmpc(), fresh_nmpc()  # closed-loop IPOPT (carries multipliers) and the reference
     ipopt_times, rel, rel_seq, fails_i, fails_s = [], [], [], 0, 0

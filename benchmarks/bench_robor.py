@@ -19,8 +19,9 @@ from pathlib import Path
 import daqp
 import numpy as np
 
-import rotorswarm.sim.experiments as ex
+import rotorswarm.experiments.flights as ex
 from common import pct, save
+from rotorswarm.experiments import waypoint
 
 
 def planner_and_loop() -> dict:
@@ -72,7 +73,7 @@ def planner_and_loop() -> dict:
 def reproduce_waypoint() -> dict:
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
-        ex.exp_waypoint(Path(d))
+        waypoint.run(Path(d))
         return {"reproduce_waypoint_s": time.perf_counter() - t0}
 
 

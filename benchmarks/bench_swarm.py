@@ -23,14 +23,15 @@ import time
 import numpy as np
 
 from common import save
+from rotorswarm.formation.case import grid_start
 from rotorswarm.swarm.config import SwarmConfig
-from rotorswarm.swarm.launch import SwarmProcesses, default_start, free_base_port, number_along_shape
+from rotorswarm.swarm.launch import SwarmProcesses, free_base_port, number_along_shape
 
 
 def fly(n: int, duration: float, control_hz: float = 100.0) -> dict:
     radius = max(1.2, 0.2 * n)
     spec = {"type": "circle", "center": [0, 0], "radius": radius}
-    start = number_along_shape(spec, default_start(n, 1.0, spacing=1.0))
+    start = number_along_shape(spec, grid_start(n, 1.0, spacing=1.0))
     cfg = SwarmConfig(
         n=n,
         shape=spec,

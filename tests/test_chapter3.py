@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from rotorswarm.cli import main
-from rotorswarm.sim.experiments import exp_eight, exp_gusts, exp_observer, exp_waypoint
+from rotorswarm.experiments import eight, gusts, observer
+from rotorswarm.experiments import waypoint as exp2
 
 pytestmark = pytest.mark.slow
 
@@ -19,7 +20,7 @@ pytestmark = pytest.mark.slow
 def waypoint(tmp_path_factory):
     out = tmp_path_factory.mktemp("waypoint")
     t0 = time.perf_counter()
-    m = exp_waypoint(out)
+    m = exp2.run(out)
     m["_wall_s"] = time.perf_counter() - t0
     m["_out"] = out
     return m
@@ -51,7 +52,7 @@ def test_waypoint_reproduction_is_fast_enough_and_writes_its_figures(waypoint):
 
 
 def test_eight_robor_plus_beats_geotrack_and_flies_large_tilts(tmp_path):
-    m = exp_eight(tmp_path, quick=True)
+    m = eight.run(tmp_path, quick=True)
     fast = m["speed_1.5"]
     print("eight RMSE [cm] at 1.25 m/s:", m["mean_rmse_cm"], "at 1.5 m/s:", fast["mean_rmse_cm"])
     print("max tilt RobOR+ at 1.5 m/s:", fast["max_tilt_deg"]["robor+"], "needed:", fast["path_required_max_tilt_deg"])
@@ -64,13 +65,13 @@ def test_eight_robor_plus_beats_geotrack_and_flies_large_tilts(tmp_path):
 
 
 def test_gust_hover_rmse_is_at_most_3cm(tmp_path):
-    m = exp_gusts(tmp_path, quick=True)
+    m = gusts.run(tmp_path, quick=True)
     print("gust RMSE [cm]:", m["rmse_cm"]["robor+"])
     assert max(m["rmse_cm"]["robor+"]) <= 3.0
 
 
 def test_observer_settles_within_5_percent(tmp_path):
-    m = exp_observer(tmp_path, quick=True)
+    m = observer.run(tmp_path, quick=True)
     print("observer worst settled errors:", m["force_error_N"], "N,", m["torque_error_Nm"], "N m")
     for e, a in zip(m["per_step_force_error_N"], m["per_step_applied_force_N"], strict=True):
         assert e <= max(0.05 * a, 0.05)

@@ -3,8 +3,10 @@
 import numpy as np
 import pytest
 
+from rotorswarm.experiments.formations import thesis_cases
+from rotorswarm.formation.case import FormationCase
 from rotorswarm.formation.shapes import Circle, MovingShape
-from rotorswarm.sim.formation import FormationCase, build_formation, formation_metrics, thesis_cases
+from rotorswarm.sim.formation import build_formation, formation_metrics
 
 pytestmark = pytest.mark.slow
 

@@ -4,10 +4,13 @@ import numpy as np
 import pytest
 
 from rotorswarm.control import make_controller
-from rotorswarm.control.base import VehicleModel
-from rotorswarm.control.mpc import AxisMPC, condensed, double_integrator, lqr_gain, tube_tightening
+from rotorswarm.control.base import Reference, StateEstimate, VehicleModel
+from rotorswarm.control.mpc import lqr_gain, tube_tightening
 from rotorswarm.errors import ConfigError
-from rotorswarm.sim.experiments import exp_mpc_square
+from rotorswarm.experiments import mpc_square
+from rotorswarm.mpc.condensed import condensed, double_integrator
+from rotorswarm.mpc.limits import MPCLimits
+from rotorswarm.mpc.linear import AxisMPC, BlockMPC
 
 DT = 0.02
 
@@ -50,7 +53,7 @@ def test_tightened_constraints_hold_under_worst_case_disturbances(w_max):
         nom = xi.copy()
         for k in range(500):
             target = np.array([p_hi if (k // 120) % 2 == 0 else p_lo, 0.0]) * 3.0  # beyond the box: presses on it
-            a_bar = mpc.solve(
+            res = mpc.solve(
                 nom,
                 np.clip(target, p_lo + tube.position, p_hi - tube.position),
                 -a_max + tube.input,
@@ -59,7 +62,8 @@ def test_tightened_constraints_hold_under_worst_case_disturbances(w_max):
                 p_hi - tube.position,
                 v_max - tube.velocity,
             )
-            assert a_bar is not None
+            assert res.ok and res.status == "optimal"
+            a_bar = res.plan
             u = a_bar[0] + K @ (xi - nom)
             if trial == 0:  # worst case for the upper position bound: maximise e_p along (A_K)ᵀ
                 c = np.array([1.0, 0.0])
@@ -81,8 +85,6 @@ def test_tightened_constraints_hold_under_worst_case_disturbances(w_max):
 def test_contradictory_mpc_limits_and_an_empty_tube_are_refused():
     m = VehicleModel(1.4, np.diag([0.027, 0.026, 0.047]))
     with pytest.raises(ConfigError, match="accel_min"):
-        from rotorswarm.control.mpc import MPCLimits
-
         MPCLimits(accel_min=(5.0, -1.0, 2.0), accel_max=(1.0, 1.0, 18.0))
     with pytest.raises(ConfigError) as exc:
         make_controller("tube-mpc", m, 1, {"disturbance_box_N": (60.0, 60.0, 80.0)})
@@ -92,9 +94,80 @@ def test_contradictory_mpc_limits_and_an_empty_tube_are_refused():
     assert exc.value.field == "mpc.horizon"
 
 
+MODEL = VehicleModel(1.4, np.diag([0.027, 0.026, 0.047]))
+POS = np.array([[0.0, 0.0, 1.0], [1.0, -0.5, 1.5], [-1.0, 0.8, 0.7]])
+VEL = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, -0.2], [-0.5, 0.4, 0.1]])
+
+
+def _est(p: np.ndarray, v: np.ndarray) -> StateEstimate:
+    return StateEstimate(p, v, np.tile(np.eye(3), (len(p), 1, 1)), np.zeros((len(p), 3)))
+
+
+def _fly(ctrl, pos: np.ndarray, vel: np.ndarray, steps: int = 6) -> list[np.ndarray]:
+    """The MPC's net accelerations over ``steps`` control steps (three MPC steps at 100/50 Hz)."""
+    ref = Reference.hold(np.tile([0.5, 0.5, 1.2], (len(pos), 1)))
+    out = []
+    for k in range(steps):
+        cmd = ctrl.safe_update(0.01 * k, _est(pos, vel), ref)
+        assert np.isfinite(cmd.thrust).all() and np.isfinite(cmd.torque).all()
+        out.append(ctrl.telemetry["mpc_accel"].copy())
+    return out
+
+
+@pytest.mark.parametrize("name", ["mpc", "tube-mpc", "robust-mpc"])
+def test_the_mpc_family_controls_every_vehicle(name):
+    """n = 3 at different states: each vehicle its own command; the first agrees with n = 1 bit for bit."""
+    three = _fly(make_controller(name, MODEL, 3, {}), POS, VEL)
+    one = _fly(make_controller(name, MODEL, 1, {}), POS[:1], VEL[:1])
+    for a3, a1 in zip(three, one, strict=True):
+        assert not np.allclose(a3[0], a3[1]) and not np.allclose(a3[0], a3[2]) and not np.allclose(a3[1], a3[2])
+        np.testing.assert_array_equal(a3[0], a1[0])
+    same = _fly(make_controller(name, MODEL, 3, {}), np.tile(POS[1], (3, 1)), np.tile(VEL[1], (3, 1)))
+    alone = _fly(make_controller(name, MODEL, 1, {}), POS[1:2], VEL[1:2])
+    for a3, a1 in zip(same, alone, strict=True):
+        np.testing.assert_array_equal(a3, np.tile(a1, (3, 1)))
+
+
+def test_a_failed_solve_falls_back_for_that_vehicle_only():
+    """Vehicle 1 at 10 m/s (speed limit 3 m/s): its QP is infeasible, it brakes and its failures are counted,
+    while vehicles 0 and 2 fly on their own plans as if alone."""
+    vel = VEL.copy()
+    vel[1] = [10.0, 0.0, 0.0]
+    ctrl = make_controller("mpc", MODEL, 3, {})
+    acc = _fly(ctrl, POS, vel)
+    assert ctrl.failures == 3 and ctrl.solves == 6 and len(ctrl.solve_times) == 9
+    assert all(a[1, 0] < 0 for a in acc)  # braking
+    for i in (0, 2):
+        alone = _fly(make_controller("mpc", MODEL, 1, {}), POS[i : i + 1], vel[i : i + 1])
+        for a3, a1 in zip(acc, alone, strict=True):
+            np.testing.assert_array_equal(a3[i], a1[0])
+
+
+def test_solve_batch_screening_agrees_with_daqp():
+    """The screened unconstrained optima of :meth:`BlockMPC.solve_batch` against DAQP, vehicle by vehicle."""
+    axis = AxisMPC(DT, 12, 0.05, (60.0, 12.0))
+    block = BlockMPC(axis, *MPCLimits().bounds(9.81))
+    rng = np.random.default_rng(3)
+    lo, hi = np.array([-2.0, -2.0, 0.5]), np.array([2.0, 2.0, 3.0])
+    xi0 = np.stack([rng.uniform(lo, hi, (20, 3)), rng.uniform(-1, 1, (20, 3))], axis=2)
+    target = np.stack([rng.uniform(2 * lo, 2 * hi, (20, 3)), np.zeros((20, 3))], axis=2)
+    screened = block.solve_batch(xi0, target)
+    exact = block.solve_batch(xi0, target, screen=False)
+    assert {r.status for r in screened} >= {"unconstrained", "optimal"}  # both paths taken
+    for s, e in zip(screened, exact, strict=True):
+        assert s.ok and e.ok
+        np.testing.assert_allclose(s.plan, e.plan, atol=1e-8)
+
+
+def test_an_infeasible_block_qp_is_a_failed_result_not_none():
+    block = BlockMPC(AxisMPC(DT, 12, 0.05, (60.0, 12.0)), *MPCLimits().bounds(9.81))
+    res = block.solve(np.array([[0.0, 10.0], [0.0, 0.0], [1.0, 0.0]]), np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]]))
+    assert not res.ok and res.status == "infeasible" and res.plan.shape == (12, 3) and np.isfinite(res.plan).all()
+
+
 @pytest.mark.slow
 def test_square_rmse_is_ordered_robust_tube_nominal(tmp_path):
-    m = exp_mpc_square(tmp_path)
+    m = mpc_square.run(tmp_path)
     r = m["rmse_cm"]
     print("square RMSE [cm]:", r, "vertical offsets [cm]:", m["mean_vertical_offset_cm"])
     assert r["robust"] < r["tube"] < r["nominal"]

@@ -5,22 +5,22 @@ import pytest
 
 from rotorswarm.control import make_controller
 from rotorswarm.control.base import Reference, StateEstimate, VehicleModel
-from rotorswarm.control.obstacle_mpc import GlobalGuide, ObstacleNMPC
 from rotorswarm.control.obstacles import FAR, AvoidanceSettings, Box, Cylinder, ObstacleMap, select_valid
 from rotorswarm.errors import ConfigError
-from rotorswarm.sim.experiments import (
-    CONDITIONS_CH4,
+from rotorswarm.experiments import obstacles as exp_obstacles
+from rotorswarm.experiments.flights import CONDITIONS_CH4, Flight, run_flights
+from rotorswarm.experiments.obstacles import (
     OBSTACLE_GOAL,
-    OBSTACLE_LIMITS,
     OBSTACLE_START,
-    OBSTACLE_WEIGHTS,
-    Flight,
     PushedBox,
-    exp_obstacles,
     obstacle_outcome,
     obstacle_scenarios,
-    run_flights,
 )
+from rotorswarm.mpc.guide import GlobalGuide
+from rotorswarm.mpc.limits import OBSTACLE_LIMITS, OBSTACLE_WEIGHTS
+from rotorswarm.mpc.obstacle_nlp import ObstacleNMPC
+from rotorswarm.mpc.obstacle_planner import ObstaclePlanner
+from rotorswarm.mpc.result import SolveResult
 
 S = AvoidanceSettings()
 
@@ -73,11 +73,11 @@ def test_sqp_reaches_the_ipopt_optimum(seed):
     sel = select_valid(obs.nominal(), p0, tgt[:, 0], S)
     ri = m.solve_ipopt(xi0, tgt, sel)
     rs = m.solve_sqp(xi0, tgt, sel, max_iter=30, tol=1e-10)
-    assert ri.ok and rs.ok
-    ci = m.cost(ri.accel, ri.eps, xi0, tgt)
-    cs = m.cost(rs.accel, rs.eps, xi0, tgt)
+    assert ri.ok and rs.ok and ri.status == rs.status == "optimal"
+    ci = m.cost(ri.plan, ri.slack, xi0, tgt)
+    cs = m.cost(rs.plan, rs.slack, xi0, tgt)
     assert abs(cs - ci) <= 1e-3 * max(1.0, abs(ci)), (ci, cs)
-    assert m.violation(rs.accel, rs.eps, xi0, sel) <= 1e-9
+    assert m.violation(rs.plan, rs.slack, xi0, sel) <= 1e-9
 
 
 def test_bad_obstacles_are_refused_before_flight():
@@ -107,12 +107,35 @@ def test_a_failed_solve_never_gives_a_nan_command():
         1,
         {"solver": "sqp", "obstacles": lambda t: ObstacleMap(), "limits": OBSTACLE_LIMITS},
     )
-    ctrl.nmpc.solve_sqp = lambda *a, **k: type("R", (), {"ok": False, "seconds": 0.0, "accel": None, "eps": 0.0})()
+    ctrl.nmpc.solve_sqp = lambda *a, **k: SolveResult.failed((12, 3), "infeasible")
     est = StateEstimate(np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]), np.eye(3)[None], np.zeros((1, 3)))
     for k in range(10):
         cmd = ctrl.safe_update(0.01 * k, est, Reference.hold(np.array([[2.0, 0.0, 1.0]])))
         assert np.isfinite(cmd.thrust).all() and np.isfinite(cmd.torque).all()
     assert ctrl.failures == 5  # 50 Hz MPC inside the 100 Hz loop
+    assert ctrl.stats()["failed_solves"] == 5 and ctrl.stats()["solves"] == 0
+
+
+def test_obstacle_mpc_refuses_several_vehicles():
+    with pytest.raises(ConfigError) as exc:
+        make_controller("obstacle-mpc", VehicleModel(1.4, np.eye(3) * 0.03), 3, {"solver": "sqp"})
+    assert exc.value.field == "n" and "avoid each other" in str(exc.value)
+
+
+def test_the_obstacle_planner_keeps_its_plan_when_a_solve_fails():
+    """The planner's receding step: a feasible plan, then failed solves that keep it (counted, never NaN)."""
+    from rotorswarm.trajectory import Planner, Waypoints
+
+    obs = obstacle_scenarios()["2"]
+    pl = ObstaclePlanner(Waypoints(np.array([OBSTACLE_GOAL]), 1.0), lambda t: obs, ObstacleNMPC(limits=OBSTACLE_LIMITS))
+    assert isinstance(pl, Planner)
+    est = StateEstimate(np.array([OBSTACLE_START]), np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 3)))
+    assert pl.update(0.0, est)
+    before = pl(0.1).position.copy()
+    pl.nmpc.solve_sqp = lambda *a, **k: SolveResult.failed((12, 3), "infeasible")
+    assert not pl.update(0.02, est) and not pl.update(0.04, est)
+    np.testing.assert_array_equal(pl(0.1).position, before)
+    assert pl.stats()["solves"] == 1 and pl.stats()["failed_solves"] == 2 and len(pl.decisions) == 3
 
 
 def test_guide_routes_around_the_cup():
@@ -126,7 +149,7 @@ def test_guide_routes_around_the_cup():
 
 @pytest.mark.slow
 def test_obstacle_scenarios_of_fig_4_5(tmp_path):
-    m = exp_obstacles(tmp_path, solver="sqp")
+    m = exp_obstacles.run(tmp_path, solver="sqp")
     sc = m["scenarios"]
     print({k: (v["reached"], v["stuck"], round(v["min_clearance_m"], 3), v["decision"]) for k, v in sc.items()})
     for k in ("1", "2"):
@@ -186,7 +209,6 @@ def test_obstacle_nmpc_as_a_planner_in_front_of_robor_plus():
 
 def test_scenario_files_select_the_obstacle_planner_and_refuse_stray_obstacles(tmp_path):
     from rotorswarm.config import load_toml
-    from rotorswarm.control.obstacle_mpc import ObstaclePlanner
     from rotorswarm.sim.scenario import build_simulation, builtin_scenario_dir, load_scenario, scenario_from_table
 
     sim = build_simulation(load_scenario("obstacles-planner"))

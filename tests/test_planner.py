@@ -66,7 +66,9 @@ def test_daqp_solution_is_the_qp_optimum():
     xi0 = np.array([0.0, 0.5, 0.0])
     ref = np.tile([1.0, 0.0, 0.0], pl.N)
     lo, hi = pl.limits.position_min, pl.limits.position_max
-    x = pl._solve_axis(0, xi0, ref, "waypoint", lo, hi)
+    res = pl._solve_axis(0, xi0, ref, "waypoint", lo, hi)
+    assert res.ok and res.status == "optimal" and res.plan.shape == (pl.N,)
+    x = res.plan
     W = pl._state_weights("waypoint")
 
     def cost(u):

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from rotorswarm.errors import ConfigError
-from rotorswarm.swarm.agent import ring_neighbours
-from rotorswarm.swarm.config import SwarmConfig, shape_from_spec
+from rotorswarm.formation.specs import shape_from_spec
+from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.messages import SCHEMA_VERSION, Kind, MessageError, decode, encode, sensor_body, split_sensor
 from rotorswarm.swarm.operator import parse_command, shape_command
+from rotorswarm.swarm.ring import ring_neighbours
 from rotorswarm.swarm.transport import Inbox
 
 

@@ -11,10 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rotorswarm.swarm.agent import case_of
+from rotorswarm.formation.case import grid_start
 from rotorswarm.swarm.config import SwarmConfig
-from rotorswarm.swarm.launch import SwarmProcesses, default_start, free_base_port, number_along_shape
+from rotorswarm.swarm.launch import SwarmProcesses, free_base_port, number_along_shape
 from rotorswarm.swarm.messages import SCHEMA_VERSION, Kind, encode
+from rotorswarm.swarm.node import case_of
 from rotorswarm.swarm.operator import Operator, shape_command
 from rotorswarm.swarm.transport import key
 from rotorswarm.swarm.world import swarm_metrics
@@ -23,7 +24,7 @@ CIRCLE = {"type": "circle", "center": [0, 0], "radius": 1.2}
 
 
 def _config(n: int = 6, **kw) -> SwarmConfig:
-    start = number_along_shape(CIRCLE, default_start(n, 1.0))
+    start = number_along_shape(CIRCLE, grid_start(n, 1.0))
     args = dict(n=n, shape=CIRCLE, altitude=1.0, start=start.tolist(), base_port=free_base_port(n))
     args.update(kw)
     return SwarmConfig(**args)
@@ -55,6 +56,14 @@ def _wait_started(sw: SwarmProcesses, timeout: float = 60.0) -> None:
     raise TimeoutError("the world did not start")
 
 
+def _wait_logged(sw: SwarmProcesses, name: str, text: str, timeout: float = 60.0) -> None:
+    log = sw.run / "logs" / f"{name}.log"
+    end = time.monotonic() + timeout
+    while not (log.exists() and text in log.read_text()):
+        assert time.monotonic() < end and sw.procs[name].poll() is None, (sw.run / "logs" / f"{name}.out").read_text()
+        time.sleep(0.05)
+
+
 def _finish(sw: SwarmProcesses, timeout: float) -> tuple[dict, dict]:
     """Wait for the world to end the run, stop every process, and read what they wrote."""
     assert sw.wait_world(timeout) == 0
@@ -81,7 +90,14 @@ def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
 
     cfg = _config(lockstep=True, duration=10.0)
     sw = swarm_factory(cfg)
-    sw.start()
+    for i in range(cfg.n):
+        sw.start_agent(i)
+    # A second process with id 3, refused before the world starts: however fast the lock-step run goes,
+    # agent 3 is still there to be collided with.
+    _wait_logged(sw, "agent-3", "agent 3 up")
+    dup = sw._spawn("agent-3-second", ["agent", "--id", "3"])
+    assert dup.wait(60) == 2
+    sw._spawn("world", ["world"])
     _wait_started(sw)
     op = Operator(cfg)
     try:
@@ -107,8 +123,6 @@ def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
         ):
             op.session.put(key(cfg.name, "state", 1), data)
         op.session.put(key(cfg.name, "motor", 7), encode(Kind.MOTOR, 7, 1, 0.0, time.time(), 1, np.ones(6)))
-        dup = sw._spawn("agent-3-second", ["agent", "--id", "3"])  # a second process with id 3
-        assert dup.wait(60) == 2
         assert op.wait_for(lambda o: sum(e.get("event") == "refused" for e in o.events) >= 4 * cfg.n, 20)
     finally:
         op.close()

@@ -10,8 +10,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.shapes import Circle
-from rotorswarm.web.live import Glide, SimFormation, _moved_spec, formation_errors, gliding
+from rotorswarm.formation.shapes import Circle, Shape
+from rotorswarm.formation.specs import moved_spec
+from rotorswarm.web.live import Glide, SimFormation, gliding, outline
 from rotorswarm.web.server import create_app
 
 
@@ -45,7 +46,8 @@ def test_the_glide_moves_at_bounded_rates_continuously_and_stops_at_the_target()
 
 
 def test_a_gliding_shape_hands_its_own_velocity_to_the_law_as_feedforward():
-    moving, glide = gliding(Circle((1.0, 0.0, 1.0), 1.0), np.array([1.0, 0.0, 1.0]))
+    spec = {"type": "circle", "center": [1.0, 0.0], "radius": 1.0}
+    moving, glide = gliding(spec, Circle((1.0, 0.0, 1.0), 1.0), np.array([1.0, 0.0, 1.0]))
     x = np.array([[2.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
     assert np.allclose(moving.at(0.0).retract(x), x)  # drawn where it is, at rest
     glide.retarget(0.0, np.array([3.0, 0.0, 1.0]), None)
@@ -55,30 +57,46 @@ def test_a_gliding_shape_hands_its_own_velocity_to_the_law_as_feedforward():
 
 def test_moved_specs_keep_the_shape_and_move_its_centre():
     tri = {"type": "polygon", "vertices": [[0, 1], [1, -1], [-1, -1]]}
-    out = _moved_spec(tri, np.array([2.0, 0.0]), 2.0)
+    out = moved_spec(tri, np.array([2.0, 0.0]), 2.0)
     v = np.array(out["vertices"])
     assert np.allclose(v.mean(axis=0), [2.0, 0.0], atol=1e-3) and np.allclose(
         v - v.mean(axis=0), 2 * (np.array(tri["vertices"]) + [0, 1 / 3]), atol=1e-3
     )
-    out = _moved_spec({"type": "circle", "center": [0, 0], "radius": 1}, np.array([1.0, 1.0]), 0.5)
+    out = moved_spec({"type": "circle", "center": [0, 0], "radius": 1}, np.array([1.0, 1.0]), 0.5)
     assert out["center"] == [1.0, 1.0] and out["radius"] == 0.5
+    out = moved_spec({"type": "sphere", "center": [0, 0, 2], "radius": 1}, np.array([1.0, 1.0]), 2.0)
+    assert out["center"] == [1.0, 1.0, 2.0] and out["radius"] == 2.0
 
 
-def test_formation_errors_vanish_at_the_balanced_circle_and_grow_when_disturbed():
-    c = Circle((0.0, 0.0, 1.0), 1.0)
-    a = np.linspace(0, 2 * np.pi, 6, endpoint=False)
-    x = np.column_stack([np.cos(a), np.sin(a), np.ones(6)])
-    e, b = formation_errors(c, 0.0, x, 1.0)
-    assert e < 1e-9 and b < 1e-9
-    x[0, 2] += 0.1
-    x[1, :2] *= 1.1
-    e, b = formation_errors(c, 0.0, x, 1.0)
-    assert np.isclose(e, 0.1) and b < 1e-9
-    x[2, :2] = [math.cos(1.2), math.sin(1.2)]  # bunched towards agent 1
-    assert formation_errors(c, 0.0, x, 1.0)[1] > 0.2
+def test_outlines_follow_the_shape_or_its_own_outline_method():
+    pts = np.array(outline(Circle((1.0, 0.0, 1.0), 0.5), 0.0, n=40))
+    assert pts.shape == (40, 3) and np.allclose(np.linalg.norm(pts[:, :2] - [1.0, 0.0], axis=1), 0.5, atol=1e-4)
+
+    class Dot(Shape):
+        def retract(self, x):
+            return np.zeros_like(x)
+
+        def geodesic(self, ri, rj):
+            return np.zeros(len(ri)), np.zeros_like(ri)
+
+        def capacity(self, separation):
+            return 1
+
+    assert outline(Dot(), 0.0) == []
+    Dot.outline = lambda self, n: np.zeros((n, 3))
+    assert outline(Dot(), 0.0, n=7) == [[0.0, 0.0, 0.0]] * 7
 
 
 # -- the API --------------------------------------------------------------------------------------------
+def test_the_page_is_told_the_shape_types_and_how_to_move_their_specs(client):
+    c, _ = client
+    types = {k["name"]: k for k in c.get("/api/shapes").json()["types"]}
+    assert list(types)[:4] == ["circle", "polygon", "curve", "sphere"]
+    assert types["circle"]["points"] == ["center"] and types["circle"]["lengths"] == ["radius"]
+    assert types["polygon"]["presets"] == ["triangle", "square", "hexagon"] and "vertices" in types["polygon"]["fields"]
+    assert all(k["description"] for k in types.values())
+
+
 def test_fit_classifies_a_stroke_and_refuses_bad_ones_with_the_reason(client):
     c, _ = client
     r = c.post("/api/fit", json={"stroke": circle_stroke((1.0, 0.5), 1.5)})
@@ -86,6 +104,8 @@ def test_fit_classifies_a_stroke_and_refuses_bad_ones_with_the_reason(client):
     f = r.json()
     assert f["kind"] == "circle" and np.allclose(f["center"], [1.0, 0.5], atol=0.02)
     assert f["spec"]["type"] == "circle" and f["holds"] == math.floor(2 * np.pi * f["size_m"] / 0.6)
+    ring = np.array(f["outline"])  # what the page draws and moves: the fitted shape about its centre
+    assert ring.shape[1] == 2 and np.allclose(np.linalg.norm(ring - f["spec_center"], axis=1), f["size_m"], atol=1e-3)
     tri = np.vstack(
         [np.linspace(p, q, 20, endpoint=False) for p, q in [([0, 1], [1, -1]), ([1, -1], [-1, -1]), ([-1, -1], [0, 1])]]
     )

@@ -8,9 +8,13 @@ entering the model as −g e3 (erratum 10):
 The OCP (4.4) is min Σ‖ū[k] − g e3‖²_P + ‖ξ[N] − ξ_ref‖²_L subject to the input box (4.2c) and the
 state box (4.2d). (We penalise the acceleration beyond hover, ū − g e3, rather than ū itself, which
 would pull the hover thrust towards zero.) Like the planner, the problem separates by axis and each
-axis is a condensed QP in N accelerations, solved by DAQP. The position law is ``F' = m ū[0]`` (4.5),
-``T = ‖F'‖``, ``R_ref`` by Gram–Schmidt (4.6)–(4.7); the attitude law is that of chapter 3 with
-``ω_ref = (0, 0, ψ_ref − ψ)`` (4.8).
+axis is a condensed QP in N accelerations, solved by DAQP (:mod:`rotorswarm.mpc.linear`). The position
+law is ``F' = m ū[0]`` (4.5), ``T = ‖F'‖``, ``R_ref`` by Gram–Schmidt (4.6)–(4.7); the attitude law is that
+of chapter 3 with ``ω_ref = (0, 0, ψ_ref − ψ)`` (4.8).
+
+Every vehicle of the batch gets its own QP, its own last feasible plan and, for the tube, its own nominal
+state. A failed solve continues the vehicle's last feasible plan (or, with none left, brakes it to a stop)
+and is counted.
 
 * **Tube MPC** (4.9)–(4.17), erratum 11: K from the discrete LQR (Riccati), so ``A + BK`` is Schur; the
   nominal system runs on its own predictions and the actual input is ``u = ū[0] + K(ξ − ξ̄)`` (4.16);
@@ -25,12 +29,9 @@ axis is a condensed QP in N accelerations, solved by DAQP. The position law is `
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import time
 from dataclasses import dataclass, field
 
-import daqp
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
@@ -41,8 +42,10 @@ from rotorswarm.control.registry import register_controller
 from rotorswarm.control.robor import attitude_torque
 from rotorswarm.errors import ConfigError
 from rotorswarm.geometry import gram_schmidt_reference, yaw_of
-
-DAQP_OK = (1, 2)
+from rotorswarm.mpc.condensed import double_integrator
+from rotorswarm.mpc.limits import MPCLimits
+from rotorswarm.mpc.linear import AxisMPC, BlockMPC
+from rotorswarm.mpc.result import SolveResult
 
 
 def acceleration_to_command(
@@ -73,33 +76,6 @@ def acceleration_to_command(
         model.inertia, est.attitude, est.angular_velocity, R_ref, w_ref, np.zeros((n, 3)), k_rot, k_w, b_torque
     )
     return Command(T, torque), R_ref
-
-
-def double_integrator(dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """``A`` and ``B`` of (4.3) for one axis."""
-    return np.array([[1.0, dt], [0.0, 1.0]]), np.array([0.5 * dt * dt, dt])
-
-
-def condense(A: np.ndarray, B: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``Ψ (dn×d)`` and ``Φ (dn×n)`` with the stacked states ξ[1..n] = Ψ ξ[0] + Φ u of ξ⁺ = Aξ + Bu
-    (single input): the states eliminated, as in every condensed MPC here."""
-    d = A.shape[0]
-    Psi = np.zeros((d * n, d))
-    Phi = np.zeros((d * n, n))
-    Ak = np.eye(d)
-    for k in range(n):
-        Ak = A @ Ak
-        Psi[d * k : d * k + d] = Ak
-        AjB = B.copy()
-        for j in range(k, -1, -1):
-            Phi[d * k : d * k + d, j] = AjB
-            AjB = A @ AjB
-    return Psi, Phi
-
-
-def condensed(dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``Ψ (2n×2)``, ``Φ (2n×n)``: stacked ξ[1..n] = Ψ ξ[0] + Φ a for the net accelerations a (4.3)."""
-    return condense(*double_integrator(dt), n)
 
 
 def lqr_gain(dt: float, q: tuple[float, float], r: float) -> np.ndarray:
@@ -162,144 +138,12 @@ def tube_tightening(
     )
 
 
-@dataclass(frozen=True)
-class MPCLimits:
-    """(4.2c)–(4.2d): thrust-acceleration box and position/velocity box, per axis (world frame)."""
-
-    accel_min: tuple[float, float, float] = (-10.0, -10.0, 2.0)
-    accel_max: tuple[float, float, float] = (10.0, 10.0, 18.0)
-    velocity: tuple[float, float, float] = (3.0, 3.0, 2.0)
-    position_min: tuple[float, float, float] = (-4.0, -4.0, 0.2)
-    position_max: tuple[float, float, float] = (4.0, 4.0, 3.5)
-
-    def __post_init__(self) -> None:
-        lo, hi = np.array(self.accel_min, float), np.array(self.accel_max, float)
-        if (lo >= hi).any():
-            raise ConfigError("mpc.limits.accel_min", f"must be below accel_max: {lo.tolist()} vs {hi.tolist()}")
-        if (np.array(self.velocity) <= 0).any():
-            raise ConfigError("mpc.limits.velocity", "must be > 0")
-        if (np.array(self.position_min) >= np.array(self.position_max)).any():
-            raise ConfigError("mpc.limits.position_min", "must be below position_max")
-
-
-class BlockMPC:
-    """The three per-axis QPs of (4.4) stacked into one block-diagonal QP (one DAQP call).
-
-    Variables are the N net accelerations of x, then y, then z. Everything that does not depend on the
-    state (Hessian, constraint matrix, the boxes) is built once; a solve forms the linear term and
-    shifts the state bounds by the free response.
-    """
-
-    def __init__(
-        self,
-        axis: AxisMPC | tuple[AxisMPC, AxisMPC, AxisMPC],
-        a_lo: np.ndarray,
-        a_hi: np.ndarray,
-        p_lo: np.ndarray,
-        p_hi: np.ndarray,
-        v_max: np.ndarray,
-    ) -> None:
-        from scipy.linalg import block_diag
-
-        axes = (axis, axis, axis) if isinstance(axis, AxisMPC) else tuple(axis)  # one per axis if weights differ
-        self.axis = axes[0]
-        n = self.axis.n
-        self.n = n
-        self.H = np.ascontiguousarray(block_diag(*(a.H for a in axes)))
-        self.A = np.ascontiguousarray(block_diag(*(a.A for a in axes)))
-        # Per axis the map from (free response − reference) to the linear term, (3, 2n, n).
-        self._PhiTW_T = np.stack([np.ascontiguousarray((2.0 * a.Phi.T * a.W[None, :]).T) for a in axes])
-        self._PsiT = np.ascontiguousarray(self.axis.Psi.T)
-        self._hi = np.tile(np.stack([p_hi, v_max], axis=1), (1, n))  # (3, 2n)
-        self._lo = np.tile(np.stack([p_lo, -v_max], axis=1), (1, n))
-        self._u_hi = np.repeat(a_hi, n)
-        self._u_lo = np.repeat(a_lo, n)
-        self.feasible_box = bool((a_lo <= a_hi).all() and (p_lo <= p_hi).all() and (v_max > 0).all())
-
-    def solve_batch(self, xi0: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Solve the QPs of many vehicles: ``xi0`` and ``target`` are ``(V, 3, 2)``.
-
-        For a convex QP the unconstrained minimiser −H⁻¹f *is* the optimum whenever it satisfies the
-        constraints; that is checked for all vehicles at once, and only the others go to DAQP.
-        Returns ``(plans (V, N, 3), ok (V,))``.
-        """
-        if not hasattr(self, "_Hinv"):
-            self._Hinv = np.linalg.inv(self.H)
-        V, n = len(xi0), self.n
-        free = np.einsum("vam,mk->vak", xi0, self._PsiT)  # (V, 3, 2n)
-        ref = np.tile(target, (1, 1, n))
-        f = np.einsum("vam,amn->van", free - ref, self._PhiTW_T).reshape(V, 3 * n)
-        x = -f @ self._Hinv.T  # (V, 3n)
-        Ax = x @ self.A.T  # (V, 6n) state rows
-        s_hi = (self._hi[None] - free).reshape(V, -1)
-        s_lo = (self._lo[None] - free).reshape(V, -1)
-        tol = 1e-9
-        ok = ((x <= self._u_hi + tol) & (x >= self._u_lo - tol)).all(axis=1) & (
-            (Ax <= s_hi + tol) & (Ax >= s_lo - tol)
-        ).all(axis=1)
-        plans = x.reshape(V, 3, n).transpose(0, 2, 1).copy()
-        good = ok.copy()
-        for v in np.flatnonzero(~ok):
-            p = self.solve(xi0[v], target[v])
-            if p is None:
-                good[v] = False
-            else:
-                plans[v] = p
-                good[v] = True
-        return plans, good
-
-    def solve(self, xi0: np.ndarray, target: np.ndarray) -> np.ndarray | None:
-        """Net accelerations ``(N, 3)`` for the start states and targets ``(3, 2)``, or None if infeasible."""
-        if not self.feasible_box:
-            return None
-        free = xi0 @ self._PsiT  # (3, 2n)
-        f = np.einsum("am,amn->an", free - np.tile(target, (1, self.n)), self._PhiTW_T)  # (3, n)
-        bu = np.concatenate([self._u_hi, (self._hi - free).ravel()])
-        bl = np.concatenate([self._u_lo, (self._lo - free).ravel()])
-        x, _, flag, _ = daqp.solve(self.H, f.ravel(), self.A, bu, bl)
-        if flag not in DAQP_OK:
-            return None
-        x = np.asarray(x).reshape(3, self.n).T
-        return x if np.isfinite(x).all() else None
-
-
-class AxisMPC:
-    """The condensed per-axis QP of (4.4) for ``n`` steps, with constant Hessian; DAQP solves it."""
-
-    def __init__(self, dt: float, n: int, input_weight: float, terminal: tuple[float, float]) -> None:
-        self.dt, self.n = dt, n
-        self.Psi, self.Phi = condensed(dt, n)
-        W = np.zeros(2 * n)
-        W[-2:] = terminal
-        self.W = W
-        H = 2.0 * (input_weight * np.eye(n) + self.Phi.T @ (W[:, None] * self.Phi))
-        self.H = np.ascontiguousarray(0.5 * (H + H.T))
-        self.A = np.ascontiguousarray(self.Phi)
-
-    def solve(
-        self, xi0: np.ndarray, target: np.ndarray, a_lo: float, a_hi: float, p_lo: float, p_hi: float, v_max: float
-    ) -> np.ndarray | None:
-        """Net accelerations ``a[0..n−1]`` (ū − g for z) or None when infeasible."""
-        free = self.Psi @ xi0
-        ref = np.tile(target, self.n)
-        f = 2.0 * self.Phi.T @ (self.W * (free - ref))
-        s_hi = np.tile([p_hi, v_max], self.n) - free
-        s_lo = np.tile([p_lo, -v_max], self.n) - free
-        bu = np.concatenate([np.full(self.n, a_hi), s_hi])
-        bl = np.concatenate([np.full(self.n, a_lo), s_lo])
-        if (bl > bu).any():
-            return None
-        x, _, flag, _ = daqp.solve(self.H, np.ascontiguousarray(f), self.A, bu, bl)
-        if flag not in DAQP_OK or not np.all(np.isfinite(x)):
-            return None
-        return np.asarray(x)
-
-
 @dataclass
 class MPCPosition(Controller):
-    """Position MPC at ``mpc_rate_hz`` with the SO(3) attitude controller at ``rate_hz``.
+    """Position MPC at ``mpc_rate_hz`` with the SO(3) attitude controller at ``rate_hz``, for ``n`` vehicles.
 
-    ``mode``: ``"nominal"`` (4.2–4.5), ``"tube"`` (4.9–4.17) or ``"robust"`` (4.18–4.25).
+    ``mode``: ``"nominal"`` (4.2–4.5), ``"tube"`` (4.9–4.17) or ``"robust"`` (4.18–4.25). ``solves`` and
+    ``failures`` count the vehicles' QPs; ``solve_times`` holds one entry per vehicle and MPC step.
     """
 
     mode: str = "nominal"
@@ -318,13 +162,7 @@ class MPCPosition(Controller):
 
     def __post_init__(self) -> None:
         if isinstance(self.limits, dict):  # from a scenario file
-            allowed = {f.name for f in dataclasses.fields(MPCLimits)}
-            for key in self.limits:
-                if key not in allowed:
-                    raise ConfigError(
-                        f"controller_params.limits.{key}", f"unknown (allowed: {', '.join(sorted(allowed))})"
-                    )
-            self.limits = MPCLimits(**{k: tuple(float(x) for x in v) for k, v in self.limits.items()})
+            self.limits = MPCLimits.from_table(self.limits, "controller_params.limits")
         if self.mode not in ("nominal", "tube", "robust"):
             raise ConfigError(f"{self.name}.mode", f"must be nominal, tube or robust; got {self.mode!r}")
         if not self.mpc_rate_hz > 0 or self.mpc_rate_hz > self.rate_hz:
@@ -338,12 +176,7 @@ class MPCPosition(Controller):
         self.dt = 1.0 / self.mpc_rate_hz
         self._every = max(1, round(self.rate_hz / self.mpc_rate_hz))
         self.axis = AxisMPC(self.dt, self.horizon, self.input_weight, tuple(self.terminal_weight))
-        g = self.model.gravity
-        L = self.limits
-        self._a_lo = np.array(L.accel_min) - np.array([0.0, 0.0, g])
-        self._a_hi = np.array(L.accel_max) - np.array([0.0, 0.0, g])
-        self._p_lo, self._p_hi = np.array(L.position_min, float), np.array(L.position_max, float)
-        self._v = np.array(L.velocity, float)
+        self._a_lo, self._a_hi, self._p_lo, self._p_hi, self._v = self.limits.bounds(self.model.gravity)
         self.tube: list[TubeSet] = []
         if self.mode == "tube":
             self.K = lqr_gain(self.dt, self.lqr_q, self.lqr_r)
@@ -370,10 +203,11 @@ class MPCPosition(Controller):
     def reset(self) -> None:
         super().reset()
         self._tick = 0
-        self._acc = np.zeros((self.n, 3))  # net acceleration command held between MPC solves
-        self._nominal: np.ndarray | None = None  # tube: nominal (p, v) per axis, (3, 2)
-        self._plan: np.ndarray | None = None  # last feasible plan of net accelerations (N, 3)
-        self._plan_age = 0
+        self._acc = np.zeros((self.n, 3))  # net acceleration commands held between MPC solves
+        self._nominal: np.ndarray | None = None  # tube: nominal (p, v) per vehicle and axis, (n, 3, 2)
+        self._plan = np.zeros((self.n, self.horizon, 3))  # each vehicle's last feasible plan of net accelerations
+        self._has_plan = np.zeros(self.n, bool)
+        self._plan_age = np.zeros(self.n, int)  # MPC steps since the vehicle's plan was solved
         self.solves = 0
         self.failures = 0
         self.solve_times: list[float] = []
@@ -391,42 +225,42 @@ class MPCPosition(Controller):
             "s": [z.s for z in self.tube],
         }
 
-    def _solve(self, xi0: np.ndarray, target: np.ndarray) -> np.ndarray | None:
-        t0 = time.perf_counter()
-        plan = self.block.solve(xi0, target)
-        self.solve_times.append(time.perf_counter() - t0)
-        return plan
+    def _solve(self, xi0: np.ndarray, target: np.ndarray) -> list[SolveResult]:
+        """The vehicles' QPs from the start states ``xi0`` towards ``target``, both ``(n, 3, 2)``."""
+        results = self.block.solve_batch(xi0, target, screen=False)  # exactly DAQP's optimum, vehicle by vehicle
+        self.solve_times.extend(r.seconds for r in results)
+        return results
 
     def _mpc_step(self, est: StateEstimate, ref: Reference) -> None:
-        p, v = est.position[0], est.velocity[0]
-        target = np.stack([ref.position[0], ref.velocity[0]], axis=1)
-        meas = np.stack([p, v], axis=1)
-        A, B = double_integrator(self.dt)
+        meas = np.stack([est.position, est.velocity], axis=2)  # (n, 3, [p, v])
+        target = np.stack([ref.position, ref.velocity], axis=2)
         if self.mode == "tube":
             if self._nominal is None:
                 self._nominal = meas.copy()
             xi0 = self._nominal
         else:
             xi0 = meas
-        plan = self._solve(xi0, target)
-        if plan is None:
-            self.failures += 1
-            if self._plan is not None and self._plan_age + 1 < self.horizon:
-                self._plan_age += 1
-                a_bar = self._plan[self._plan_age]
-            else:  # no plan left: brake to a stop where we are (never coast on)
-                a_bar = np.clip(-3.0 * meas[:, 1], self._a_lo, self._a_hi)
-        else:
-            self.solves += 1
-            self._plan, self._plan_age = plan, 0
-            a_bar = plan[0]
-        if self.mode == "tube":
-            err = meas - xi0
-            u = a_bar + err @ self.K  # (4.16): ū[0] + K(ξ − ξ̄)
-            self._nominal = xi0 @ A.T + np.outer(a_bar, B)  # ξ̄ ← ξ̄[1]
-        else:
-            u = a_bar
-        self._acc[0] = u
+        for i, res in enumerate(self._solve(xi0, target)):
+            if res.ok:
+                self.solves += 1
+                self._plan[i], self._has_plan[i], self._plan_age[i] = res.plan, True, 0
+                a_bar = res.plan[0]
+            else:
+                self.failures += 1
+                if self._has_plan[i] and self._plan_age[i] + 1 < self.horizon:
+                    self._plan_age[i] += 1
+                    a_bar = self._plan[i, self._plan_age[i]]
+                else:  # no plan left: brake to a stop where the vehicle is (never coast on)
+                    a_bar = np.clip(-3.0 * meas[i, :, 1], self._a_lo, self._a_hi)
+            self._acc[i] = self._tube_step(i, meas[i], a_bar) if self.mode == "tube" else a_bar
+
+    def _tube_step(self, i: int, meas: np.ndarray, a_bar: np.ndarray) -> np.ndarray:
+        """(4.16): the input ū[0] + K(ξ − ξ̄) of vehicle ``i``, whose nominal state then moves on, ξ̄ ← ξ̄[1]."""
+        A, B = double_integrator(self.dt)
+        nominal = self._nominal[i]
+        u = a_bar + (meas - nominal) @ self.K
+        self._nominal[i] = nominal @ A.T + np.outer(a_bar, B)
+        return u
 
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
         self._est = est

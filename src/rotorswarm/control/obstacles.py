@@ -26,6 +26,7 @@ vehicle; unused slots hold dummies far away, so the problem's structure never ch
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -203,3 +204,6 @@ class StaticObstacles:
 
     def __call__(self, t: float) -> ObstacleMap:
         return self.obstacles
+
+
+ObstacleSource = Callable[[float], ObstacleMap]  # the obstacles at time t, read at every MPC step

@@ -27,13 +27,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import daqp
 import numpy as np
 
 from rotorswarm.control.base import Reference, StateEstimate
 from rotorswarm.errors import ConfigError
-
-DAQP_OK = (1, 2)
+from rotorswarm.mpc.condensed import condense
+from rotorswarm.mpc.result import SolveResult, solve_qp, solve_stats
 
 
 def _vec3(name: str, v, positive: bool = False) -> np.ndarray:
@@ -94,8 +93,6 @@ def axis_model(dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 def condensed_prediction(dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     """``Ψ (3n×3)`` and ``Φ (3n×n)`` with the stacked states ξ[1..n] = Ψ ξ[0] + Φ u (3.59)."""
-    from rotorswarm.control.mpc import condense
-
     return condense(*axis_model(dt), n)
 
 
@@ -165,7 +162,8 @@ class TrajectoryPlanner:
 
     def _solve_axis(
         self, axis: int, xi0: np.ndarray, ref: np.ndarray, mode: str, lo: np.ndarray, hi: np.ndarray
-    ) -> np.ndarray | None:
+    ) -> SolveResult:
+        """The condensed QP of one axis: the N jerks from ``xi0`` = (p, v, a) along the stacked ``ref``."""
         W = self._state_weights(mode)
         free = self.Psi @ xi0
         f = 2.0 * self.Phi.T @ (W * (free - ref))
@@ -175,16 +173,7 @@ class TrajectoryPlanner:
         s_lo = np.tile([lo[axis], -L.velocity[axis], -L.acceleration[axis]], self.N) - free
         bupper = np.concatenate([np.full(self.N, jmax), s_hi])
         blower = np.concatenate([np.full(self.N, -jmax), s_lo])
-        x, _, flag, _ = daqp.solve(
-            self._H[mode],
-            np.ascontiguousarray(f),
-            np.ascontiguousarray(self.Phi),
-            np.ascontiguousarray(bupper),
-            np.ascontiguousarray(blower),
-        )
-        if flag not in DAQP_OK or not np.isfinite(x).all():
-            return None
-        return np.asarray(x)
+        return solve_qp(self._H[mode], f, self.Phi, bupper, blower, (self.N,))
 
     # -- the plan ----------------------------------------------------------------------------
     def _plan_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -240,12 +229,12 @@ class TrajectoryPlanner:
                 ref = np.stack(
                     [tp[:, axis], [r.velocity[0, axis] for r in refs], [r.acceleration[0, axis] for r in refs]], axis=1
                 ).ravel()
-            x = self._solve_axis(axis, xi0[axis], ref, mode, lo, hi)
-            if x is None:
+            res = self._solve_axis(axis, xi0[axis], ref, mode, lo, hi)
+            if not res.ok:
                 self.solve_times.append(time.perf_counter() - t_start)
                 self.failures += 1
                 return self._fallback(t, est)
-            u[:, axis] = x
+            u[:, axis] = res.plan
         self.solve_times.append(time.perf_counter() - t_start)
         self.solves += 1
         self._t0, self._xi0, self._u = t, xi0, u
@@ -287,14 +276,10 @@ class TrajectoryPlanner:
         return list(getattr(self.target_fn, "switch_times", lambda: [0.0])())
 
     def stats(self) -> dict[str, float | int]:
-        st = np.array(self.solve_times) * 1e6
         return {
-            "solves": self.solves,
-            "failed_solves": self.failures,
+            **solve_stats(self.solves, self.failures, self.solve_times, "us"),
             "rejected_targets": self.rejected_targets,
             "reseeds": self.reseeds,
-            "solve_us_p50": float(np.percentile(st, 50)) if st.size else float("nan"),
-            "solve_us_p99": float(np.percentile(st, 99)) if st.size else float("nan"),
             "max_planned_acc_xy": self.max_planned_acc_xy,
             "max_planned_speed": self.max_planned_speed,
         }

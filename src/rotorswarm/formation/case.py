@@ -57,3 +57,13 @@ def onboard_model(case: FormationCase, af: Airframe | None = None) -> tuple[Vehi
     af = case_airframe(case.airframe) if af is None else af
     model = VehicleModel(af.mass * case.nominal_mass_scale, af.inertia * NOMINAL_INERTIA_SCALE)
     return model, Allocator(af.with_mass(model.mass).with_inertia(model.inertia))
+
+
+def grid_start(n: int, altitude: float, spacing: float = 1.0, seed: int = 0) -> np.ndarray:
+    """``n`` vehicles on a jittered grid about the origin, ``spacing`` apart, at ``altitude``: where they
+    wait before a formation (the jitter, ±0.1 m, keeps them off any symmetry of the shape)."""
+    cols = int(np.ceil(np.sqrt(n)))
+    rng = np.random.default_rng(seed)
+    pts = [((k % cols) - (cols - 1) / 2, (k // cols) - (np.ceil(n / cols) - 1) / 2) for k in range(n)]
+    xy = np.array(pts) * spacing + rng.uniform(-0.1, 0.1, (n, 2))
+    return np.column_stack([xy, np.full(n, altitude)])

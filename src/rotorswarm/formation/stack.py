@@ -19,12 +19,14 @@ from typing import ClassVar
 import numpy as np
 
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
-from rotorswarm.control.mpc import AxisMPC, BlockMPC, MPCLimits, acceleration_to_command
+from rotorswarm.control.mpc import acceleration_to_command
 from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.avoidance import Separation, safe_velocity
 from rotorswarm.formation.balancing import cycle_neighbours, cycle_order, swarm_velocity
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, compile_kernels
+from rotorswarm.mpc.limits import MPCLimits
+from rotorswarm.mpc.linear import AxisMPC, BlockMPC
 
 FORMATION_VELOCITY = (1.5, 1.5, 1.0)  # m/s, the velocity box of the formation MPC (5.17)
 
@@ -93,16 +95,8 @@ class FormationController(Controller):
             self._sep = Separation(
                 max(self.min_separation, 0.0), self.vertical_separation, self.obstacle_clearance, self.separation_rate
             )
-        g = self.model.gravity
-        L = self.limits
-        bounds = (
-            np.array(L.accel_min) - [0, 0, g],
-            np.array(L.accel_max) - [0, 0, g],
-            np.array(L.position_min, float),
-            np.array(L.position_max, float),
-            np.array(L.velocity, float),
-        )
-        self._box = (np.array(L.position_min, float) + 0.01, np.array(L.position_max, float) - 0.01)
+        bounds = self.limits.bounds(self.model.gravity)
+        self._box = (bounds[2] + 0.01, bounds[3] - 0.01)
         # Two QPs: 2D shapes also hold the altitude, 3D shapes track the law's velocity on all axes.
         self._blocks = {True: BlockMPC((vel, vel, alt), *bounds), False: BlockMPC((vel, vel, vel), *bounds)}
         self.obs = (
@@ -169,8 +163,9 @@ class FormationController(Controller):
             # A vehicle outside the position box (e.g. still on the ground, z = 0 < z_min) is planned for
             # from the box's edge: the QP stays feasible and the plan leads it back inside.
             xi0 = np.stack([np.clip(x, self._box[0], self._box[1]), est.velocity], axis=2)
-            plans, ok = self._blocks[self.planar].solve_batch(xi0, target)
-            self._acc = plans[:, 0, :].copy()
+            results = self._blocks[self.planar].solve_batch(xi0, target)
+            ok = np.array([r.ok for r in results])
+            self._acc = np.array([r.plan[0] for r in results])
             if not ok.all():
                 self.failures += int((~ok).sum())
                 self._acc[~ok] = np.clip(-2.0 * est.velocity[~ok], -3.0, 3.0)  # hold: brake to a stop

@@ -15,6 +15,15 @@ import numpy as np
 
 from rotorswarm.errors import ConfigError
 
+NOISE_FIELDS = (
+    "gyro_noise_density",
+    "gyro_bias_init",
+    "gyro_bias_walk",
+    "accel_noise_density",
+    "accel_bias_init",
+    "accel_bias_walk",
+)  # the IMU's noise and bias parameters, as scenario files name them
+
 
 @dataclass
 class IMU:
@@ -34,14 +43,7 @@ class IMU:
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
             raise ConfigError("sensing.imu.rate_hz", f"must be > 0, got {self.rate_hz}")
-        for name in (
-            "gyro_noise_density",
-            "gyro_bias_init",
-            "gyro_bias_walk",
-            "accel_noise_density",
-            "accel_bias_init",
-            "accel_bias_walk",
-        ):
+        for name in NOISE_FIELDS:
             if getattr(self, name) < 0:
                 raise ConfigError(f"sensing.imu.{name}", "must be >= 0")
         self.gyro_bias = self.gyro_bias_init * self.rng.standard_normal((self.n, 3))

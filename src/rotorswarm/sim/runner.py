@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rotorswarm.control.base import Controller, Reference, StateEstimate
+from rotorswarm.control.base import Command, Controller, Reference, StateEstimate
 from rotorswarm.disturbance.battery import Battery
 from rotorswarm.disturbance.wind import WindField
 from rotorswarm.disturbance.wrench import ScheduledWrench
@@ -74,6 +74,10 @@ class _Task:
         self.next_k = math.ceil(self.next_t / dt - 1e-9)
 
 
+CommandSource = Callable[[float, StateEstimate, Reference], np.ndarray]
+"""``(t, estimate, reference) -> rotor speeds (N, M)``: what replaces the controller in a :class:`Simulation`."""
+
+
 class Simulation:
     """One closed loop: plant, sensing (or perfect state), controller, allocator, disturbances."""
 
@@ -87,6 +91,7 @@ class Simulation:
         disturbances: Disturbances | None = None,
         log_rate_hz: float = 100.0,
         clock: Clock | None = None,
+        command_source: CommandSource | None = None,
     ) -> None:
         self.plant = plant
         self.controller = controller
@@ -104,6 +109,11 @@ class Simulation:
         # apply an operator's request, or to stop the run by raising), and after the command is out.
         self.before_control: list[Callable[[float], None]] = []
         self.after_control: list[Callable[[float], None]] = []
+        # Where the rotor-speed commands come from: the controller and the allocator (None, the default),
+        # or e.g. the swarm's world process, which sends the sensor data to the agents and returns their
+        # commands. The controller then only names the control rate, and the logged command is the wrench
+        # of the rotor speeds.
+        self.command_source = command_source
 
     # -- tasks --------------------------------------------------------------------------------
     def _disturb(self, t: float) -> None:
@@ -146,6 +156,11 @@ class Simulation:
 
     def _control(self, t: float) -> None:
         est, ref = self._sense(t)
+        if self.command_source is not None:
+            self.rotor_cmd = self.command_source(t, est, ref)
+            w = self.allocator.speeds_to_wrench(self.rotor_cmd)
+            self.command = Command(w[:, 0], w[:, 1:])
+            return
         cmd = self.controller.safe_update(t, est, ref)
         self.command = cmd
         self.rotor_cmd = self.allocator(cmd.thrust, cmd.torque)

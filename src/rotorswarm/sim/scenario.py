@@ -6,7 +6,7 @@ built-in scenarios live in ``rotorswarm/scenarios/*.toml``; copy one to start yo
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -14,8 +14,6 @@ from typing import Any
 import numpy as np
 
 from rotorswarm.config import Table, load_toml
-from rotorswarm.control import make_controller
-from rotorswarm.control.base import VehicleModel
 from rotorswarm.control.obstacles import Box, Cylinder, ObstacleMap, StaticObstacles
 from rotorswarm.control.planner import PlannerLimits, PlannerWeights, TrajectoryPlanner
 from rotorswarm.disturbance.battery import Battery
@@ -23,16 +21,17 @@ from rotorswarm.disturbance.mismatch import ModelMismatch
 from rotorswarm.disturbance.wind import ConstantWind, DrydenTurbulence, Gust, WindField
 from rotorswarm.disturbance.wrench import ScheduledWrench, WrenchStep
 from rotorswarm.errors import ConfigError
+from rotorswarm.formation.case import FormationCase, grid_start
+from rotorswarm.formation.metrics import is_planar
+from rotorswarm.formation.stack import FormationController
 from rotorswarm.geometry import euler_to_rotation
-from rotorswarm.sensing.attitude import ComplementaryFilter
-from rotorswarm.sensing.estimator import Estimator
 from rotorswarm.sensing.imu import IMU
-from rotorswarm.sensing.mocap import MotionCapture, VelocityFilter
+from rotorswarm.sensing.imu import NOISE_FIELDS as IMU_NOISE_FIELDS
+from rotorswarm.sim.assembly import FlightSpec, SensingSpec, assemble
+from rotorswarm.sim.formation import formation_flight
 from rotorswarm.sim.runner import Disturbances, Simulation
 from rotorswarm.trajectory import Circle, Hover, Lemniscate, Waypoints
 from rotorswarm.vehicle.airframe import Airframe, load_airframe
-from rotorswarm.vehicle.allocation import Allocator
-from rotorswarm.vehicle.dynamics import Multirotors, PlantParameters, make_state
 
 TOP_FIELDS = {
     "name",
@@ -50,7 +49,10 @@ TOP_FIELDS = {
     "metrics",
     "planner",
     "obstacles",
+    "formation",
 }
+FORMATION_CONTROLLER = "formation"  # the per-UAV stack of 5.3 (not in the controller registry: it needs a shape)
+FORMATION_FIELDS = {"shape", "agents", "start_m", "altitude_m", "nominal_mass_scale"}
 
 
 @dataclass
@@ -67,12 +69,26 @@ class Scenario:
     table: dict[str, Any]
     source: str | None = None
     metrics: dict[str, float] = field(default_factory=dict)
+    formation: FormationCase | None = None  # a ``[formation]`` scenario: N vehicles flying to a shape
+    # The simulation built when the scenario was checked, handed out by the first build_simulation() that
+    # asks for the same controller and seed (so a checked scenario is not built a second time to fly it).
+    _checked: tuple[tuple[str, int], Simulation] | None = field(default=None, repr=False, compare=False)
 
     def with_controller(self, name: str) -> Scenario:
         from dataclasses import replace
 
+        if self.formation is not None and name != FORMATION_CONTROLLER:
+            raise ConfigError(
+                "controller", f"a [formation] scenario is flown by {FORMATION_CONTROLLER!r}, not {name!r}"
+            )
         params = self.controller_params if name == self.controller else {}
-        return replace(self, controller=name, controller_params=params)
+        return replace(self, controller=name, controller_params=params, _checked=None)
+
+    def checked(self) -> Scenario:
+        """This scenario after building it once (every field checked); the next flight takes that build."""
+        if self._checked is None or self._checked[0] != (self.controller, self.seed):
+            self._checked = ((self.controller, self.seed), _assemble(self, None))
+        return self
 
 
 def builtin_scenario_dir() -> Path:
@@ -103,11 +119,15 @@ def scenario_from_table(data: dict[str, Any], source: str | None = None) -> Scen
         airframe = load_airframe(t.string("airframe"))
     except ConfigError as exc:
         raise ConfigError("airframe", str(exc), source) from None
+    formation = t.has("formation")
+    controller = t.string("controller", FORMATION_CONTROLLER if formation else None)
+    if formation and controller != FORMATION_CONTROLLER:
+        raise t.error("controller", f"a [formation] scenario is flown by {FORMATION_CONTROLLER!r}, got {controller!r}")
     sc = Scenario(
         name=t.string("name"),
         description=t.string("description", ""),
         airframe=airframe,
-        controller=t.string("controller"),
+        controller=controller,
         controller_params=dict(t.raw("controller_params", {})),
         duration=t.number("duration_s", positive=True),
         seed=int(t.number("seed", 0, nonnegative=True)),
@@ -115,9 +135,9 @@ def scenario_from_table(data: dict[str, Any], source: str | None = None) -> Scen
         source=source,
         metrics={k: float(v) for k, v in t.raw("metrics", {}).items()},
     )
-    # Build once now so that every field is checked before anything flies.
-    build_simulation(sc)
-    return sc
+    if formation:
+        sc.formation = _formation(t, sc)
+    return sc.checked()  # built once now, so every field is checked before anything flies
 
 
 def _reference(t: Table):
@@ -227,75 +247,48 @@ def _disturbances(t: Table, n: int, rng: np.random.Generator, dt_dist: float) ->
     )
 
 
-def _estimator(t: Table, n: int, rng: np.random.Generator, g: float) -> Estimator | None:
+def _sensing(t: Table) -> SensingSpec:
     t.check_unknown({"mode", "mocap", "imu", "attitude_filter", "velocity_cutoff_hz", "accel_cutoff_hz"})
     mode = t.string("mode", "perfect", choices=("perfect", "realistic"))
-    if mode == "perfect":
-        return None
+    d = SensingSpec()
     mc = t.table("mocap", {})
     mc.check_unknown({"rate_hz", "latency_s", "position_noise_m", "attitude_noise_deg"})
-    mocap = MotionCapture(
-        n,
-        mc.number("rate_hz", 120.0, positive=True),
-        mc.number("latency_s", 0.008, nonnegative=True),
-        mc.number("position_noise_m", 0.0005, nonnegative=True),
-        np.deg2rad(mc.number("attitude_noise_deg", 0.1, nonnegative=True)),
-        rng,
-    )
     it = t.table("imu", {})
-    keys = (
-        "gyro_noise_density",
-        "gyro_bias_init",
-        "gyro_bias_walk",
-        "accel_noise_density",
-        "accel_bias_init",
-        "accel_bias_walk",
-    )
-    it.check_unknown({"rate_hz", *keys})
-    defaults = IMU.__dataclass_fields__
-    imu = IMU(
-        n,
-        it.number("rate_hz", 120.0, positive=True),
-        **{k: it.number(k, defaults[k].default, nonnegative=True) for k in keys},
-        gravity=g,
-        rng=rng,
-    )
+    it.check_unknown({"rate_hz", *IMU_NOISE_FIELDS})
     af = t.table("attitude_filter", {})
     af.check_unknown({"k_p", "k_i"})
-    return Estimator(
-        mocap,
-        imu,
-        VelocityFilter(n, t.number("velocity_cutoff_hz", 12.0, positive=True)),
-        ComplementaryFilter(n, af.number("k_p", 5.0, nonnegative=True), af.number("k_i", 0.5, nonnegative=True)),
-        accel_cutoff_hz=t.number("accel_cutoff_hz", 15.0, positive=True),
-        gravity=g,
+    defaults = IMU.__dataclass_fields__
+    return SensingSpec(
+        realistic=mode == "realistic",
+        mocap_hz=mc.number("rate_hz", d.mocap_hz, positive=True),
+        latency_s=mc.number("latency_s", d.latency_s, nonnegative=True),
+        position_noise_m=mc.number("position_noise_m", d.position_noise_m, nonnegative=True),
+        attitude_noise_deg=mc.number("attitude_noise_deg", d.attitude_noise_deg, nonnegative=True),
+        imu_hz=it.number("rate_hz", d.imu_hz, positive=True),
+        imu_noise={k: it.number(k, defaults[k].default, nonnegative=True) for k in IMU_NOISE_FIELDS},
+        velocity_cutoff_hz=t.number("velocity_cutoff_hz", d.velocity_cutoff_hz, positive=True),
+        attitude_k_p=af.number("k_p", d.attitude_k_p, nonnegative=True),
+        attitude_k_i=af.number("k_i", d.attitude_k_i, nonnegative=True),
+        accel_cutoff_hz=t.number("accel_cutoff_hz", d.accel_cutoff_hz, positive=True),
     )
 
 
 def _obstacle_planner(t: Table, target, obstacle_map: ObstacleMap | None):
     """The obstacle NMPC of 4.6 as an online planner in front of the controller (thesis 1.2, 4.8)."""
-    from rotorswarm.control.mpc import MPCLimits
-    from rotorswarm.control.obstacle_mpc import ObstacleNMPC, ObstaclePlanner
+    from rotorswarm.mpc.limits import OBSTACLE_LIMITS, OBSTACLE_WEIGHTS, MPCLimits
+    from rotorswarm.mpc.obstacle_nlp import ObstacleNMPC
+    from rotorswarm.mpc.obstacle_planner import ObstaclePlanner
 
     t.check_unknown({"type", "solver", "rate_hz", "input_weight", "terminal_weight", "limits"})
     lim = t.raw("limits", {})
     if not isinstance(lim, dict):
         raise t.error("limits", "must be a table")
-    limits = (
-        MPCLimits(**{k: tuple(float(x) for x in v) for k, v in lim.items()})
-        if lim
-        else MPCLimits(
-            accel_min=(-6.0, -6.0, 4.0),
-            accel_max=(6.0, 6.0, 15.8),
-            velocity=(1.5, 1.5, 1.0),
-            position_min=(-4.0, -4.0, 0.2),
-            position_max=(4.0, 4.0, 2.5),
-        )
-    )
     nmpc = ObstacleNMPC(
-        limits=limits,
-        input_weight=t.number("input_weight", 0.5, positive=True),
-        terminal=tuple(t.vector("terminal_weight", 2, default=[30.0, 12.0], positive=True)),
+        limits=MPCLimits.from_table(lim, t._name("limits")) if lim else OBSTACLE_LIMITS,
+        input_weight=t.number("input_weight", OBSTACLE_WEIGHTS["input_weight"], positive=True),
+        terminal=tuple(
+            t.vector("terminal_weight", 2, default=list(OBSTACLE_WEIGHTS["terminal_weight"]), positive=True)
+        ),
     )
     return ObstaclePlanner(
         target,
@@ -364,10 +357,65 @@ def _obstacles(t: Table) -> ObstacleMap:
     return ObstacleMap(tuple(boxes), tuple(cyls))
 
 
-def build_simulation(sc: Scenario, seed: int | None = None) -> Simulation:
-    """Assemble plant, controller, allocator, sensing, disturbances and reference for a scenario."""
+def _formation(t: Table, sc: Scenario) -> FormationCase:
+    """``[formation]``: ``shape`` (a shape specification, any registered type: see
+    :mod:`rotorswarm.formation.specs`), ``agents`` or ``start_m`` (their start positions; default a grid
+    below the shape's centre), ``altitude_m`` (of a 2D shape, default 1 m), ``nominal_mass_scale`` (what the
+    vehicles' software believes of their mass, default 0.9). ``controller_params`` are the formation stack's
+    (:class:`~rotorswarm.formation.stack.FormationController`); ``[sensing] mode`` realistic or perfect;
+    ``[rates] control_hz`` the attitude loop's rate."""
+    from rotorswarm.formation.specs import shape_from_spec, spec_center
+
+    f = t.table("formation")
+    f.check_unknown(FORMATION_FIELDS)
+    for key in ("disturbances", "reference", "planner", "obstacles", "initial"):
+        if t.has(key):
+            raise t.error(key, "not used by a [formation] scenario (its vehicles and wind are the formation case's)")
+    altitude = f.number("altitude_m", 1.0, positive=True)
+    spec = f.raw("shape")
+    shape, _ = shape_from_spec(spec, f._name("shape"), altitude)
+    planar = is_planar(shape)
+    if f.has("start_m"):
+        pts = f.raw("start_m")
+        if not isinstance(pts, list) or len(pts) < 2:
+            raise f.error("start_m", "must be a list of at least 2 [x, y, z] positions")
+        start = np.array([Table({"p": q}, f._name(f"start_m[{i}]"), t.source).vector("p") for i, q in enumerate(pts)])
+        if f.has("agents") and f.number("agents") != len(start):
+            raise f.error("agents", f"is {f.number('agents'):g} but start_m has {len(start)} positions")
+    else:
+        n = f.number("agents", positive=True)
+        if n != int(n) or not 2 <= n <= 1000:
+            raise f.error("agents", f"must be a whole number of UAVs from 2 to 1000, got {n:g}")
+        c = spec_center(spec, altitude)
+        start = grid_start(int(n), float(c[2]) if not planar else altitude, seed=sc.seed)
+        start[:, :2] += c[:2]
+    params = dict(sc.controller_params)
+    allowed = {fl.name for fl in fields(FormationController) if fl.init} - {"model", "n", "rate_hz", "shape"}
+    for key in params:
+        if key not in allowed:
+            raise ConfigError(
+                f"controller_params.{key}", f"not a parameter of the formation stack ({', '.join(sorted(allowed))})"
+            )
+    sensing = t.table("sensing", {})
+    rates = t.table("rates", {})
+    return FormationCase(
+        sc.name,
+        shape,
+        start,
+        duration=sc.duration,
+        altitude=altitude if planar else None,
+        airframe=t.string("airframe"),
+        realistic=sensing.string("mode", "perfect", choices=("perfect", "realistic")) == "realistic",
+        nominal_mass_scale=f.number("nominal_mass_scale", 0.9, positive=True),
+        seed=sc.seed,
+        rate_hz=rates.number("control_hz", 100.0, positive=True),
+        extra=params,
+    )
+
+
+def flight_spec(sc: Scenario, seed: int | None = None) -> FlightSpec:
+    """What a scenario flies, checked field by field: the input of :func:`rotorswarm.sim.assembly.assemble`."""
     t = Table(sc.table, "", sc.source)
-    rng = np.random.default_rng(sc.seed if seed is None else seed)
     af = sc.airframe
     rates = t.table("rates", {})
     rates.check_unknown({"physics_hz", "control_hz", "log_hz"})
@@ -377,28 +425,12 @@ def build_simulation(sc: Scenario, seed: int | None = None) -> Simulation:
         raise rates.error("control_hz", f"must not exceed physics_hz ({physics_hz:g})")
     dist_t = t.table("disturbances", {})
     mm = _mismatch(dist_t.table("mismatch", {}), af)
-    dist = _disturbances(dist_t, 1, rng, 1.0 / dist_t.number("rate_hz", 100.0, positive=True))
+    dist_dt = 1.0 / dist_t.number("rate_hz", 100.0, positive=True)
+    _disturbances(dist_t, 1, np.random.default_rng(0), dist_dt)  # checked now; built from the flight's generator
     init = t.table("initial", {})
     init.check_unknown({"position_m", "velocity_m_s", "attitude_rpy_deg", "angular_velocity_rad_s"})
     rpy = np.deg2rad(init.vector("attitude_rpy_deg", default=[0.0, 0.0, 0.0]))
-    params = PlantParameters.from_airframes(
-        af,
-        1,
-        com_offset=mm.com_offset_m,
-        thrust_tilt=mm.thrust_tilt_rad,
-        efficiency=dist.battery.efficiency(0.0),
-    )
-    state = make_state(
-        1,
-        af.n_rotors,
-        position=init.vector("position_m", default=[0.0, 0.0, 1.0]),
-        velocity=init.vector("velocity_m_s", default=[0.0, 0.0, 0.0]),
-        attitude=euler_to_rotation(*rpy),
-        angular_velocity=init.vector("angular_velocity_rad_s", default=[0.0, 0.0, 0.0]),
-        rotor_speed=af.hover_speed(),
-    )
-    plant = Multirotors(params, state, dt=1.0 / physics_hz)
-    model = VehicleModel.of(af, mm.nominal_mass, mm.nominal_inertia)
+    start = init.vector("position_m", default=[0.0, 0.0, 1.0])
     ctrl_params = dict(sc.controller_params)
     obstacle_planner = t.has("planner") and t.table("planner").raw("type", "jerk") == "obstacle"
     obstacle_map = None
@@ -413,23 +445,49 @@ def build_simulation(sc: Scenario, seed: int | None = None) -> Simulation:
         ref_t = t.table("reference")
         goal = ref_t.vector("position_m") if ref_t.has("position_m") else None
         if goal is not None:
-            obstacle_map.check_route(state[0, :3], goal)
+            obstacle_map.check_route(start, goal)
         if sc.controller == "obstacle-mpc":
             ctrl_params["obstacles"] = StaticObstacles(obstacle_map)
-    controller = make_controller(sc.controller, model, 1, ctrl_params, control_hz)
-    nominal_af = af.with_mass(model.mass).with_inertia(model.inertia)
-    estimator = _estimator(t.table("sensing", {}), 1, rng, params.gravity)
+    sensing = _sensing(t.table("sensing", {}))
     reference = _reference(t.table("reference"))
     if obstacle_planner:
         reference = _obstacle_planner(t.table("planner"), reference, obstacle_map)
     elif t.has("planner"):
         reference = _planner(t.table("planner"), reference)
-    return Simulation(
-        plant,
-        controller,
-        Allocator(nominal_af),
-        reference,
-        estimator,
-        dist,
-        log_rate_hz=rates.number("log_hz", 100.0, positive=True),
+    return FlightSpec(
+        airframe=af,
+        controller=sc.controller,
+        controller_params=ctrl_params,
+        reference=reference,
+        start=start,
+        velocity=init.vector("velocity_m_s", default=[0.0, 0.0, 0.0]),
+        attitude=euler_to_rotation(*rpy),
+        angular_velocity=init.vector("angular_velocity_rad_s", default=[0.0, 0.0, 0.0]),
+        mismatch=mm,
+        disturbances=lambda rng: _disturbances(dist_t, 1, rng, dist_dt),
+        sensing=sensing,
+        seed=sc.seed if seed is None else seed,
+        physics_hz=physics_hz,
+        control_hz=control_hz,
+        log_hz=rates.number("log_hz", 100.0, positive=True),
     )
+
+
+def _assemble(sc: Scenario, seed: int | None) -> Simulation:
+    if sc.formation is not None:
+        case = sc.formation if seed is None else replace(sc.formation, seed=seed)
+        log_hz = Table(sc.table, "", sc.source).table("rates", {}).number("log_hz", 100.0, positive=True)
+        return assemble(formation_flight(case, log_hz=log_hz))
+    return assemble(flight_spec(sc, seed))
+
+
+def build_simulation(sc: Scenario, seed: int | None = None) -> Simulation:
+    """Assemble plant, controller, allocator, sensing, disturbances and reference for a scenario.
+
+    The simulation built when the scenario was loaded and checked is handed out the first time it fits.
+    """
+    key = (sc.controller, sc.seed if seed is None else seed)
+    if sc._checked is not None and sc._checked[0] == key:
+        sim, sc._checked = sc._checked[1], None
+        return sim
+    return _assemble(sc, seed)

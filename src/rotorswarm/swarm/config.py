@@ -1,16 +1,7 @@
-"""A swarm's configuration (one JSON file shared by the world, the agents and the operator) and the
-shape specification that the operator's commands use.
+"""A swarm's configuration: one JSON file shared by the world, the agents and the operator.
 
-A shape specification is a small JSON object::
-
-    {"type": "circle",  "center": [x, y], "radius": r}
-    {"type": "polygon", "vertices": [[x, y], ...], "corner_radius": r}      (corner_radius optional)
-    {"type": "curve",   "points": [[x, y(, z)], ...]}
-    {"type": "sphere",  "center": [x, y, z], "radius": r}
-
-optionally with ``"motion": {"velocity": [vx, vy, vz], "scale_rate": s, "t0": t}``: the shape's centre
-moves at ``velocity`` and its size changes by the factor ``1 + s (t − t0)`` (held in [0.25, 4]) from
-``t0`` on. 2D shapes fly at the command's ``altitude``.
+Its ``shape`` is a shape specification (:mod:`rotorswarm.formation.specs`: any registered shape type,
+optionally moving), as in the operator's commands.
 """
 
 from __future__ import annotations
@@ -19,103 +10,12 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.shapes import Circle, ClosedCurve, MovingShape, Shape, Sphere, polygon
-
-SHAPE_TYPES = ("circle", "polygon", "curve", "sphere")
-
-
-def _vec(spec: dict, key: str, dims: tuple[int, ...], where: str) -> np.ndarray:
-    if key not in spec:
-        raise ConfigError(f"{where}.{key}", "is missing")
-    try:
-        v = np.asarray(spec[key], float)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{where}.{key}", f"must be numbers, got {spec[key]!r}") from None
-    if v.shape[-1:] not in [(d,) for d in dims] or not np.isfinite(v).all():
-        raise ConfigError(f"{where}.{key}", f"must be finite {' or '.join(map(str, dims))}-vectors, got {spec[key]!r}")
-    return v
-
-
-def _positive(spec: dict, key: str, where: str) -> float:
-    val = spec.get(key)
-    if not isinstance(val, (int, float)) or isinstance(val, bool) or not math.isfinite(val) or val <= 0:
-        raise ConfigError(f"{where}.{key}", f"must be a positive number, got {val!r}")
-    return float(val)
-
-
-def shape_from_spec(spec: Any, where: str = "shape", altitude: float | None = None) -> tuple[Shape, np.ndarray]:
-    """Build a shape from its specification; also returns its bounding box ``(2, 3)`` (z unset for 2D).
-
-    2D shapes given by (x, y) points are placed at ``altitude`` (0 if None).
-    """
-    z = 0.0 if altitude is None else float(altitude)
-    if not isinstance(spec, dict):
-        raise ConfigError(where, f"must be an object with a 'type', got {type(spec).__name__}")
-    kind = spec.get("type")
-    if kind not in SHAPE_TYPES:
-        raise ConfigError(f"{where}.type", f"must be one of {', '.join(SHAPE_TYPES)}, got {kind!r}")
-    if kind == "circle":
-        c = _vec(spec, "center", (2, 3), where)
-        r = _positive(spec, "radius", where)
-        shape: Shape = Circle(np.array([c[0], c[1], z]), r)
-        box = np.array([[c[0] - r, c[1] - r, np.nan], [c[0] + r, c[1] + r, np.nan]])
-    elif kind == "sphere":
-        c = _vec(spec, "center", (3,), where)
-        r = _positive(spec, "radius", where)
-        shape = Sphere(c, r)
-        box = np.array([c - r, c + r])
-    else:
-        key = "vertices" if kind == "polygon" else "points"
-        pts = _vec(spec, key, (2, 3), where)
-        if pts.ndim != 2 or len(pts) < 3:
-            raise ConfigError(f"{where}.{key}", "needs at least 3 points")
-        flat = pts if pts.shape[1] == 3 else np.column_stack([pts, np.full(len(pts), z)])
-        if kind == "polygon":
-            cr = spec.get("corner_radius")
-            shape = polygon(flat, None if cr is None else float(cr))
-        else:
-            shape = ClosedCurve(flat)
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        box = np.array([[lo[0], lo[1], lo[2] if pts.shape[1] == 3 else np.nan], [hi[0], hi[1], np.nan]])
-        if pts.shape[1] == 3:
-            box[1, 2] = hi[2]
-    motion = spec.get("motion")
-    if motion is not None:
-        if not isinstance(motion, dict):
-            raise ConfigError(f"{where}.motion", "must be an object")
-        vel = _vec(motion, "velocity", (3,), f"{where}.motion") if "velocity" in motion else np.zeros(3)
-        rate = float(motion.get("scale_rate", 0.0))
-        t0 = float(motion.get("t0", 0.0))
-        if not (math.isfinite(rate) and math.isfinite(t0)):
-            raise ConfigError(f"{where}.motion", "scale_rate and t0 must be finite")
-        shape = _moving(shape, vel, rate, t0)
-    return shape, box
-
-
-def _moving(shape: Shape, vel: np.ndarray, rate: float, t0: float) -> MovingShape:
-    c0 = shape.center.copy() if hasattr(shape, "center") else np.zeros(3)
-    if isinstance(shape, ClosedCurve) and not isinstance(shape, Circle):
-        c0 = shape.points.mean(axis=0)
-        local: Shape = ClosedCurve(shape.points - c0)
-    elif isinstance(shape, Circle):
-        local = Circle(np.zeros(3), shape.radius)
-    else:
-        local = Sphere(np.zeros(3), shape.radius)
-    return MovingShape(
-        local,
-        center=lambda t: c0 + vel * max(t - t0, 0.0),
-        scale=lambda t: float(np.clip(1.0 + rate * max(t - t0, 0.0), 0.25, 4.0)),
-    )
-
-
-def is_planar(shape: Shape) -> bool:
-    base = shape.shape if isinstance(shape, MovingShape) else shape
-    return isinstance(base, ClosedCurve)
+from rotorswarm.formation.shapes import Shape
+from rotorswarm.formation.specs import is_planar, shape_from_spec
 
 
 @dataclass

@@ -20,7 +20,9 @@ import numpy as np
 
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import cycle_order
-from rotorswarm.swarm.config import SwarmConfig, is_planar, shape_from_spec
+from rotorswarm.formation.metrics import is_planar
+from rotorswarm.formation.specs import shape_from_spec
+from rotorswarm.swarm.config import SwarmConfig
 
 
 def free_base_port(n: int, host: str = "127.0.0.1", start: int = 17400) -> int:
@@ -39,15 +41,6 @@ def free_base_port(n: int, host: str = "127.0.0.1", start: int = 17400) -> int:
         if ok:
             return base
     raise ConfigError("base_port", "no free range of ports found")
-
-
-def default_start(n: int, altitude: float, spacing: float = 1.0, seed: int = 0) -> np.ndarray:
-    """Vehicles on a jittered grid about the origin, ``spacing`` apart: where they wait before a formation."""
-    cols = int(np.ceil(np.sqrt(n)))
-    rng = np.random.default_rng(seed)
-    pts = [((k % cols) - (cols - 1) / 2, (k // cols) - (np.ceil(n / cols) - 1) / 2) for k in range(n)]
-    xy = np.array(pts) * spacing + rng.uniform(-0.1, 0.1, (n, 2))
-    return np.column_stack([xy, np.full(n, altitude)])
 
 
 def number_along_shape(spec: dict, start: np.ndarray) -> np.ndarray:

@@ -130,6 +130,11 @@ def sensor_body(position, velocity, attitude, angular_velocity, acceleration) ->
     )
 
 
+def state_body(position, velocity, mode: Mode) -> np.ndarray:
+    """A STATE body: position, velocity and the sender's mode."""
+    return np.concatenate([np.ravel(position), np.ravel(velocity), [float(mode)]])
+
+
 def split_sensor(body: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(position, velocity, R, ω, acceleration) from a SENSOR body."""
     return body[0:3], body[3:6], body[6:15].reshape(3, 3), body[15:18], body[18:21]

@@ -21,7 +21,8 @@ from typing import Any
 
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.shapes import Shape
-from rotorswarm.swarm.config import Geofence, SwarmConfig, is_planar, shape_from_spec
+from rotorswarm.formation.specs import is_planar, shape_from_spec
+from rotorswarm.swarm.config import Geofence, SwarmConfig
 
 COMMAND_VERSION = 1
 

@@ -14,6 +14,10 @@ A vehicle whose agent is silent for ``command_timeout`` is treated as landed by 
 the world puts it on the ground below where it was (z = 0, level, rotors stopped) and keeps publishing
 its sensor data, so that a restarted agent finds it there and takes off again. The ground is a plane
 z = 0 that vehicles cannot sink through.
+
+The world is a :class:`~rotorswarm.sim.runner.Simulation` whose rotor-speed commands come from the
+agents (its ``command_source``) and whose clock is a :class:`~rotorswarm.sim.clock.WallClock` in real
+time. The formation is judged by the one definition of its errors, :mod:`rotorswarm.formation.metrics`.
 """
 
 from __future__ import annotations
@@ -21,30 +25,44 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rotorswarm.control.base import Command, StateEstimate
-from rotorswarm.formation.balancing import balance_error, cycle_neighbours
-from rotorswarm.formation.shapes import MovingShape
+from rotorswarm.control.base import Reference, StateEstimate
+from rotorswarm.errors import ConfigError
+from rotorswarm.formation.balancing import cycle_neighbours
+from rotorswarm.formation.metrics import formation_metrics, is_planar
+from rotorswarm.formation.specs import shape_from_spec
+from rotorswarm.sim.clock import SimulatedClock, WallClock
+from rotorswarm.sim.formation import formation_parts
 from rotorswarm.sim.runner import Simulation
-from rotorswarm.swarm.config import SwarmConfig, is_planar
+from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.messages import Kind, Message, encode, sensor_body
+from rotorswarm.swarm.node import CommandGate, case_of
+from rotorswarm.swarm.operator import parse_command
+from rotorswarm.swarm.process import Status
 from rotorswarm.swarm.transport import Inbox, key, open_session
 from rotorswarm.trajectory import Hover
 
 
 class World(Simulation):
-    def __init__(self, cfg: SwarmConfig, log, session=None) -> None:
-        from rotorswarm.sim.formation import formation_parts
-        from rotorswarm.swarm.agent import case_of
+    """The swarm's vehicles, sensing and wind (``session``: an open Zenoh session, or one is opened on
+    the world's endpoint)."""
 
+    def __init__(self, cfg: SwarmConfig, log, session=None) -> None:
         self.cfg, self.log = cfg, log
         self.case = case_of(cfg)
         plant, ctrl, alloc, est, dist = formation_parts(self.case)
-        super().__init__(plant, ctrl, alloc, Hover(np.zeros(3)), est, dist)
+        # Real time: behind by more than two control periods, the clock slips instead of catching up in a
+        # burst (a burst would hand every agent a run of samples it cannot answer in time).
+        clock = SimulatedClock() if cfg.lockstep else WallClock(max_lag_s=2.0 / cfg.control_hz)
+        super().__init__(
+            plant, ctrl, alloc, Hover(np.zeros(3)), est, dist, clock=clock, command_source=self._agents_command
+        )
+        self.before_control.append(self._begin_instant)
         n = cfg.n
         self.nonce = int.from_bytes(os.urandom(4), "little")
         self.n_rotors = plant.params.n_rotors
@@ -60,17 +78,19 @@ class World(Simulation):
         self.states = Inbox(self._accept_state, on_reject=lambda w: log.warning("state message rejected: %s", w))
         self._subs = [self.session.declare_subscriber(key(cfg.name, "motor", "*"), self.motors)]
         self.states_sub = self.session.declare_subscriber(key(cfg.name, "state", "*"), self.states)
-        self._subs.append(self.session.declare_subscriber(key(cfg.name, "operator", "command"), self._on_command))
         self.shapes: list[dict[str, Any]] = [{"t": 0.0, "shape": cfg.shape, "altitude": cfg.altitude}]
-        self.sensor_pubs = [self.session.declare_publisher(key(cfg.name, "sensor", i), express=True) for i in range(n)]
-        self.control_pub = self.session.declare_publisher(key(cfg.name, "control"))
-        from rotorswarm.swarm.process import Status
-
-        self.status = Status(self.session, key(cfg.name, "status", "world"), "world", log)
-        self.wall0: float | None = None
-        self.late_ticks = 0
+        self.commands = CommandGate()
         self.late_commands = np.zeros(n, int)
         self._t = 0.0
+        self.sensor_pubs = [self.session.declare_publisher(key(cfg.name, "sensor", i), express=True) for i in range(n)]
+        self.control_pub = self.session.declare_publisher(key(cfg.name, "control"))
+        self.status = Status(self.session, key(cfg.name, "status", "world"), "world", log)
+        self._subs.append(self.session.declare_subscriber(key(cfg.name, "operator", "command"), self._on_command))
+
+    @property
+    def late_ticks(self) -> int:
+        """Real time: how often the world fell behind the wall clock and let it slip."""
+        return self.clock.slips
 
     # -- message checks ------------------------------------------------------------------------------
     def _accept_motor(self, msg: Message) -> str | None:
@@ -101,14 +121,17 @@ class World(Simulation):
         return None
 
     def _on_command(self, sample) -> None:
-        """The world follows the operator's accepted shapes too, to report the formation against them."""
-        from rotorswarm.errors import ConfigError
-        from rotorswarm.swarm.operator import parse_command
-
+        """The world follows the operator's accepted shapes too (by the agents' rules: a well-formed
+        command with a sequence number above the last accepted), to report the formation against them."""
         try:
             cmd = parse_command(sample.payload.to_bytes(), self.cfg)
         except ConfigError as e:
+            self.commands.refuse(str(e))
             self.log.info("operator command refused: %s", e)
+            return
+        why = self.commands.admit(cmd.seq)
+        if why is not None:
+            self.log.info("operator command refused: %s", why)
             return
         if cmd.type == "shape":
             self.shapes.append({"t": self._t, "shape": cmd.spec, "altitude": cmd.altitude})
@@ -135,22 +158,15 @@ class World(Simulation):
         self.control_pub.put(encode(Kind.CONTROL, 0, self.seq, 0.0, time.time(), self.nonce, np.array([code])))
 
     # -- the control instant -------------------------------------------------------------------------
-    def _control(self, t: float) -> None:
-        cfg = self.cfg
+    def _begin_instant(self, t: float) -> None:
+        """Before control instant ``t`` is sensed: note the time, keep landed vehicles on the ground."""
         self._t = t
-        if self.wall0 is None:
-            self.wall0 = time.monotonic()
-        if not cfg.lockstep:
-            lag = self.wall0 + t - time.monotonic()
-            if lag > 0:
-                time.sleep(lag)
-            elif lag < -2.0 / cfg.control_hz:
-                # Behind by more than two control periods: let the clock slip instead of catching up in
-                # a burst (a burst would hand every agent a run of samples it cannot answer in time).
-                self.late_ticks += 1
-                self.wall0 -= lag
         self._ground()
-        est, _ = self._sense(t)
+
+    def _agents_command(self, t: float, est: StateEstimate, ref: Reference) -> np.ndarray:
+        """The rotor speeds at control instant ``t``: publish every vehicle's sensor data, wait for the
+        agents' answers, hold the last command of a late one and land the vehicle of a silent one."""
+        cfg = self.cfg
         self._publish(t, est)
         live = np.flatnonzero(~self.landed).tolist()
         if cfg.lockstep:
@@ -161,7 +177,8 @@ class World(Simulation):
             # applied from the instant of their sample — the latency within the deadline is not modelled,
             # as in lock-step — while late agents hold their last command and are counted. Integrating a
             # period takes far less wall time than a period, so the world keeps up with the clock.
-            deadline = self.wall0 + t + cfg.deadline / cfg.control_hz
+            assert isinstance(self.clock, WallClock)
+            deadline = self.clock.wall_at(t) + cfg.deadline / cfg.control_hz
             self.motors.wait(lambda: all(self._answered(i, t) for i in live), max(0.0, deadline - time.monotonic()))
             for i in live:
                 if not self._answered(i, t) and self.ever_commanded[i]:
@@ -179,8 +196,7 @@ class World(Simulation):
                 self.landed[i] = True
                 self._event("landed", i, f"no command for {cfg.command_timeout:.2f} s (failsafe)")
         self._ground()
-        w = self.allocator.speeds_to_wrench(self.rotor_cmd)
-        self.command = Command(w[:, 0], w[:, 1:])
+        return self.rotor_cmd
 
     def _answered(self, i: int, t: float) -> bool:
         return self.last_cmd_stamp[i] >= t - 1e-9
@@ -232,46 +248,32 @@ def swarm_metrics(
     since: float = 0.0,
     until: float | None = None,
 ) -> dict[str, Any]:
-    """The formation over the vehicles ``flying`` (ids are the ring order) against ``shape_spec`` (default:
-    the configuration's), judged on the part of the run from ``since`` to ``until``."""
-    from rotorswarm.swarm.config import shape_from_spec
+    """The formation over the vehicles ``flying`` (their ids are the ring order) against ``shape_spec``
+    (default: the configuration's), judged on the part of the run from ``since`` to ``until`` by
+    :func:`~rotorswarm.formation.metrics.formation_metrics` (thesis 5.4).
 
+    Returns ``flying`` (ids), ``final_position`` (every vehicle), and for two or more flying vehicles
+    ``converged``, ``converged_at_s`` (None if not), ``shape_error_m``, ``balance_error`` and
+    ``balance_error_peak`` over the window's last 2 s, and ``min_separation_m``.
+    """
     altitude = cfg.altitude if shape_spec is None else altitude
     shape = shape_from_spec(shape_spec or cfg.shape, altitude=altitude)[0]
     keep = (log["t"] >= since - 1e-9) & (log["t"] <= (until if until is not None else np.inf) + 1e-9)
-    log = {k: v[keep] for k, v in log.items()}
-    P = log["position"]
+    t, P = log["t"][keep], log["position"][keep]
     ids = np.flatnonzero(flying)
     out: dict[str, Any] = {"flying": ids.tolist(), "final_position": P[-1].tolist() if len(P) else []}
     if len(P) == 0 or len(ids) < 2:
         return out
-    t = log["t"]
-    planar = is_planar(shape)
-    ring = cycle_neighbours(np.arange(len(ids)))
-
-    def errors(k: int) -> tuple[float, float]:
-        x = P[k, ids]
-        s = shape.at(float(t[k])) if isinstance(shape, MovingShape) else shape
-        d = s.retract(x) - x
-        if planar and altitude is not None:
-            e = np.hypot(np.linalg.norm(d[:, :2], axis=1), x[:, 2] - altitude)  # vertical error counted once
-            return float(e.max()), balance_error(s, x, ring)
-        return float(np.linalg.norm(d, axis=1).max()), 0.0
-
-    out["shape_error_m"], bal = errors(len(t) - 1)
-    if planar:
-        out["balance_error"] = bal
-    # Converged: the first time (on a 10 Hz grid) from which both errors stay within 5 cm and 3 %.
-    step = max(1, round(0.1 / (t[1] - t[0]))) if len(t) > 1 else 1
-    ks = list(range(0, len(t), step))
-    ok = np.array([e < 0.05 and b < 0.03 for e, b in map(errors, ks)])
-    bad = np.flatnonzero(~ok)
-    first = 0 if not len(bad) else int(bad[-1]) + 1
-    out["converged_at_s"] = float(t[ks[first]]) if first < len(ks) else None
-    Pf = P[:, ids]
-    d = np.linalg.norm(Pf[:, :, None] - Pf[:, None, :], axis=3)
-    iu = np.triu_indices(len(ids), 1)
-    out["min_separation_m"] = float(d[:, iu[0], iu[1]].min())
+    ring = cycle_neighbours(np.arange(len(ids))) if is_planar(shape) else None  # ids follow the shape
+    m = formation_metrics(t, P[:, ids], shape, altitude, neighbours=ring)
+    out.update(
+        converged=m["converged"],
+        converged_at_s=m["time_s"],
+        shape_error_m=m["shape_error_m"],
+        balance_error=m["balance_error"],
+        balance_error_peak=m["balance_error_peak"],
+        min_separation_m=m["min_separation_m"],
+    )
     return out
 
 
@@ -312,7 +314,9 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
         summary["late_ticks"] = world.late_ticks
         summary["late_commands"] = world.late_commands.tolist()
         summary["control_instants"] = round(res.info["sim_time_s"] * cfg.control_hz) + 1
-        summary["rejected"] = dict(world.motors.rejected, **world.states.rejected)
+        summary["rejected"] = dict(
+            Counter(world.motors.rejected) + Counter(world.states.rejected) + Counter(world.commands.rejected)
+        )
         if run_dir:
             from rotorswarm.sim.results import write_timeseries
 

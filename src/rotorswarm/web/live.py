@@ -4,11 +4,14 @@ Both backends take the same operator requests — start with a shape and a numbe
 shape in flight, glide the shape's centre and size (the time-varying mode), stop — checked as the swarm's
 agents check operator commands (:func:`rotorswarm.swarm.operator.parse_command`: the shape
 specification, the flight area, the capacity at the minimum separation). Both hand out snapshots: the
-UAVs' positions, their status, and the formation's shape and balance errors against the current shape.
+UAVs' positions, their status, and the formation's shape and balance errors against the current shape
+(:mod:`rotorswarm.formation.metrics`: the figures the simulation and the swarm's world report).
 
 * :class:`SimFormation` runs the single-process formation simulation of chapter 5
-  (:func:`rotorswarm.sim.formation.formation_parts`: the full vehicle simulation with its mismatch,
-  wind, motion capture, IMU and estimator) in a thread, paced to the wall clock (``speed`` × real time).
+  (:func:`rotorswarm.sim.formation.build_formation`: the full vehicle simulation with its mismatch,
+  wind, motion capture, IMU and estimator) in a thread, paced to the wall clock (``speed`` × real time)
+  by the runner's :class:`~rotorswarm.sim.clock.WallClock`, with the operator's requests and the
+  snapshots hooked in at each control instant.
 * :class:`SwarmFormation` talks to a swarm started by ``rotorswarm swarm up``: it sends operator commands
   and listens to the world's sensor messages and the agents' status reports.
 """
@@ -26,13 +29,11 @@ from typing import Any
 import numpy as np
 
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order, sphere_balance_error
-from rotorswarm.formation.shapes import Circle, ClosedCurve, MovingShape, Shape, Sphere
-from rotorswarm.swarm.config import Geofence, SwarmConfig, is_planar, shape_from_spec
-from rotorswarm.swarm.operator import check_shape, shape_command
-
-CONVERGED_SHAPE_M = 0.05  # the formation's convergence test of [formation]: shape error < 5 cm …
-CONVERGED_BALANCE = 0.03  # … and balance error < 3 %
+from rotorswarm.formation import metrics
+from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, Sphere
+from rotorswarm.formation.specs import is_planar, local_shape, moved_spec, shape_from_spec, spec_center
+from rotorswarm.swarm.config import Geofence, SwarmConfig
+from rotorswarm.swarm.operator import check_shape, next_command_seq, shape_command
 
 
 # -- the time-varying mode: a shape that glides towards the operator's centre and size -------------------
@@ -73,66 +74,34 @@ class Glide:
         return self._ramp[2], self._ramp[4]
 
 
-def spec_center(spec: dict, altitude: float | None = None) -> np.ndarray:
-    """The centre of a shape specification, as the page shows it: a circle's or sphere's centre, the mean
-    of a polygon's vertices or of a curve's points (z: the altitude of a 2D shape)."""
-    if spec["type"] in ("circle", "sphere"):
-        c = np.asarray(spec["center"], float)
-    else:
-        c = np.asarray(spec["vertices" if spec["type"] == "polygon" else "points"], float).mean(axis=0)
-    return c if len(c) == 3 else np.append(c, 0.0 if altitude is None else altitude)
-
-
-def gliding(shape: Shape, center: np.ndarray) -> tuple[MovingShape, Glide]:
-    """The shape about ``center``, carried by a :class:`Glide` that starts at rest where it is drawn."""
+def gliding(spec: dict, shape: Shape, center: np.ndarray) -> tuple[MovingShape, Glide]:
+    """The shape built from ``spec``, about ``center``, carried by a :class:`Glide` that starts at rest where
+    it is drawn."""
     c = np.asarray(center, float)
-    if isinstance(shape, Circle):
-        local: Shape = Circle(np.zeros(3), shape.radius)
-    elif isinstance(shape, Sphere):
-        local = Sphere(np.zeros(3), shape.radius)
-    else:
-        assert isinstance(shape, ClosedCurve)
-        local = ClosedCurve(shape.points - c)
     glide = Glide(c)
-    return MovingShape(local, center=glide.center, scale=glide.scale), glide
+    return MovingShape(local_shape(spec, shape, c), center=glide.center, scale=glide.scale), glide
 
 
 def outline(shape: Shape, t: float, n: int = 180) -> list[list[float]]:
-    """Points to draw the shape with at time ``t``: the curve, or the sphere's equator and a meridian."""
-    s = shape.at(t) if isinstance(shape, MovingShape) else shape
+    """Points to draw the shape with at time ``t``: a shape's own ``outline(n)`` if it has one, else a closed
+    curve's ``n`` points, or a sphere's equator and a meridian (empty for a shape that is neither)."""
+    s = metrics.shape_at(shape, t)
     base = s.shape if isinstance(s, MovingShape) else s
-    if isinstance(base, ClosedCurve):
-        u = np.linspace(0.0, base.length, n, endpoint=False)
-        pts = base.point_at(u)
-        if isinstance(s, MovingShape):
-            pts = s._to_world(pts, s.t)
-        return np.round(pts, 4).tolist()
-    a = np.linspace(0, 2 * np.pi, n // 2, endpoint=False)
-    ring = np.column_stack([np.cos(a), np.sin(a), np.zeros_like(a)])
-    meridian = np.column_stack([np.cos(a), np.zeros_like(a), np.sin(a)])
-    unit = np.vstack([ring, meridian])
-    assert isinstance(base, Sphere)
-    pts = base.center + base.radius * unit
+    own = getattr(base, "outline", None)
+    if callable(own):
+        pts = np.asarray(own(n), float)
+    elif isinstance(base, ClosedCurve):
+        pts = base.point_at(np.linspace(0.0, base.length, n, endpoint=False))
+    elif isinstance(base, Sphere):
+        a = np.linspace(0, 2 * np.pi, n // 2, endpoint=False)
+        ring = np.column_stack([np.cos(a), np.sin(a), np.zeros_like(a)])
+        meridian = np.column_stack([np.cos(a), np.zeros_like(a), np.sin(a)])
+        pts = base.center + base.radius * np.vstack([ring, meridian])
+    else:
+        return []
     if isinstance(s, MovingShape):
         pts = s._to_world(pts, s.t)
     return np.round(pts, 4).tolist()
-
-
-def formation_errors(shape: Shape, t: float, x: np.ndarray, altitude: float | None) -> tuple[float, float]:
-    """(shape error in m, balance error) of positions ``x`` against ``shape`` at ``t``, as [formation] defines
-    them: the largest distance from the shape (altitude included for 2D shapes), and the spread of the
-    neighbour gaps along the cycle (2D) or the largest net spacing push (sphere, complete graph)."""
-    s = shape.at(t) if isinstance(shape, MovingShape) else shape
-    if len(x) < 2:
-        return float("nan"), float("nan")
-    d = s.retract(x) - x
-    if is_planar(shape):
-        # Horizontal distance from the curve, and height error from the altitude flown.
-        e = np.linalg.norm(d[:, :2], axis=1)
-        if altitude is not None:
-            e = np.hypot(e, x[:, 2] - altitude)
-        return float(e.max()), balance_error(s, x, cycle_neighbours(cycle_order(s, x)))
-    return float(np.linalg.norm(d, axis=1).max()), sphere_balance_error(s, x)
 
 
 @dataclass
@@ -166,6 +135,10 @@ class LiveFormation:
         self.frames = 0
         self._ok_since: float | None = None
         self._ok_version = -1
+        # The cycle order the balance is measured on: fixed at the first snapshot of a shape version, kept
+        # while that version and the number of UAVs seen stay the same.
+        self._cycle: np.ndarray | None = None
+        self._cycle_of: tuple[int, int] | None = None
 
     # -- checks ------------------------------------------------------------------------------------------
     def check(self, spec: Any, altitude: Any, n: int) -> tuple[Shape, float | None]:
@@ -181,15 +154,17 @@ class LiveFormation:
         if shape is None or len(x) < 2:
             e = b = float("nan")
         else:
-            e, b = formation_errors(shape, t, x, alt)
-        ok = e < CONVERGED_SHAPE_M and b < CONVERGED_BALANCE
+            if not is_planar(shape):
+                self._cycle, self._cycle_of = None, None
+            elif self._cycle_of != (version, len(x)):
+                self._cycle, self._cycle_of = metrics.cycle_of(shape, t, x), (version, len(x))
+            e, b = metrics.formation_errors(shape, t, x, alt, self._cycle)
+        ok = e < metrics.SHAPE_TOLERANCE_M and b < metrics.BALANCE_TOLERANCE
         if not ok:
             self._ok_since = None
         elif self._ok_since is None:
             self._ok_since = t
-        d = np.linalg.norm(x[:, None] - x[None, :], axis=2)
-        iu = np.triu_indices(len(x), 1)
-        sep = float(d[iu].min()) if len(x) > 1 else float("nan")
+        sep = metrics.min_separation(x)
         held = 0.0 if self._ok_since is None else t - self._ok_since
         self.snapshot = Snapshot(t, x.copy(), status, e, b, held, sep, version)
         self.frames += 1
@@ -206,6 +181,7 @@ class LiveFormation:
                 "shape_version": version,
                 "spec": spec,
                 "altitude": self.altitude,
+                "planar": None if shape is None else is_planar(shape),
             }
         if snap is None:
             out.update(t=0.0, n=0, positions=[], status=[], converged=False)
@@ -257,26 +233,6 @@ class LiveFormation:
             self.shape_version += 1
 
 
-def _moved_spec(spec: dict, center: np.ndarray, scale: float) -> dict:
-    """``spec`` translated so that its centre is ``center`` (x, y[, z]) and scaled by ``scale`` about it."""
-    c0 = spec_center(spec)
-    kind = spec["type"]
-    out = dict(spec)
-    dims = 3 if kind == "sphere" else 2
-    c_new = np.asarray(center, float)[:dims]
-    if len(c_new) < dims:
-        c_new = np.append(c_new, c0[2])
-    if kind in ("circle", "sphere"):
-        out["center"] = np.round(c_new, 4).tolist()
-        out["radius"] = round(float(spec["radius"]) * scale, 4)
-        return out
-    key = "vertices" if kind == "polygon" else "points"
-    pts = np.asarray(spec[key], float)
-    d = pts.shape[1]
-    out[key] = np.round(c_new[:d] + scale * (pts - c0[:d]), 4).tolist()
-    return out
-
-
 # -- the in-process simulation ---------------------------------------------------------------------------
 class _Stopped(Exception):
     pass
@@ -323,19 +279,18 @@ class SimFormation(LiveFormation):
         return self._thread is not None and self._thread.is_alive()
 
     def start(self, spec: dict, n: int, altitude: float | None) -> None:
+        from rotorswarm.formation.case import FormationCase, grid_start
         from rotorswarm.formation.stack import formation_limits
-        from rotorswarm.sim.formation import FormationCase, formation_parts
-        from rotorswarm.sim.runner import Simulation
-        from rotorswarm.swarm.launch import default_start
-        from rotorswarm.trajectory import Hover
+        from rotorswarm.sim.clock import WallClock
+        from rotorswarm.sim.formation import build_formation
 
         if not isinstance(n, int) or isinstance(n, bool) or not 2 <= n <= self.max_uavs:
             raise ConfigError("n", f"must be 2..{self.max_uavs} UAVs, got {n!r}")
         shape, alt = self.check(spec, altitude, n)
         self.stop()
         c = spec_center(spec, alt)
-        moving, glide = gliding(shape, c)
-        start = default_start(n, float(c[2]), spacing=max(1.0, self.min_separation + 0.3), seed=self.seed)
+        moving, glide = gliding(spec, shape, c)
+        start = grid_start(n, float(c[2]), spacing=max(1.0, self.min_separation + 0.3), seed=self.seed)
         start[:, :2] += c[:2]  # the vehicles wait on a grid under the shape's centre
         case = FormationCase(
             "ui",
@@ -348,38 +303,33 @@ class SimFormation(LiveFormation):
             seed=self.seed,
             extra={"min_separation": self.min_separation, "limits": formation_limits(self.area.low, self.area.high)},
         )
-        plant, ctrl, alloc, est, dist = formation_parts(case)
-        live = self
-
-        class Paced(Simulation):
-            """The runner's loop with the wall clock, the operator's requests and the snapshots added."""
-
-            def _control(self, t: float) -> None:
-                if live._stop.is_set():
-                    raise _Stopped
-                lag = live._wall0 + t / live.speed - time.monotonic()
-                if lag > 0:
-                    time.sleep(lag)
-                elif lag < -0.25:
-                    live._wall0 -= lag  # too slow for this speed: the clock slips rather than bursts
-                pending, live._pending = live._pending, None
-                if pending is not None:
-                    self.controller.set_shape(*pending)
-                super()._control(t)
-                if t >= live._next_frame:
-                    live._next_frame = t + live.speed / live.frame_hz
-                    live._snap(t, self.plant.position, ["flying"] * self.plant.n)
-
-        self.sim = Paced(plant, ctrl, alloc, Hover(np.zeros(3)), est, dist, log_rate_hz=1.0)
+        sim = build_formation(case, clock=WallClock(self.speed), log_hz=1.0)
+        sim.before_control.append(self._before_control)
+        sim.after_control.append(self._after_control)
+        self.sim = sim
         self.glide = glide
         self._accept(spec, moving, alt)
         self._stop.clear()
+        self._pending = None
         self._next_frame = 0.0
-        self._wall0 = time.monotonic()
         self.error = None
         self.message = f"flying {n} UAVs"
         self._thread = threading.Thread(target=self._run, name="simulation", daemon=True)
         self._thread.start()
+
+    def _before_control(self, t: float) -> None:
+        """At a control instant, before the wall clock and the controller: stop, or apply a new shape."""
+        if self._stop.is_set():
+            raise _Stopped
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            self.sim.controller.set_shape(*pending)
+
+    def _after_control(self, t: float) -> None:
+        """After the command is out: a snapshot at ``frame_hz`` of wall time."""
+        if t >= self._next_frame:
+            self._next_frame = t + self.speed / self.frame_hz
+            self._snap(t, self.sim.plant.position, ["flying"] * self.sim.plant.n)
 
     def _run(self) -> None:
         try:
@@ -399,7 +349,7 @@ class SimFormation(LiveFormation):
         self._require_flight()
         n = len(self.snapshot.positions)  # type: ignore[union-attr]
         shape, alt = self.check(spec, altitude, n)
-        moving, glide = gliding(shape, spec_center(spec, alt))
+        moving, glide = gliding(spec, shape, spec_center(spec, alt))
         self.glide = glide
         self._accept(spec, moving, alt)
         self._pending = (moving, alt)
@@ -416,7 +366,7 @@ class SimFormation(LiveFormation):
             c_new[: len(center)] = center
         s_new = s_target if scale is None else float(scale)
         n = len(self.snapshot.positions)  # type: ignore[union-attr]
-        self.check(_moved_spec(spec, c_new, s_new), alt, n)  # where the glide ends must be allowed
+        self.check(moved_spec(spec, c_new, s_new), alt, n)  # where the glide ends must be allowed
         glide.retarget(self.snapshot.t, c_new, s_new)  # type: ignore[union-attr]
         self.message = "gliding to centre " + ", ".join(f"{v:.2f}" for v in c_new[:2]) + f", size × {s_new:.2f}"
 
@@ -441,7 +391,7 @@ class SwarmFormation(LiveFormation):
         self.cfg = cfg
         self.frame_hz = frame_hz
         self.operator = Operator(cfg)
-        self.seq = int(time.time()) % 1_000_000  # later than any earlier operator's commands
+        self.seq = 0  # the last command's number (next_command_seq: above any earlier operator's)
         self.positions = np.full((cfg.n, 3), np.nan)
         self.heard = np.full(cfg.n, -np.inf)
         self.t = 0.0
@@ -483,7 +433,7 @@ class SwarmFormation(LiveFormation):
 
     def _send(self, spec: dict, altitude: float | None) -> None:
         shape, alt = self.check(spec, altitude, self.cfg.n)
-        self.seq += 1
+        self.seq = next_command_seq(self.seq)
         self.operator.send(shape_command(self.seq, spec, alt))
         self._accept(spec, shape, alt)
 
@@ -511,10 +461,10 @@ class SwarmFormation(LiveFormation):
         c = spec_center(spec, alt)
         if center is not None:
             c[: len(center)] = center
-        self._send(_moved_spec(spec, c, 1.0 if scale is None else float(scale)), alt)
+        self._send(moved_spec(spec, c, 1.0 if scale is None else float(scale)), alt)
 
     def stop(self) -> None:
-        self.seq += 1
+        self.seq = next_command_seq(self.seq)
         self.operator.send(json.dumps({"v": 1, "seq": self.seq, "type": "land"}), check=False)
         self.message = "landing"
 

@@ -5,8 +5,10 @@ One page and a small JSON API, served by uvicorn on 127.0.0.1 unless asked other
 =====================  ===========================================================================
 ``GET  /``             the page (``static/``)
 ``GET  /api/info``     flight area, minimum separation, backend, UAV limit
+``GET  /api/shapes``   the registered shape types: description, fields, which fields are points and
+                       lengths (how the page moves and scales a spec), presets
 ``POST /api/fit``      ``{"stroke": [[x, y], ...]}`` (m) → the fitted shape: class, centre, size, spec,
-                       how many UAVs it holds at the minimum separation
+                       its centre and outline, how many UAVs it holds at the minimum separation
 ``POST /api/start``    ``{"shape": spec, "n": N, "altitude": z}``: fly N UAVs to the shape
 ``POST /api/shape``    ``{"shape": spec, "altitude": z}``: switch the shape in flight
 ``POST /api/move``     ``{"center": [x, y(, z)], "scale": s}``: glide the shape (time-varying mode)
@@ -15,7 +17,7 @@ One page and a small JSON API, served by uvicorn on 127.0.0.1 unless asked other
 ``WS   /ws``           the same state pushed at ``ws_hz`` (default 30 Hz)
 =====================  ===========================================================================
 
-Shape specifications are those of the swarm's operator commands (:mod:`rotorswarm.swarm.config`). A
+Shape specifications are those of the swarm's operator commands (:mod:`rotorswarm.formation.specs`). A
 malformed request gets 422 (its schema) or 400 (its values), with the field and the reason; a request the
 formation cannot fly now (nothing flying) gets 409.
 """
@@ -38,8 +40,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.drawn import DrawnShape, fit_stroke
-from rotorswarm.swarm.config import shape_from_spec
-from rotorswarm.web.live import LiveFormation
+from rotorswarm.formation.specs import describe_shapes, shape_from_spec, spec_center
+from rotorswarm.web.live import LiveFormation, outline
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
@@ -112,6 +114,10 @@ def create_app(live: LiveFormation, ws_hz: float = 30.0) -> FastAPI:
             "ws_hz": ws_hz,
         }
 
+    @app.get("/api/shapes")
+    def shapes() -> dict[str, Any]:
+        return {"types": describe_shapes()}
+
     @app.post("/api/fit")
     def fit(req: FitRequest) -> Any:
         try:
@@ -128,6 +134,8 @@ def create_app(live: LiveFormation, ws_hz: float = 30.0) -> FastAPI:
             "spec": spec,
             "holds": holds,
             "box": np.nan_to_num(box[:, :2]).round(3).tolist(),
+            "spec_center": np.round(spec_center(spec)[:2], 4).tolist(),
+            "outline": [p[:2] for p in outline(shape, 0.0)],
         }
 
     def _do(fn, *args) -> Any:

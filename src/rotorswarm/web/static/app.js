@@ -10,6 +10,7 @@ const TRAIL_S = 3.0; // seconds of trail
 
 const rs = (window.rotorswarm = {
   info: null,
+  shapes: {}, // the server's shape types by name (GET /api/shapes)
   state: null,
   view: {},
   fitted: null, // the server's fit of the last stroke
@@ -46,52 +47,35 @@ const fromTop = (px, py) => [(px - rs.view.top.ox) / rs.view.top.scale, (rs.view
 const toSide = (x, z) => [rs.view.side.ox + x * rs.view.side.sx, rs.view.side.oy - z * rs.view.side.scale];
 
 // -- shapes: specs on the page --------------------------------------------------------------------------
-function specPoints(spec) {
-  if (!spec) return [];
-  if (spec.type === "circle" || spec.type === "sphere") {
-    const out = [];
-    for (let k = 0; k < 96; k++) {
-      const a = (2 * Math.PI * k) / 96;
-      out.push([spec.center[0] + spec.radius * Math.cos(a), spec.center[1] + spec.radius * Math.sin(a)]);
-    }
-    return out;
-  }
-  return spec.type === "polygon" ? spec.vertices : spec.points;
-}
-
-function specCenter(spec) {
-  if (spec.type === "circle" || spec.type === "sphere") return spec.center.slice(0, 2);
-  const p = specPoints(spec);
-  const c = [0, 0];
-  p.forEach((q) => { c[0] += q[0] / p.length; c[1] += q[1] / p.length; });
-  return c;
-}
-
-// The fitted shape moved to the centre and size in the form.
-function proposedSpec() {
+// The fitted shape moved to the centre and size in the form: its spec, moved by the fields its type declares
+// as points and lengths (as the server moves specs), and its outline (the server's, moved alike; z is kept).
+function proposal() {
   if (!rs.fitted) return null;
-  const spec = JSON.parse(JSON.stringify(rs.fitted.spec));
-  const c0 = specCenter(spec);
+  const kind = rs.shapes[rs.fitted.spec.type];
   const c = [parseFloat($("cx").value), parseFloat($("cy").value)];
   const k = parseFloat($("size").value) / rs.fitted.size_m;
-  if (!isFinite(c[0]) || !isFinite(c[1]) || !(k > 0)) return null;
-  if (spec.type === "circle") {
-    spec.center = c;
-    spec.radius = +(spec.radius * k).toFixed(3);
-  } else {
-    const key = spec.type === "polygon" ? "vertices" : "points";
-    spec[key] = spec[key].map((q) => [+(c[0] + k * (q[0] - c0[0])).toFixed(3), +(c[1] + k * (q[1] - c0[1])).toFixed(3)]);
-  }
-  return spec;
+  if (!kind || !isFinite(c[0]) || !isFinite(c[1]) || !(k > 0)) return null;
+  const c0 = rs.fitted.spec_center;
+  const move = (q) => [
+    +(c[0] + k * (q[0] - c0[0])).toFixed(3), +(c[1] + k * (q[1] - c0[1])).toFixed(3), ...q.slice(2),
+  ];
+  const spec = JSON.parse(JSON.stringify(rs.fitted.spec));
+  kind.points.forEach((key) => {
+    spec[key] = typeof spec[key][0] === "number" ? move(spec[key]) : spec[key].map(move);
+  });
+  kind.lengths.forEach((key) => {
+    if (spec[key] != null) spec[key] = +(spec[key] * k).toFixed(3);
+  });
+  return { spec, outline: rs.fitted.outline.map(move) };
 }
 
 // Refusals the page can tell before asking the server (the server checks everything again).
-function precheck(spec, n) {
-  if (!spec) return "draw a shape first";
+function precheck(prop, n) {
+  if (!prop) return "draw a shape first";
   const lo = rs.info.area.low;
   const hi = rs.info.area.high;
   const alt = parseFloat($("alt").value);
-  for (const q of specPoints(spec)) {
+  for (const q of prop.outline) {
     if (q[0] < lo[0] || q[0] > hi[0] || q[1] < lo[1] || q[1] > hi[1]) {
       return `the shape leaves the flight area (x ${lo[0]}…${hi[0]} m, y ${lo[1]}…${hi[1]} m)`;
     }
@@ -203,11 +187,11 @@ $("mode-draw").onclick = () => setMode("draw");
 $("mode-move").onclick = () => setMode("move");
 
 async function fly(path) {
-  const spec = proposedSpec();
+  const prop = proposal();
   const n = parseInt($("n").value, 10);
-  const why = precheck(spec, n);
+  const why = precheck(prop, n);
   if (why) { say("refused: " + why, "error"); return; }
-  const body = { shape: spec, altitude: parseFloat($("alt").value) };
+  const body = { shape: prop.spec, altitude: parseFloat($("alt").value) };
   if (path === "/api/start") body.n = n;
   try {
     const r = await api(path, body);
@@ -319,15 +303,14 @@ function draw() {
   if (st && st.outline) {
     c.strokeStyle = SHAPE;
     s.strokeStyle = SHAPE;
-    const planar = st.spec && st.spec.type !== "sphere";
-    polyline(c, st.outline, mapTop, planar);
-    polyline(s, st.outline, mapSide, planar);
+    polyline(c, st.outline, mapTop, st.planar);
+    polyline(s, st.outline, mapSide, st.planar);
   }
-  const prop = proposedSpec();
+  const prop = proposal();
   if (prop) {
     c.setLineDash([6, 5]);
     c.strokeStyle = PROPOSED;
-    polyline(c, specPoints(prop), mapTop, true);
+    polyline(c, prop.outline, mapTop, true);
     c.setLineDash([]);
   }
   if (dragging && rs.mode === "draw") {
@@ -381,6 +364,10 @@ function panels() {
 
 (async function main() {
   rs.info = await api("/api/info");
+  const types = (await api("/api/shapes")).types;
+  types.forEach((kind) => { rs.shapes[kind.name] = kind; });
+  $("types").textContent = "shapes: " + types.map((kind) => kind.name).join(", ");
+  $("types").title = types.map((kind) => `${kind.name}: ${kind.description}`).join("\n");
   makeViews();
   $("n").max = rs.info.max_uavs;
   $("alt").min = rs.info.area.low[2];

@@ -62,12 +62,12 @@ def _boxes(rm: dict[str, list[float]], path: Path, title: str, thesis: dict[str,
 
 
 def waypoint_figures(results, rm, trials, out: Path) -> None:
-    from rotorswarm.sim.experiments import THESIS_CH3
+    from rotorswarm.experiments.thesis import THESIS
 
     first, last = min(f.trial for f, _, _ in results), max(f.trial for f, _, _ in results)
     _axes_response(results, first, out / "fig3_8_first_trial.png", f"waypoints, trial {first + 1} (full battery)")
     _axes_response(results, last, out / "fig3_9_last_trial.png", f"waypoints, trial {last + 1} (battery low)")
-    _boxes(rm, out / "fig3_10_rmse_boxes.png", "waypoint RMSE per trial", THESIS_CH3["waypoint_rmse_cm"])
+    _boxes(rm, out / "fig3_10_rmse_boxes.png", "waypoint RMSE per trial", THESIS["waypoint"]["rmse_cm"])
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for c, v in rm.items():
         ax.plot(trials, v, "o-", color=COLORS[c], label=LABELS[c])
@@ -79,7 +79,7 @@ def waypoint_figures(results, rm, trials, out: Path) -> None:
 
 
 def eight_figures(results, rm, out: Path, suffix: str = "") -> None:
-    from rotorswarm.sim.experiments import THESIS_CH3
+    from rotorswarm.experiments.thesis import THESIS
 
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
@@ -118,7 +118,7 @@ def eight_figures(results, rm, out: Path, suffix: str = "") -> None:
         rm,
         out / f"fig3_13_rmse_boxes{suffix}.png",
         "eight RMSE per trial",
-        THESIS_CH3["eight_rmse_cm"] if not suffix else None,
+        THESIS["eight"]["rmse_cm"] if not suffix else None,
     )
 
 

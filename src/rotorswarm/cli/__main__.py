@@ -1,0 +1,7 @@
+"""``python -m rotorswarm.cli``: the command line."""
+
+import sys
+
+from rotorswarm.cli import main
+
+sys.exit(main())

@@ -1,0 +1,161 @@
+"""``rotorswarm swarm up|down``, ``world``, ``agent`` and ``operator``: the swarm runtime (:mod:`rotorswarm.swarm`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from rotorswarm.cli.render import console, table
+
+
+def _config(path: str):
+    from rotorswarm.swarm.config import SwarmConfig
+
+    return SwarmConfig.load(path)
+
+
+def shape_spec(args: argparse.Namespace) -> dict[str, Any]:
+    """The shape specification of ``--shape NAME --radius R --center X Y [Z] --altitude Z``: a preset of the
+    shape registry (:func:`rotorswarm.formation.specs.preset_spec`)."""
+    from rotorswarm.formation.specs import preset_spec
+
+    return preset_spec(args.shape, args.center, args.radius, args.altitude)
+
+
+def add_shape_args(p: argparse.ArgumentParser) -> None:
+    from rotorswarm.formation.specs import preset_names
+
+    p.add_argument("--shape", default="circle", help=f"{' | '.join(preset_names())} (default circle)")
+    p.add_argument("--radius", type=float, default=1.2, help="radius, or circumradius of a polygon (m)")
+    p.add_argument("--center", type=float, nargs="+", default=[0.0, 0.0], metavar="X", help="centre x y [z] (m)")
+    p.add_argument("--altitude", type=float, default=1.0, help="altitude of a 2D shape (m)")
+
+
+def cmd_world(args: argparse.Namespace) -> int:
+    from rotorswarm.swarm.world import run_world
+
+    summary = run_world(_config(args.config), args.run)
+    return 1 if summary.get("interrupted") and args.run is None else 0
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from rotorswarm.swarm.agent import run_agent
+
+    return run_agent(_config(args.config), args.id, args.run)
+
+
+def cmd_swarm(args: argparse.Namespace) -> int:
+    from rotorswarm.swarm.launch import swarm_down
+
+    if args.action == "down":
+        pids = swarm_down(args.run)
+        console.print(f"stopped {len(pids)} processes of {args.run}")
+        return 0
+    return _swarm_up(args)
+
+
+def _swarm_up(args: argparse.Namespace) -> int:
+    from rich.progress import BarColumn, Progress, TextColumn
+
+    from rotorswarm.formation.case import grid_start
+    from rotorswarm.swarm.config import SwarmConfig
+    from rotorswarm.swarm.launch import SwarmProcesses, free_base_port, number_along_shape
+
+    spec = shape_spec(args)
+    start = grid_start(args.agents, args.altitude, seed=args.seed)
+    base = args.base_port or free_base_port(args.agents)
+    cfg = SwarmConfig(
+        n=args.agents,
+        shape=spec,
+        altitude=args.altitude,
+        start=number_along_shape(spec, start).tolist(),
+        name=args.name,
+        base_port=base,
+        lockstep=args.lockstep,
+        duration=args.duration,
+        loss=args.loss,
+        delay=tuple(args.delay),
+        seed=args.seed,
+        airframe=args.airframe,
+    )
+    run = Path(args.run)
+    swarm = SwarmProcesses(cfg, run)
+    swarm.start()
+    console.print(
+        f"swarm [bold]{cfg.name}[/bold]: world + {cfg.n} agents on {cfg.host} ports {base}–{base + cfg.n}; "
+        f"logs in {run / 'logs'}; stop with Ctrl-C or `rotorswarm swarm down --run {run}`"
+    )
+    t0 = time.monotonic()
+    try:
+        with Progress(
+            TextColumn("[bold]flying"), BarColumn(), TextColumn("{task.fields[procs]}"), console=console, transient=True
+        ) as prog:
+            task = prog.add_task("fly", total=cfg.duration, procs="")
+            while swarm.wait_world(0.25) is None:
+                prog.update(task, completed=min(time.monotonic() - t0, cfg.duration), procs=f"{len(swarm.alive())} up")
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted: stopping every process[/yellow]")
+    codes = swarm.stop()
+    res = swarm.results()
+    rows = []
+    for name, code in codes.items():
+        r = res.get(name, {})
+        age = r.get("neighbour_age_ms") or {}
+        rows.append(
+            (
+                name,
+                code,
+                r.get("mode", ""),
+                f"{r.get('missed_fraction', 0) * 100:.2f} %" if "missed_fraction" in r else "",
+                f"{age.get('p50', float('nan')):.1f} / {age.get('p99', float('nan')):.1f}" if age else "",
+                sum(r.get("rejected", {}).values()) if r.get("rejected") is not None else "",
+            )
+        )
+    cols = ("process", "exit", "mode", "missed deadlines", "neighbour age p50/p99 [ms]", "rejected")
+    console.print(
+        table(f"swarm {cfg.name}: {cfg.n} agents, {'lock-step' if cfg.lockstep else 'real time'}", cols, rows)
+    )
+    world = res.get("world", {})
+    labels = (
+        ("shape_error_m", "shape error [m]"),
+        ("balance_error", "balance error"),
+        ("min_separation_m", "min separation [m]"),
+    )
+    formation = [(label, f"{world[key]:.4f}") for key, label in labels if isinstance(world.get(key), (int, float))]
+    if formation:
+        console.print(table("formation at the end", ("quantity", "value"), formation))
+    return 0
+
+
+def cmd_operator(args: argparse.Namespace) -> int:
+    from rotorswarm.swarm.operator import Operator, next_command_seq, parse_command, shape_command
+
+    cfg = _config(args.config)
+    seq = args.seq if args.seq is not None else next_command_seq()
+    cmd: dict[str, Any] | None = None
+    if args.action == "shape":
+        cmd = shape_command(seq, shape_spec(args), args.altitude)
+        parse_command(json.dumps(cmd), cfg)  # refused here, with the reason, before it is sent
+    elif args.action == "land":
+        cmd = {"v": 1, "seq": seq, "type": "land"}
+    op = Operator(cfg)
+    try:
+        if cmd is not None:
+            time.sleep(0.5)  # let the links come up
+            op.send(cmd, check=False)
+            console.print(f"sent: {json.dumps(cmd)}", markup=False)
+        op.wait_for(lambda o: len(o.status) >= cfg.n + (0 if cmd else 1), args.wait)
+        time.sleep(0.3)
+        rows = [
+            (who, st.get("mode", ""), f"{st.get('t', 0):.2f}", st.get("neighbours"), st.get("command"))
+            for who, st in sorted(op.status.items())
+        ]
+        console.print(table(f"swarm {cfg.name}: status", ("who", "mode", "t [s]", "neighbours", "last command"), rows))
+        for ev in op.events:
+            console.print(f"{ev.get('who')}: {ev.get('event')} — {ev.get('reason')}", markup=False)
+    finally:
+        op.close()
+    return 0

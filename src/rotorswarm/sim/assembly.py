@@ -1,0 +1,160 @@
+"""The one assembly path: a :class:`FlightSpec` (what to fly) becomes a :class:`~rotorswarm.sim.runner.Simulation`.
+
+Data flow one way, as in the runner: scenario → plant and disturbances → sensing → controller stack →
+allocation → plant. Every flight is built here: scenario files (``rotorswarm fly``,
+:mod:`rotorswarm.sim.scenario`), the thesis's experiments (:mod:`rotorswarm.experiments`), the formation
+simulations (:mod:`rotorswarm.sim.formation`), the swarm's world process and the draw-and-fly page.
+
+The random draws of a flight come from one generator seeded by ``FlightSpec.seed``, in a fixed order:
+the per-vehicle plant variation, then the disturbances (turbulence), then the sensors (noise, biases).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rotorswarm.control.base import Controller, VehicleModel
+from rotorswarm.control.registry import make_controller
+from rotorswarm.disturbance.mismatch import ModelMismatch
+from rotorswarm.errors import ConfigError
+from rotorswarm.sensing.attitude import ComplementaryFilter
+from rotorswarm.sensing.estimator import Estimator
+from rotorswarm.sensing.imu import IMU
+from rotorswarm.sensing.mocap import MotionCapture, VelocityFilter
+from rotorswarm.sim.clock import Clock
+from rotorswarm.sim.runner import Disturbances, Simulation
+from rotorswarm.trajectory import Trajectory
+from rotorswarm.vehicle.airframe import Airframe
+from rotorswarm.vehicle.allocation import Allocator
+from rotorswarm.vehicle.dynamics import Multirotors, PlantParameters, make_state
+
+ControllerFactory = Callable[[VehicleModel, int, float], Controller]
+
+
+@dataclass(frozen=True)
+class SensingSpec:
+    """The sensing chain of 2.2.1: motion capture, IMU, velocity filter, complementary filter.
+
+    ``realistic=False`` gives the controller the true state (the perfect-state switch). The defaults are
+    the ones every built-in flight uses (the thesis's lab: capture at 120 Hz with 8 ms latency).
+    """
+
+    realistic: bool = False
+    mocap_hz: float = 120.0
+    latency_s: float = 0.008
+    position_noise_m: float = 0.0005
+    attitude_noise_deg: float = 0.1
+    imu_hz: float = 120.0
+    imu_noise: dict[str, float] = field(default_factory=dict)  # IMU field → value (defaults: IMU's)
+    velocity_cutoff_hz: float = 12.0
+    attitude_k_p: float = 5.0
+    attitude_k_i: float = 0.5
+    accel_cutoff_hz: float = 15.0
+
+    def estimator(self, n: int, rng: np.random.Generator, gravity: float) -> Estimator | None:
+        """The estimator for ``n`` vehicles, drawing its noise from ``rng``; None for perfect state."""
+        if not self.realistic:
+            return None
+        return Estimator(
+            MotionCapture(
+                n, self.mocap_hz, self.latency_s, self.position_noise_m, np.deg2rad(self.attitude_noise_deg), rng
+            ),
+            IMU(n, self.imu_hz, **self.imu_noise, gravity=gravity, rng=rng),
+            VelocityFilter(n, self.velocity_cutoff_hz),
+            ComplementaryFilter(n, self.attitude_k_p, self.attitude_k_i),
+            accel_cutoff_hz=self.accel_cutoff_hz,
+            gravity=gravity,
+        )
+
+
+@dataclass(frozen=True)
+class PlantVariation:
+    """Vehicle-to-vehicle spread drawn per vehicle: centre-of-mass offset (x, y) and rotor-axis lean."""
+
+    com_offset_sd_m: float = 0.0
+    thrust_tilt_sd_deg: float = 0.0
+
+    def draw(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """``(com offset (N, 3) m, thrust tilt (N, 2) rad)``."""
+        com = rng.normal(0, self.com_offset_sd_m, (n, 3)) * [1, 1, 0]
+        tilt = np.deg2rad(rng.normal(0, self.thrust_tilt_sd_deg, (n, 2)))
+        return com, tilt
+
+
+@dataclass
+class FlightSpec:
+    """Everything that makes one flight of ``n`` vehicles, before anything is built.
+
+    ``controller`` is a registered controller's name (with ``controller_params``) or a factory
+    ``(model, n, rate_hz) -> Controller``. ``disturbances`` is a :class:`Disturbances` or a function of the
+    flight's random generator that makes one (for turbulence). ``mismatch`` gives the controller's nominal
+    model and the plant's fixed imperfections; ``variation`` adds a random spread per vehicle.
+    """
+
+    airframe: Airframe
+    controller: str | ControllerFactory
+    reference: Trajectory
+    start: np.ndarray  # (N, 3) positions (m)
+    controller_params: dict[str, Any] = field(default_factory=dict)
+    velocity: np.ndarray | None = None  # (N, 3) or (3,) m/s
+    attitude: np.ndarray | None = None  # (3, 3) or (N, 3, 3)
+    angular_velocity: np.ndarray | None = None  # (N, 3) or (3,) rad/s, body frame
+    mismatch: ModelMismatch = field(default_factory=ModelMismatch)
+    variation: PlantVariation | None = None
+    disturbances: Disturbances | Callable[[np.random.Generator], Disturbances] | None = None
+    sensing: SensingSpec = field(default_factory=SensingSpec)
+    seed: int = 0
+    physics_hz: float = 1000.0
+    control_hz: float = 100.0
+    log_hz: float = 100.0
+    clock: Clock | None = None
+
+    @property
+    def n(self) -> int:
+        return int(np.atleast_2d(self.start).shape[0])
+
+
+def nominal_model(airframe: Airframe, mismatch: ModelMismatch) -> tuple[VehicleModel, Allocator]:
+    """What the controller believes: the nominal mass and inertia, and the allocator built on them."""
+    model = VehicleModel.of(airframe, mismatch.nominal_mass, mismatch.nominal_inertia)
+    return model, Allocator(airframe.with_mass(model.mass).with_inertia(model.inertia))
+
+
+def assemble(spec: FlightSpec) -> Simulation:
+    """Build the plant, disturbances, sensing, controller and allocator of ``spec`` into a simulation."""
+    if not spec.physics_hz > 0 or not spec.control_hz > 0:
+        raise ConfigError("rates", "physics_hz and control_hz must be > 0")
+    if spec.control_hz > spec.physics_hz:
+        raise ConfigError("rates.control_hz", f"must not exceed physics_hz ({spec.physics_hz:g})")
+    af, n, mm = spec.airframe, spec.n, spec.mismatch
+    rng = np.random.default_rng(spec.seed)
+    com, tilt = mm.com_offset_m, mm.thrust_tilt_rad
+    if spec.variation is not None:
+        com, tilt = spec.variation.draw(n, rng)
+    dist = spec.disturbances(rng) if callable(spec.disturbances) else spec.disturbances or Disturbances()
+    params = PlantParameters.from_airframes(
+        af, n, com_offset=com, thrust_tilt=tilt, efficiency=dist.battery.efficiency(0.0)
+    )
+    state = make_state(
+        n,
+        af.n_rotors,
+        position=spec.start,
+        velocity=spec.velocity,
+        attitude=spec.attitude,
+        angular_velocity=spec.angular_velocity,
+        rotor_speed=af.hover_speed(),
+    )
+    plant = Multirotors(params, state, dt=1.0 / spec.physics_hz)
+    model, allocator = nominal_model(af, mm)
+    if callable(spec.controller):
+        controller = spec.controller(model, n, spec.control_hz)
+    else:
+        controller = make_controller(spec.controller, model, n, spec.controller_params, spec.control_hz)
+    estimator = spec.sensing.estimator(n, rng, params.gravity)
+    return Simulation(
+        plant, controller, allocator, spec.reference, estimator, dist, log_rate_hz=spec.log_hz, clock=spec.clock
+    )

@@ -1,0 +1,247 @@
+"""One UAV's onboard control, with no network, threads or clock: the node that the agent process runs.
+
+:class:`OnboardNode` holds the per-UAV stack of chapter 5 (:class:`OnboardFormation`: the balancing law
+(5.4) on its own and its neighbours' positions, the velocity-mode MPC, attitude control and observer,
+(5.15)–(5.24)) and the allocator, built on what the UAV's software believes about its vehicle
+(:func:`~rotorswarm.formation.case.onboard_model`). Each control step maps the vehicle's own sensor sample
+and the newest states of its neighbours to a rotor-speed command and a mode:
+
+* the law runs on every ``control_hz / mpc_rate_hz``-th step (50 Hz); on those *law ticks* the node picks
+  its ring neighbours among the live agents (healing, erratum 14: :mod:`.ring`) — for a 3D shape every
+  live agent — and holds (the law's velocity is zero: HOLDING) when a side of the ring is missing;
+* operator commands are admitted by the one command-sequence rule (:class:`CommandGate`) and applied at
+  the next step: a new shape, or landing.
+
+The UAV's software imports nothing from :mod:`rotorswarm.sim`; its failsafe timers are in
+:mod:`.failsafe`, its network I/O in :mod:`.agent`.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from rotorswarm.control.base import Reference, StateEstimate
+from rotorswarm.errors import ConfigError
+from rotorswarm.formation.balancing import agent_velocity
+from rotorswarm.formation.case import FormationCase, onboard_model
+from rotorswarm.formation.metrics import is_planar, shape_at
+from rotorswarm.formation.stack import FormationController, formation_limits
+from rotorswarm.swarm.config import SwarmConfig
+from rotorswarm.swarm.messages import Message, Mode, split_sensor
+from rotorswarm.swarm.operator import OperatorCommand
+from rotorswarm.swarm.ring import RingRecord, live_states, ring_neighbours, wanted
+
+STALE_COMMAND = "stale command sequence"
+
+
+def case_of(cfg: SwarmConfig) -> FormationCase:
+    """The single-process :class:`FormationCase` that this swarm runs: same vehicles, sensing, seed."""
+    shape = cfg.target()
+    return FormationCase(
+        cfg.name,
+        shape,
+        np.asarray(cfg.start, float),
+        duration=cfg.duration,
+        altitude=cfg.altitude if is_planar(shape) else None,
+        airframe=cfg.airframe,
+        realistic=cfg.realistic,
+        seed=cfg.seed,
+        rate_hz=cfg.control_hz,
+        extra={"min_separation": cfg.min_separation, "limits": formation_limits(cfg.geofence.low, cfg.geofence.high)},
+    )
+
+
+class OnboardFormation(FormationController):
+    """The formation stack for one vehicle (``n = 1``); the node sets :attr:`neighbour_positions` (the law's
+    graph neighbours, ``(K, 3)``, or None when they are missing) and :attr:`nearby` (every live agent, for
+    collision avoidance) before each law tick."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.neighbour_positions: np.ndarray | None = None
+        self.nearby = np.zeros((0, 3))
+
+    def _law(self, t: float, x: np.ndarray) -> np.ndarray:
+        v = agent_velocity(
+            shape_at(self.shape, t), x[0], self.neighbour_positions, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max
+        )
+        return v[None, :]
+
+    def _safe(self, x: np.ndarray, v: np.ndarray, agents: np.ndarray | None = None) -> np.ndarray:
+        if not len(self.nearby) and self.obstacles is None:
+            return v
+        return super()._safe(np.vstack([x, self.nearby]), v, agents=np.array([0]))  # this vehicle only
+
+
+class CommandGate:
+    """The receiving side of the one command-sequence rule of every operator
+    (:func:`~rotorswarm.swarm.operator.next_command_seq`): a command is accepted only if its sequence number
+    is above the last accepted one. Refusals are counted per reason in :attr:`rejected`."""
+
+    def __init__(self) -> None:
+        self.last_seq = -1
+        self.rejected: dict[str, int] = {}
+
+    def refuse(self, reason: str) -> None:
+        """Count a refused command under ``reason``."""
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def admit(self, seq: int) -> str | None:
+        """Accept sequence number ``seq`` (None), or count the refusal and say why it is refused."""
+        if seq <= self.last_seq:
+            self.refuse(STALE_COMMAND)
+            return f"command seq {seq} is not above the last accepted {self.last_seq}"
+        self.last_seq = seq
+        return None
+
+
+class OnboardNode:
+    """The onboard control of agent ``agent_id`` of the swarm ``cfg``.
+
+    Parameters
+    ----------
+    cfg
+        The swarm's configuration (shape, vehicles, rates, ring reach, timeouts).
+    agent_id
+        This UAV's id, ``0..cfg.n − 1`` (numbered along the shape: the ring of ids is the cycle graph).
+
+    Attributes
+    ----------
+    mode
+        FLYING, HOLDING (no live neighbour on one side of the ring) or LANDING (the operator's command).
+    reason
+        Why the node is in its mode ("" when flying).
+    ring
+        The ring flown on and its changes (:class:`~rotorswarm.swarm.ring.RingRecord`).
+    ring_now
+        The ring neighbours found at the last law tick (None: a side is missing, or a 3D shape).
+    new_changes
+        The ring changes of the last step (for the agent to report).
+    wanted
+        The linked agents whose states the node needs (the agent subscribes to these).
+    commands
+        The command-sequence gate.
+    """
+
+    def __init__(self, cfg: SwarmConfig, agent_id: int) -> None:
+        if not (isinstance(agent_id, int) and 0 <= agent_id < cfg.n):
+            raise ConfigError("id", f"must be 0..{cfg.n - 1} for a swarm of {cfg.n}, got {agent_id!r}")
+        self.cfg, self.i = cfg, agent_id
+        case = case_of(cfg)
+        self.model, self.allocator = onboard_model(case)
+        self.n_rotors = self.allocator.B.shape[1]
+        self.hover_speed = float(np.sqrt(self.model.mass * self.model.gravity / self.allocator.B[0].sum()))
+        self.stack = OnboardFormation(
+            self.model,
+            1,
+            cfg.control_hz,
+            shape=case.shape,
+            altitude=case.altitude,
+            min_separation=cfg.min_separation,
+            limits=case.extra["limits"],
+        )
+        # The law runs on every `law_every`-th control step, as in the single-process stack.
+        self.law_every = max(1, round(cfg.control_hz / self.stack.mpc_rate_hz))
+        self.steps = 0
+        self.links = cfg.links(agent_id)
+        self.planar = is_planar(case.shape)
+        self.mode = Mode.FLYING
+        self.reason = ""
+        self.ring = RingRecord()
+        self.ring_now: tuple[int, int] | None = None
+        self.new_changes: list[dict[str, Any]] = []
+        self.wanted: set[int] = set(self.links)
+        self.commands = CommandGate()
+        self._pending: deque[OperatorCommand] = deque(maxlen=1)  # written by the agent's network thread
+
+    # -- operator commands ------------------------------------------------------------------------------
+    def offer(self, cmd: OperatorCommand) -> str | None:
+        """Queue an operator command for the next step if the sequence rule admits it; else the reason."""
+        why = self.commands.admit(cmd.seq)
+        if why is None:
+            self._pending.append(cmd)
+        return why
+
+    # -- the control step ---------------------------------------------------------------------------------
+    @property
+    def law_tick(self) -> bool:
+        """Whether the next :meth:`step` runs the balancing law. The agent then publishes its state first
+        (and, in lock-step, waits for its neighbours' states of the same instant)."""
+        landing = bool(self._pending) and self._pending[0].type == "land"
+        return self.steps % self.law_every == 0 and not landing
+
+    def step(self, t: float, sensor: np.ndarray, neighbours: Mapping[int, Message]) -> tuple[np.ndarray | None, Mode]:
+        """One control step at world time ``t``.
+
+        Parameters
+        ----------
+        t
+            The sample's time (s, the world's clock).
+        sensor
+            The own SENSOR body (:func:`~rotorswarm.swarm.messages.split_sensor`).
+        neighbours
+            The newest STATE message of each linked agent heard from (read on law ticks only).
+
+        Returns
+        -------
+        speeds, mode
+            The rotor-speed command ``(M,)`` (None when an operator's land command was taken: the failsafe
+            lands open loop), and the node's mode.
+        """
+        self.new_changes = []
+        cmd = self._pending.popleft() if self._pending else None
+        if cmd is not None:
+            if cmd.type == "land":
+                self.mode, self.reason = Mode.LANDING, "the operator asked to land"
+                return None, self.mode
+            self.stack.set_shape(cmd.shape, cmd.altitude)
+            self.planar = is_planar(cmd.shape)
+        p, v, R, w, a = split_sensor(sensor)
+        if self.steps % self.law_every == 0:
+            self._law_inputs(t, neighbours)
+        self.steps += 1
+        est = StateEstimate(p[None], v[None], R[None], w[None], a[None])
+        out = self.stack.safe_update(t, est, Reference.hold(p[None], 0.0))
+        speeds = self.allocator(out.thrust, out.torque)
+        self.stack.applied(t, self.allocator.speeds_to_wrench(speeds))
+        return speeds[0], self.mode
+
+    def _law_inputs(self, t: float, neighbours: Mapping[int, Message]) -> None:
+        """The law's neighbours (ring healing) and the agents to keep away from, and the mode they give."""
+        cfg, stack = self.cfg, self.stack
+        live = live_states(neighbours, t, cfg.neighbour_timeout, order=self.links)
+        stack.nearby = np.array([m.body[:3] for m in live.values()]).reshape(-1, 3)
+        if self.planar:
+            nb = ring_neighbours(self.i, cfg.n, cfg.reach, live)
+            stack.neighbour_positions = None if nb is None else np.array([live[j].body[:3] for j in nb])
+            self.new_changes = self.ring.update(t, nb, {j: m.stamp for j, m in neighbours.items()})
+            self.ring_now = nb
+            self.wanted = wanted(self.i, cfg.n, cfg.reach, live)
+        else:
+            stack.neighbour_positions = stack.nearby if len(live) else None
+        holding = stack.neighbour_positions is None
+        self.mode = Mode.HOLDING if holding else Mode.FLYING
+        self.reason = "no live neighbour on one side of the ring" if holding else ""
+
+    def open_loop(self, thrust: float) -> np.ndarray:
+        """Equal rotor speeds giving ``thrust`` × the hover thrust (the failsafe's hover and descent)."""
+        return np.full(self.n_rotors, self.hover_speed * np.sqrt(thrust))
+
+    def warm_up(self) -> None:
+        """Three steps of the stack on a made-up hover, then a reset: compiled kernels and the QP solver are
+        loaded before the first real sample, so that the first steps meet their deadlines."""
+        alt = self.stack.altitude or 1.0
+        est = StateEstimate(
+            np.array([[0.0, 0.0, alt]]), np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 3)), np.zeros((1, 3))
+        )
+        for k in range(3):
+            cmd = self.stack.safe_update(0.01 * k, est, Reference.hold(est.position, 0.0))
+            speeds = self.allocator(cmd.thrust, cmd.torque)
+            self.stack.applied(0.01 * k, self.allocator.speeds_to_wrench(speeds))
+        self.stack.reset()
+        self.steps = 0
+        self.allocator.command_count = self.allocator.saturated_count = self.allocator.yaw_limited_count = 0

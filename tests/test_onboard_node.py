@@ -1,0 +1,173 @@
+"""The UAV's onboard software without a network: the node's control step, ring management, the failsafe
+machine and the command-sequence rule (thesis 5.4, erratum 14)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from rotorswarm.formation.case import grid_start
+from rotorswarm.swarm.agent import Agent
+from rotorswarm.swarm.config import SwarmConfig
+from rotorswarm.swarm.failsafe import LANDING_TIME_S, Action, Failsafe
+from rotorswarm.swarm.launch import number_along_shape
+from rotorswarm.swarm.messages import Kind, Message, Mode, sensor_body, state_body
+from rotorswarm.swarm.node import STALE_COMMAND, OnboardNode
+from rotorswarm.swarm.operator import OperatorCommand, shape_command
+from rotorswarm.swarm.ring import RingRecord, live_states, ring_neighbours, state_mode, wanted
+
+CIRCLE = {"type": "circle", "center": [0, 0], "radius": 1.2}
+
+
+def _cfg(n: int = 6) -> SwarmConfig:
+    start = number_along_shape(CIRCLE, grid_start(n, 1.0))
+    return SwarmConfig(n=n, shape=CIRCLE, altitude=1.0, start=start.tolist())
+
+
+def _state(j: int, t: float, position, mode: float = Mode.FLYING) -> Message:
+    body = state_body(position, np.zeros(3), Mode.FLYING)
+    body[6] = float(mode)
+    return Message(Kind.STATE, j, 1, t, 0.0, 1, body)
+
+
+def _sensor(position) -> np.ndarray:
+    return sensor_body(position, np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3))
+
+
+@pytest.fixture(scope="module")
+def cfg() -> SwarmConfig:
+    return _cfg()
+
+
+@pytest.fixture
+def node(cfg) -> OnboardNode:
+    return OnboardNode(cfg, 1)
+
+
+def _neighbours(cfg: SwarmConfig, t: float, ids) -> dict[int, Message]:
+    return {j: _state(j, t, cfg.start[j]) for j in ids}
+
+
+def test_the_node_flies_with_both_ring_sides_and_holds_without_one(cfg, node):
+    assert node.law_tick
+    speeds, mode = node.step(0.0, _sensor(cfg.start[1]), _neighbours(cfg, 0.0, [0, 2, 3, 5]))
+    assert mode == Mode.FLYING and speeds.shape == (node.n_rotors,) and np.isfinite(speeds).all()
+    assert node.ring_now == (0, 2) and node.wanted == {0, 2}
+    assert not node.law_tick  # the law runs at 50 Hz, the step at 100 Hz
+    speeds, mode = node.step(0.01, _sensor(cfg.start[1]), {})
+    assert mode == Mode.FLYING and np.isfinite(speeds).all()
+    assert node.law_tick
+    speeds, mode = node.step(0.02, _sensor(cfg.start[1]), _neighbours(cfg, 0.02, [0]))  # 2 and 3 silent
+    assert mode == Mode.HOLDING and np.isfinite(speeds).all()
+    assert node.reason == "no live neighbour on one side of the ring" and node.ring_now is None
+    assert node.wanted == {0, 2, 3}  # listening outwards for a replacement
+
+
+def test_a_stale_neighbour_is_not_live(cfg, node):
+    old = _neighbours(cfg, 0.0, [0, 2])
+    _, mode = node.step(cfg.neighbour_timeout + 0.05, _sensor(cfg.start[1]), old)
+    assert mode == Mode.HOLDING
+
+
+def test_an_operator_land_command_lands_and_a_shape_command_is_flown(cfg, node):
+    assert node.offer(OperatorCommand(5, "shape", shape=cfg.target(), altitude=1.0)) is None
+    _, mode = node.step(0.0, _sensor(cfg.start[1]), _neighbours(cfg, 0.0, [0, 2]))
+    assert mode == Mode.FLYING
+    node.step(0.01, _sensor(cfg.start[1]), {})
+    assert node.offer(OperatorCommand(6, "land")) is None
+    assert not node.law_tick  # the land step runs no law: no state is published for it
+    speeds, mode = node.step(0.02, _sensor(cfg.start[1]), {})
+    assert speeds is None and mode == Mode.LANDING and node.reason == "the operator asked to land"
+
+
+def test_a_stale_command_sequence_is_counted_with_the_reason(node):
+    assert node.offer(OperatorCommand(7, "land")) is None
+    assert node.offer(OperatorCommand(7, "land")) == "command seq 7 is not above the last accepted 7"
+    assert node.offer(OperatorCommand(3, "land")) == "command seq 3 is not above the last accepted 7"
+    assert node.commands.rejected == {STALE_COMMAND: 2} and node.commands.last_seq == 7
+
+
+def test_the_agent_reports_a_refused_stale_command(cfg):
+    events = []
+    agent = Agent.__new__(Agent)  # its command handler only, without a network
+    agent.cfg, agent.node = cfg, OnboardNode(cfg, 0)
+    agent.status = SimpleNamespace(event=lambda event, reason, **kw: events.append((event, reason)))
+
+    def send(cmd: dict) -> None:
+        agent._on_command(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: json.dumps(cmd).encode())))
+
+    send(shape_command(10, CIRCLE, 1.0))
+    send(shape_command(9, CIRCLE, 1.0))
+    assert events == [
+        ("accepted", "command 10 (shape)"),
+        ("refused", "command seq 9 is not above the last accepted 10"),
+    ]
+    assert agent.node.commands.rejected == {STALE_COMMAND: 1}
+
+
+def test_ring_healing_skips_a_dead_agent_within_reach():
+    assert ring_neighbours(1, 6, 2, {0, 3, 4, 5}) == (0, 3)
+    assert ring_neighbours(1, 6, 2, {0, 4, 5}) is None
+    assert wanted(1, 6, 2, {0, 2}) == {0, 2}
+    assert wanted(1, 6, 2, {0, 3}) == {0, 2, 3}
+    record = RingRecord()
+    assert record.update(1.0, (0, 2), {}) == []  # the first ring is no change
+    lost = record.update(2.0, (0, 3), {2: 1.8})
+    assert lost[0] == {"t": 2.0, "lost": 2, "last_heard": 1.8, "detected_after_s": pytest.approx(0.2), "ring": (0, 3)}
+    assert lost[1] == {"t": 2.0, "joined": 3, "ring": (0, 3)}
+    assert record.update(2.5, None, {}) == [] and record.current == (0, 3)  # holding keeps the ring
+    assert len(record.changes) == 2
+
+
+@pytest.mark.parametrize("value", [7.0, -1.0, 1.5, 1e300])
+def test_an_unknown_mode_value_makes_a_neighbour_not_live(value):
+    msg = _state(2, 1.0, [0, 0, 1], mode=value)
+    assert state_mode(msg) is None
+    good = _state(0, 1.0, [0, 0, 1])
+    assert list(live_states({2: msg, 0: good}, 1.0, 0.3)) == [0]
+
+
+def test_live_agents_fly_and_are_fresh():
+    states = {j: _state(j, 1.0, [0, 0, 1], mode=m) for j, m in enumerate(Mode)}
+    states[5] = _state(5, 0.5, [0, 0, 1])
+    assert list(live_states(states, 1.0, 0.3, order=[2, 5, 1, 0])) == [2, 1]
+
+
+def test_failsafe_holds_then_lands_without_sensor_data():
+    events = []
+    fs = Failsafe(sensor_timeout=0.2, hold_time=1.0, on_event=lambda e, r: events.append(e))
+    assert fs.update(0.0, sample=False) == Action.ANNOUNCE and fs.mode == Mode.STARTING
+    assert fs.update(1.0, sample=True) == Action.STEP and fs.mode == Mode.FLYING
+    assert fs.wait_timeout(1.05, 0.01) == pytest.approx(0.15)
+    assert fs.update(1.1, sample=False) == Action.WAIT and fs.mode == Mode.FLYING
+    assert fs.update(1.21, sample=False) == Action.HOVER and fs.mode == Mode.HOLDING
+    assert fs.reason == "no sensor data for 0.20 s"
+    assert fs.update(2.2, sample=False) == Action.HOVER
+    assert fs.update(2.22, sample=False) == Action.DESCEND and fs.mode == Mode.LANDING
+    assert fs.reason == "no sensor data for 1.20 s"
+    assert fs.update(2.5, sample=True) == Action.DESCEND  # a late sample does not stop a landing
+    assert fs.update(2.22 + LANDING_TIME_S + 0.01, sample=False) == Action.STOP and fs.mode == Mode.LANDED
+    assert events == ["holding", "landing", "landed"]
+    assert Action.HOVER.thrust == 1.0 and Action.STOP.thrust == 0.0 and Action.STEP.thrust is None
+
+
+def test_failsafe_resumes_when_sensor_data_return_and_follows_the_node():
+    fs = Failsafe(sensor_timeout=0.2, hold_time=1.0)
+    fs.update(0.0, sample=True)
+    assert fs.update(0.5, sample=False) == Action.HOVER and fs.mode == Mode.HOLDING
+    assert fs.update(0.6, sample=True) == Action.STEP and fs.mode == Mode.FLYING
+    assert fs.follow(0.6, Mode.HOLDING, "no live neighbour on one side of the ring")
+    assert fs.update(0.61, sample=False) == Action.WAIT  # a ring hold is not a sensor hold
+    assert fs.follow(0.62, Mode.LANDING, "the operator asked to land") and fs.mode == Mode.LANDING
+    assert fs.update(0.63, sample=True) == Action.DESCEND
+
+
+def test_the_onboard_software_imports_nothing_from_the_simulation():
+    code = "import sys, rotorswarm.swarm.agent; print([m for m in sys.modules if m.startswith('rotorswarm.sim')])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
