@@ -26,7 +26,14 @@ FORMATION = HERE / "plugins" / "toy-formation.toml"
 
 @pytest.fixture(scope="module")
 def toy():
-    return load_plugin(str(PLUGIN))
+    module = load_plugin(str(PLUGIN))
+    yield module
+    # Leave the registries as the other test modules expect them.
+    from rotorswarm.formation.specs import unregister_shape
+
+    CONTROLLERS.remove("toy-pd")
+    unregister_shape("toy-ellipse")
+    del sys.modules[module.__name__]
 
 
 def test_the_plugin_registers_its_controller_and_shape(toy):

@@ -17,6 +17,18 @@ import numpy as np
 from rotorswarm.errors import ConfigError
 
 
+def toml_file(name_or_path: str | Path, folder: Path, what: str) -> Path:
+    """A TOML file given by path, or a built-in one of ``folder`` by name (``what`` names the field)."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml":
+        return p
+    candidate = folder / f"{name_or_path}.toml"
+    if not candidate.exists():
+        builtin = ", ".join(sorted(q.stem for q in folder.glob("*.toml")))
+        raise ConfigError(what, f"unknown {what} {str(name_or_path)!r}; built-in: {builtin}")
+    return candidate
+
+
 def load_toml(path: Path) -> dict[str, Any]:
     """Parse a TOML file, reporting syntax errors with the file name."""
     try:

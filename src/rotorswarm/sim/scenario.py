@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from rotorswarm.config import Table, load_toml
+from rotorswarm.config import Table, load_toml, toml_file
 from rotorswarm.control.obstacles import Box, Cylinder, ObstacleMap, StaticObstacles
 from rotorswarm.control.planner import PlannerLimits, PlannerWeights, TrajectoryPlanner
 from rotorswarm.disturbance.battery import Battery
@@ -101,14 +101,7 @@ def list_scenarios() -> list[str]:
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load a built-in scenario by name or a scenario file by path, and validate all of it."""
-    p = Path(name_or_path)
-    if p.suffix != ".toml":
-        cand = builtin_scenario_dir() / f"{name_or_path}.toml"
-        if not cand.exists():
-            raise ConfigError(
-                "scenario", f"unknown scenario {str(name_or_path)!r}; built-in: {', '.join(list_scenarios())}"
-            )
-        p = cand
+    p = toml_file(name_or_path, builtin_scenario_dir(), "scenario")
     return scenario_from_table(load_toml(p), source=p.name)
 
 

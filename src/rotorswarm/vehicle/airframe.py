@@ -13,8 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rotorswarm.config import Table, load_toml
-from rotorswarm.errors import ConfigError
+from rotorswarm.config import Table, load_toml, toml_file
 
 
 @dataclass(frozen=True)
@@ -221,12 +220,5 @@ def list_airframes() -> list[str]:
 
 def load_airframe(name_or_path: str | Path) -> Airframe:
     """Load a built-in airframe by name (``"quadroxl"``) or any airframe TOML file by path."""
-    p = Path(name_or_path)
-    if p.suffix != ".toml":
-        candidate = builtin_airframe_dir() / f"{name_or_path}.toml"
-        if not candidate.exists():
-            raise ConfigError(
-                "airframe", f"unknown airframe {str(name_or_path)!r}; built-in: {', '.join(list_airframes())}"
-            )
-        p = candidate
+    p = toml_file(name_or_path, builtin_airframe_dir(), "airframe")
     return airframe_from_table(load_toml(p), source=p.name)
