@@ -22,7 +22,7 @@ browser:
 	@chromium --version 2>/dev/null
 
 demo: $(STAMP)
-	$(BIN)/rotorswarm demo --out results/demo
+	$(BIN)/rotorswarm demo --out results/demo --overwrite
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks docs

@@ -1,12 +1,12 @@
 """Scenario files, the runner's bookkeeping, results on disk and the command line."""
 
 import copy
-import csv
 import json
 import subprocess
 import sys
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from rotorswarm.cli import main
@@ -110,10 +110,9 @@ def test_fly_writes_results_and_a_summary(tmp_path, capsys):
         m = json.loads((out / ctrl / "metrics.json").read_text())
         assert m["controller"] == ctrl and m["rmse_m"] < 0.01
         assert m["info"]["saturated_commands"] == 0
-        with open(out / ctrl / "timeseries.csv") as fh:
-            rows = list(csv.reader(fh))
-        assert rows[0][:4] == ["t", "position_x", "position_y", "position_z"]
-        assert len(rows) > 100
+        ts = pq.read_table(out / ctrl / "timeseries.parquet")
+        assert ts.column_names[:4] == ["t", "position_x", "position_y", "position_z"]
+        assert ts.num_rows > 100
         assert (out / ctrl / "position.png").stat().st_size > 10_000
     text = capsys.readouterr().out
     assert "RMSE" in text and "geotrack" in text and "pid" in text

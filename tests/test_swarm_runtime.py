@@ -3,12 +3,12 @@ loopback. Each test is bounded in time and ends every process it starts."""
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from rotorswarm.formation.case import grid_start
@@ -73,13 +73,10 @@ def _finish(sw: SwarmProcesses, timeout: float) -> tuple[dict, dict]:
 
 
 def _world_log(sw: SwarmProcesses) -> dict[str, np.ndarray]:
-    with open(sw.run / "world.csv") as fh:
-        rows = csv.reader(fh)
-        head = next(rows)
-        data = np.array([[float(v) for v in r] for r in rows])
+    data = pq.read_table(sw.run / "world.parquet")
     n = sw.cfg.n
-    pos = np.stack([data[:, [head.index(f"position_{a}_{i}") for a in "xyz"]] for i in range(n)], axis=1)
-    return {"t": data[:, head.index("t")], "position": pos}
+    pos = np.stack([np.column_stack([data[f"position_{a}_{i}"].to_numpy() for a in "xyz"]) for i in range(n)], axis=1)
+    return {"t": data["t"].to_numpy(), "position": pos}
 
 
 def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):

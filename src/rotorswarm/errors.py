@@ -8,6 +8,15 @@ class ConfigError(ValueError):
 
     The message always names the offending field (``field``) and, where there is one, the file
     (``source``), so that the user can fix the input without reading a traceback.
+
+    Parameters
+    ----------
+    field : str
+        The offending field, dotted from the top of its file (``"reference.radius_m"``).
+    message : str
+        What is wrong with it.
+    source : str, optional
+        The file (or other origin) of the value.
     """
 
     def __init__(self, field: str, message: str, source: str | None = None) -> None:

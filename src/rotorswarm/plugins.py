@@ -23,7 +23,18 @@ ENV = "ROTORSWARM_PLUGINS"
 
 
 def load_plugin(plugin: str) -> ModuleType:
-    """Import ``plugin`` (a module name, or a path to a ``.py`` file) once; errors name the plugin."""
+    """Import ``plugin`` (a module name, or a path to a ``.py`` file) once; errors name the plugin.
+
+    Parameters
+    ----------
+    plugin : str
+        An importable module name, or a path ending in ``.py``.
+
+    Returns
+    -------
+    module
+        The imported module (a file's is kept in ``sys.modules`` so that it is imported once).
+    """
     path = Path(plugin)
     if plugin.endswith(".py"):
         if not path.is_file():

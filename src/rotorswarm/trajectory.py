@@ -21,11 +21,17 @@ from rotorswarm.errors import ConfigError
 
 @runtime_checkable
 class Trajectory(Protocol):
-    """A reference at any time, and the times at which a new waypoint was given."""
+    """A reference at any time, and the times at which a new waypoint was given.
+
+    Any object with these two methods is a trajectory: ``traj(t)`` is the :class:`Reference` at time
+    ``t`` (s) for one vehicle (a batch of 1, broadcast to every vehicle by the simulation).
+    """
 
     def __call__(self, t: float) -> Reference: ...
 
-    def switch_times(self) -> list[float]: ...
+    def switch_times(self) -> list[float]:
+        """The times (s) at which a new waypoint was given (the thesis's RMSE windows start there)."""
+        ...
 
 
 @runtime_checkable
@@ -38,11 +44,17 @@ class Planner(Trajectory, Protocol):
 
     rate_hz: float
 
-    def update(self, t: float, est: StateEstimate) -> bool: ...
+    def update(self, t: float, est: StateEstimate) -> bool:
+        """Re-plan at time ``t`` from the estimate ``est``; whether the new plan is feasible."""
+        ...
 
-    def target(self, t: float) -> Reference: ...
+    def target(self, t: float) -> Reference:
+        """The reference the planner is steering towards at ``t`` (the scenario's own reference)."""
+        ...
 
-    def stats(self) -> dict[str, float | int]: ...
+    def stats(self) -> dict[str, float | int]:
+        """The planner's counters (solve times, failures) for the run's summary."""
+        ...
 
 
 def _ref(p, v, a, j, s, yaw=0.0, dyaw=0.0, ddyaw=0.0) -> Reference:
@@ -52,7 +64,15 @@ def _ref(p, v, a, j, s, yaw=0.0, dyaw=0.0, ddyaw=0.0) -> Reference:
 
 @dataclass(frozen=True)
 class Hover:
-    """Hold a position and heading."""
+    """Hold a position and heading.
+
+    Parameters
+    ----------
+    position : ndarray, shape (3,)
+        The position held (m).
+    yaw : float
+        The heading held (rad).
+    """
 
     position: np.ndarray
     yaw: float = 0.0
@@ -62,6 +82,7 @@ class Hover:
         return _ref(self.position, z, z, z, z, self.yaw)
 
     def switch_times(self) -> list[float]:
+        """``[0.0]``: the one waypoint is given at the start."""
         return [0.0]
 
 
@@ -71,6 +92,19 @@ class Circle:
 
     ``ramp_s`` brings the angular rate up smoothly from zero (a C⁴ blend), so the reference starts at
     rest on the circle instead of with a step in velocity.
+
+    Parameters
+    ----------
+    center : ndarray, shape (3,)
+        The circle's centre (m); the circle is horizontal at its height.
+    radius : float
+        Radius (m), > 0.
+    speed : float
+        Speed along the circle (m/s), > 0, counter-clockwise seen from above.
+    yaw : float
+        The heading held (rad).
+    ramp_s : float
+        Time (s) over which the speed rises from zero; 0 starts at full speed.
     """
 
     center: np.ndarray
@@ -111,6 +145,7 @@ class Circle:
         return _ref(p, v, a, j, sn, self.yaw)
 
     def switch_times(self) -> list[float]:
+        """``[0.0]``: the circle is one segment."""
         return [0.0]
 
 
@@ -134,6 +169,19 @@ class Waypoints:
 
     With ``transition_s > 0`` each move is a smooth rest-to-rest segment (the smoothstep above, whose
     velocity, acceleration and jerk vanish at both ends); with ``transition_s = 0`` the reference steps.
+
+    Parameters
+    ----------
+    points : ndarray, shape (K, 3)
+        The waypoints (m), flown in order; the first is held until ``start_s``.
+    hold_s : float
+        How long each waypoint is the target (s), > 0.
+    transition_s : float
+        Duration (s) of the smooth move to each next waypoint, in ``[0, hold_s]``.
+    yaw : float
+        The heading held (rad).
+    start_s : float
+        When the first waypoint's hold begins (s).
     """
 
     points: np.ndarray
@@ -176,6 +224,7 @@ class Waypoints:
         return _ref(prev + d * s0, d * s1 / T, d * s2 / T**2, d * s3 / T**3, d * s4 / T**4, self.yaw)
 
     def switch_times(self) -> list[float]:
+        """The times (s) at which each waypoint becomes the target."""
         return [self.start_s + k * self.hold_s for k in range(len(self._points))]
 
 
@@ -187,6 +236,17 @@ class Lemniscate:
     ``‖dP/dσ‖ = 1/√(sin²σ + 1)``, the speed is exactly V. σ(t) is integrated once (DOP853,
     tolerance 1e-12); velocity and acceleration follow by the chain rule with dP/dσ and d²P/dσ²
     from central differences in σ. Jerk and snap are left to the planner, which tracks this as a path.
+
+    Parameters
+    ----------
+    speed : float
+        Speed V along the curve (m/s), > 0.
+    duration : float
+        How long (s) the curve is flown; σ(t) is integrated for 5 s more.
+    start_s : float
+        When the vehicle starts along the curve (s); before it, the reference rests at the start.
+    center : ndarray, shape (3,), optional
+        The curve's centre (m); default ``(0, 0, 1.2)`` as in (3.63).
     """
 
     def __init__(
@@ -215,6 +275,7 @@ class Lemniscate:
         self._t_end = duration + 5.0
 
     def curve(self, sigma: np.ndarray | float) -> np.ndarray:
+        """The point P(σ) ``(..., 3)`` of (3.62) at curve parameter ``sigma``."""
         s = np.asarray(sigma, float)
         d = np.sin(s) ** 2 + 1.0
         local = np.stack([np.sin(s) * np.cos(s) / d, np.cos(s) / d, np.zeros_like(s)], axis=-1)
@@ -233,4 +294,5 @@ class Lemniscate:
         return _ref(p0, d1 * sd, d2 * sd * sd + d1 * sdd, z, z, 0.0)
 
     def switch_times(self) -> list[float]:
+        """``[start_s]``: the eight is one segment."""
         return [self.start_s]

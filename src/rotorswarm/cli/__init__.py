@@ -10,6 +10,8 @@ import argparse
 import signal
 import sys
 
+from rich.markup import escape
+
 from rotorswarm.cli.fly import cmd_demo, cmd_fly, cmd_list
 from rotorswarm.cli.render import console
 from rotorswarm.cli.reproduce import cmd_reproduce
@@ -20,7 +22,9 @@ from rotorswarm.errors import ConfigError
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser of every command (plugins must be loaded first: their names appear in the help)."""
+    from rotorswarm.control import CONTROLLERS
     from rotorswarm.experiments import groups, names, ordered
+    from rotorswarm.sim.plots import FORMATS
 
     p = argparse.ArgumentParser(
         prog="rotorswarm",
@@ -47,12 +51,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--controller",
         action="append",
         metavar="NAME",
-        help="controller to fly (repeat to compare several); default: the scenario's",
+        help="controller to fly (repeat to compare several; one of "
+        + ", ".join(CONTROLLERS)
+        + "); default: the scenario's",
     )
-    f.add_argument("--out", metavar="DIR", help="results folder (timeseries.csv, metrics.json, plots)")
+    f.add_argument(
+        "--out",
+        metavar="DIR",
+        help="results folder: timeseries.parquet, run.mcap, metrics.json, scenario.json, plots, COMPLETE "
+        "(refused if not empty, unless --overwrite)",
+    )
+    f.add_argument("--overwrite", action="store_true", help="replace a non-empty results folder")
     f.add_argument("--duration", type=float, metavar="S", help="override the scenario duration (s)")
     f.add_argument("--seed", type=int, help="override the scenario's random seed")
-    f.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    f.add_argument("--no-plots", action="store_true", help="skip the plots")
+    f.add_argument("--format", action="append", choices=FORMATS, help="plot file format (repeatable; default png)")
+    f.add_argument("--csv", action="store_true", help="also write timeseries.csv")
+    f.add_argument("--no-mcap", action="store_true", help="skip run.mcap (the Foxglove log)")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=cmd_fly)
     ls = sub.add_parser(
@@ -82,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Fly a short showcase and write plots.",
     )
     d.add_argument("--out", default="results/demo", metavar="DIR", help="results folder (default results/demo)")
+    d.add_argument("--overwrite", action="store_true", help="replace the showcase's earlier results")
     d.add_argument("--quiet", action="store_true", help="no progress bars")
     d.set_defaults(func=cmd_demo)
     sw = sub.add_parser(
@@ -161,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         load_plugins(_plugins(argv))
     except ConfigError as exc:
-        console.print(f"[red]error:[/red] {exc}", highlight=False)
+        console.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
         return 2
     args = build_parser().parse_args(argv)
     # SIGTERM behaves like Ctrl-C: the runner stops and keeps what it logged.
@@ -169,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except ConfigError as exc:
-        console.print(f"[red]error:[/red] {exc}", highlight=False)
+        console.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
         return 2
     except KeyboardInterrupt:
         console.print("[yellow]interrupted[/yellow]")

@@ -7,21 +7,44 @@ import time
 from pathlib import Path
 
 from rotorswarm.cli.render import console, metrics_table, progress_bar, table
-from rotorswarm.errors import ConfigError
 
 
-def _fly(sc, out: Path | None, plots: bool, quiet: bool) -> dict:
+def _fly(sc, out: Path | None, args: argparse.Namespace) -> dict:
+    """Fly one scenario with the output options of ``args``; the row of its metrics."""
     from rotorswarm.sim.fly import fly_scenario
 
-    with progress_bar(not quiet and sc.duration >= 3.0, "{task.fields[simt]}") as prog:
+    with progress_bar(not args.quiet and sc.duration >= 3.0, "{task.fields[simt]}") as prog:
         task = prog.add_task(f"{sc.name} · {sc.controller}", total=sc.duration, simt="")
-        flown = fly_scenario(sc, out, plots, progress=lambda t: prog.update(task, completed=t, simt=f"{t:6.2f} s"))
+        flown = fly_scenario(
+            sc,
+            out,
+            not getattr(args, "no_plots", False),
+            progress=lambda t: prog.update(task, completed=t, simt=f"{t:6.2f} s"),
+            overwrite=args.overwrite,
+            csv=getattr(args, "csv", False),
+            mcap=not getattr(args, "no_mcap", False),
+            formats=tuple(getattr(args, "format", None) or ("png",)),
+        )
+    row = flown.metrics | ({"_dir": str(out)} if out is not None else {})
     if flown.interrupted:
         console.print(
             f"[yellow]interrupted: results hold everything logged up to t = "
             f"{flown.result.info['sim_time_s']:.2f} s[/yellow]"
         )
-    return flown.metrics | ({"_dir": str(out)} if out is not None else {})
+        row["_interrupted"] = True
+    return row
+
+
+def _outs(args: argparse.Namespace, names: list[str]) -> list[Path | None]:
+    """The results folder of each flight, every one checked before any flies."""
+    from rotorswarm.sim.results import check_out
+
+    if args.out is None:
+        return [None] * len(names)
+    outs = [Path(args.out) / (n if len(names) > 1 else "") for n in names]
+    for o in outs:
+        check_out(o, args.overwrite)
+    return outs
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
@@ -29,22 +52,22 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     sc = load_scenario(args.scenario)
     if args.duration is not None:
-        if not args.duration > 0:
-            raise ConfigError("--duration", f"must be > 0, got {args.duration}")
-        sc.duration = args.duration
+        sc.with_duration(args.duration)
     if args.seed is not None:
-        sc.seed = args.seed
+        sc.with_seed(args.seed)
     # Every combination is checked (built, once) before any of them flies; a flight takes its build.
     runs = [sc.with_controller(name).checked() for name in args.controller] if args.controller else [sc.checked()]
+    outs = _outs(args, [s.controller for s in runs])
     rows = []
-    for s in runs:
-        out = None if args.out is None else Path(args.out) / (s.controller if len(runs) > 1 else "")
-        rows.append(_fly(s, out, not args.no_plots, args.quiet))
+    for s, out in zip(runs, outs, strict=True):
+        rows.append(_fly(s, out, args))
+        if rows[-1].get("_interrupted"):
+            break
     console.print(metrics_table(rows, f"rotorswarm fly {sc.name}"))
     for r in rows:
         if "_dir" in r:
             console.print(f"[dim]{r['controller']}: results in {r['_dir']}[/dim]")
-    return 0
+    return 130 if any(r.get("_interrupted") for r in rows) else 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -57,13 +80,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
     )
     t0 = time.perf_counter()
     plan = [("circle", "geotrack"), ("circle", "pid"), ("hover-mismatch", "geotrack"), ("flip", "geotrack")]
-    rows = [
-        _fly(load_scenario(scen).with_controller(ctrl), out / f"{scen}-{ctrl}", True, args.quiet) for scen, ctrl in plan
-    ]
+    from rotorswarm.sim.results import check_out
+
+    for scen, ctrl in plan:
+        check_out(out / f"{scen}-{ctrl}", args.overwrite)
+    rows = []
+    for scen, ctrl in plan:
+        rows.append(_fly(load_scenario(scen).with_controller(ctrl), out / f"{scen}-{ctrl}", args))
+        if rows[-1].get("_interrupted"):
+            break
     console.print(metrics_table(rows, "rotorswarm demo"))
+    if any(r.get("_interrupted") for r in rows):
+        return 130
     console.print(
-        f"plots and data in [bold]{out.resolve()}[/bold] (position.png, path3d.png, attitude.png, "
-        f"timeseries.csv, metrics.json per run); took {time.perf_counter() - t0:.1f} s"
+        f"plots and data in [bold]{out.resolve()}[/bold] (PNG plots, timeseries.parquet, run.mcap, "
+        f"metrics.json per run); took {time.perf_counter() - t0:.1f} s"
     )
     console.print(
         "next: draw a formation and fly it in the browser: [bold]rotorswarm ui[/bold] (or [bold]make ui[/bold]), "

@@ -14,48 +14,81 @@ from rich.table import Table
 
 console = Console(width=None if sys.stdout.isatty() else 140)
 
-# (metric key, column label, scale) of a single vehicle's flight …
+# (metric key, column label, scale, decimals) of a single vehicle's flight …
 FLIGHT_COLUMNS = (
-    ("rmse_m", "RMSE [cm]", 100.0),
-    ("waypoint_rmse_m", "waypoint RMSE [cm]", 100.0),
-    ("max_error_m", "max error [cm]", 100.0),
-    ("steady_tilt_deg", "steady tilt [deg]", 1.0),
-    ("max_tilt_deg", "max tilt [deg]", 1.0),
-    ("saturation_fraction", "saturated [%]", 100.0),
-    ("realtime_factor", "x real time", 1.0),
+    ("rmse_m", "RMSE [cm]", 100.0, 2),
+    ("waypoint_rmse_m", "waypoint RMSE [cm]", 100.0, 2),
+    ("max_error_m", "max error [cm]", 100.0, 2),
+    ("steady_tilt_deg", "steady tilt [deg]", 1.0, 1),
+    ("max_tilt_deg", "max tilt [deg]", 1.0, 1),
+    ("settled_max_tilt_deg", "settled max tilt [deg]", 1.0, 1),
+    ("saturation_fraction", "saturated [%]", 100.0, 1),
+    ("realtime_factor", "x real time", 1.0, 1),
 )
 # … and of a formation's.
 FORMATION_COLUMNS = (
-    ("time_s", "converged at [s]", 1.0),
-    ("shape_error_m", "shape error [cm]", 100.0),
-    ("balance_error", "balance [%]", 100.0),
-    ("min_separation_m", "min separation [m]", 1.0),
-    ("arrival_spread_s", "arrival spread [s]", 1.0),
-    ("realtime_factor", "x real time", 1.0),
+    ("time_s", "converged at [s]", 1.0, 1),
+    ("shape_error_m", "shape error [cm]", 100.0, 1),
+    ("balance_error", "balance [%]", 100.0, 1),
+    ("min_separation_m", "min separation [m]", 1.0, 2),
+    ("arrival_spread_s", "arrival spread [s]", 1.0, 1),
+    ("realtime_factor", "x real time", 1.0, 1),
 )
+LOST_COLUMN = "lost"
+"""The flight table's last column: "—", or "LOST at T s" when the vehicle was lost (see sim/metrics.py)."""
+
+
+def cell(value: Any) -> str:
+    """A table cell: None and NaN as "—", floats to 4 significant digits, anything else as text."""
+    if value is None or (isinstance(value, float) and value != value):
+        return "—"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def number(value: Any, scale: float = 1.0, decimals: int = 2) -> str:
+    """``value * scale`` with ``decimals`` decimals; "—" when missing or not a finite number."""
+    if value is None or isinstance(value, bool) or not isinstance(value, int | float) or value != value:
+        return "—"
+    v = value * scale
+    return f"{v:.{decimals}f}" if abs(v) != float("inf") else ("∞" if v > 0 else "−∞")
 
 
 def table(title: str, columns: Sequence[str], rows: Iterable[Sequence[Any]], right_from: int | None = None) -> Table:
-    """A table whose cells are shown as text (never read as markup, so ``[cm]`` stays)."""
+    """A table whose cells are shown as text (never read as markup, so ``[cm]`` stays); one value per cell."""
     t = Table(title=escape(title))
     for i, c in enumerate(columns):
         t.add_column(escape(c), justify="right" if right_from is not None and i >= right_from else "left")
     for r in rows:
-        t.add_row(*(escape(str(c)) for c in r))
+        t.add_row(*(escape(cell(c)) for c in r))
     return t
 
 
+def lost_cell(row: dict[str, Any]) -> str:
+    """The "lost" column of a flight: "—", "LOST" or "LOST at 3.2 s"."""
+    if not row.get("lost"):
+        return "—"
+    at = row.get("lost_at_s")
+    return "LOST" if at is None else f"LOST at {at:.1f} s"
+
+
 def metrics_table(rows: list[dict[str, Any]], title: str) -> Table:
-    """One row per flight: scenario, controller and its metrics (a formation's when the flight is one)."""
-    cols = FORMATION_COLUMNS if rows and "shape_error_m" in rows[0] else FLIGHT_COLUMNS
+    """One row per flight: scenario, controller and its metrics (a formation's when the flight is one), each
+    to its column's precision; a single vehicle's flight ends with the "lost" flag."""
+    formation = bool(rows) and "shape_error_m" in rows[0]
+    cols = FORMATION_COLUMNS if formation else FLIGHT_COLUMNS
     cells = []
     for r in rows:
-        vals = []
-        for key, _, scale in cols:
-            v = r.get(key)
-            vals.append("—" if v is None or v != v else f"{v * scale:.2f}")
+        vals = [number(r.get(key), scale, dec) for key, _, scale, dec in cols]
+        if not formation:
+            vals.append(lost_cell(r))
         cells.append([r["scenario"], r["controller"], *vals])
-    return table(title, ["scenario", "controller", *(label for _, label, _ in cols)], cells, right_from=2)
+    labels = [label for _, label, _, _ in cols] + ([] if formation else [LOST_COLUMN])
+    t = table(title, ["scenario", "controller", *labels], cells, right_from=2)
+    if not formation:
+        t.columns[-1].no_wrap = True
+    return t
 
 
 @contextmanager

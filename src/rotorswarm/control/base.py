@@ -21,7 +21,21 @@ from rotorswarm.vehicle.airframe import Airframe
 
 @dataclass
 class StateEstimate:
-    """What a controller knows about N vehicles (world frame, body angular velocity)."""
+    """What a controller knows about N vehicles (world frame, body angular velocity).
+
+    Parameters
+    ----------
+    position : ndarray, shape (N, 3)
+        Position (m), world frame.
+    velocity : ndarray, shape (N, 3)
+        Velocity (m/s), world frame.
+    attitude : ndarray, shape (N, 3, 3)
+        Rotation matrices R, body to world.
+    angular_velocity : ndarray, shape (N, 3)
+        Angular velocity (rad/s), body frame.
+    acceleration : ndarray, shape (N, 3), optional
+        Acceleration (m/s²), world frame, gravity removed; None if not estimated.
+    """
 
     position: np.ndarray  # (N, 3)
     velocity: np.ndarray  # (N, 3)
@@ -31,12 +45,21 @@ class StateEstimate:
 
     @property
     def n(self) -> int:
+        """The number of vehicles N."""
         return self.position.shape[0]
 
 
 @dataclass
 class Reference:
-    """A flat-output reference for N vehicles: position and its derivatives up to snap, and yaw."""
+    """A flat-output reference for N vehicles: position and its derivatives up to snap, and yaw.
+
+    Parameters
+    ----------
+    position, velocity, acceleration, jerk, snap : ndarray, shape (N, 3)
+        Position (m) and its first four time derivatives (m/s, m/s², m/s³, m/s⁴), world frame.
+    yaw, yaw_rate, yaw_acceleration : ndarray, shape (N,)
+        Heading (rad) and its first two time derivatives.
+    """
 
     position: np.ndarray
     velocity: np.ndarray
@@ -49,6 +72,7 @@ class Reference:
 
     @staticmethod
     def hold(position: np.ndarray, yaw: np.ndarray | float = 0.0) -> Reference:
+        """Hold ``position`` ``(3,)`` or ``(N, 3)`` at heading ``yaw``: every derivative zero."""
         p = np.atleast_2d(np.asarray(position, float))
         n = p.shape[0]
         z = np.zeros((n, 3))
@@ -58,7 +82,15 @@ class Reference:
 
 @dataclass
 class Command:
-    """Collective thrust ``(N,)`` in N and body torque ``(N, 3)`` in N m."""
+    """A controller's output for N vehicles: collective thrust and body torque.
+
+    Parameters
+    ----------
+    thrust : ndarray, shape (N,)
+        Collective thrust (N) along body z.
+    torque : ndarray, shape (N, 3)
+        Body torque (N m).
+    """
 
     thrust: np.ndarray
     torque: np.ndarray
@@ -66,7 +98,17 @@ class Command:
 
 @dataclass(frozen=True)
 class VehicleModel:
-    """The controller's (nominal) model: mass and inertia, possibly wrong."""
+    """The controller's (nominal) model: mass and inertia, possibly wrong.
+
+    Parameters
+    ----------
+    mass : float
+        Mass (kg).
+    inertia : ndarray, shape (3, 3)
+        Inertia about the centre of mass (kg m²), body frame.
+    gravity : float
+        Gravitational acceleration (m/s²).
+    """
 
     mass: float
     inertia: np.ndarray
@@ -74,6 +116,7 @@ class VehicleModel:
 
     @staticmethod
     def of(airframe: Airframe, mass: float | None = None, inertia: np.ndarray | None = None) -> VehicleModel:
+        """The model of ``airframe``, with ``mass`` and ``inertia`` in place of its own where given."""
         return VehicleModel(
             mass=float(airframe.mass if mass is None else mass),
             inertia=np.asarray(airframe.inertia if inertia is None else inertia, float),
@@ -90,7 +133,29 @@ def positive_gain(name: str, value: np.ndarray | float, size: int = 3) -> np.nda
 
 @dataclass
 class Controller(ABC):
-    """Base class: a controller for N vehicles that runs at ``rate_hz``."""
+    """Base class: a controller for N vehicles that runs at ``rate_hz``.
+
+    Subclasses are dataclasses that add their gains as fields, implement :meth:`update` and register
+    themselves with :func:`~rotorswarm.control.registry.register_controller`.
+
+    Parameters
+    ----------
+    model : VehicleModel
+        What the controller believes of the vehicle (nominal mass and inertia).
+    n : int
+        The number of vehicles N, all controlled in one batch.
+    rate_hz : float
+        The control rate (Hz); the simulation calls :meth:`update` at this rate.
+
+    Attributes
+    ----------
+    telemetry : dict of str to ndarray
+        Internal signals (each with a leading vehicle axis) that the simulation logs as ``ctrl_<key>``.
+    nonfinite_count : int
+        How many non-finite commands :meth:`safe_update` replaced.
+    name : str
+        The name the controller is registered under (a class variable).
+    """
 
     model: VehicleModel
     n: int = 1

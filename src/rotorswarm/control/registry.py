@@ -34,7 +34,11 @@ class ControllerEntry:
 
 
 class _Registry(Mapping[str, type]):
-    """Name → controller class, read-only except through :func:`register_controller`."""
+    """Name → controller class, read-only except through :func:`register_controller`.
+
+    ``CONTROLLERS`` is the one instance: ``CONTROLLERS["geotrack"]`` is the class, ``list(CONTROLLERS)``
+    the names in registration order.
+    """
 
     def __init__(self) -> None:
         self._entries: dict[str, ControllerEntry] = {}
@@ -49,11 +53,13 @@ class _Registry(Mapping[str, type]):
         return len(self._entries)
 
     def entry(self, name: str) -> ControllerEntry:
+        """The registered entry (name, class, description) of ``name``; unknown names are refused."""
         if name not in self._entries:
             raise ConfigError("controller", f"unknown controller {name!r}; available: {', '.join(sorted(self))}")
         return self._entries[name]
 
     def add(self, entry: ControllerEntry) -> None:
+        """Register ``entry``; a name that is taken is refused (use :func:`register_controller`)."""
         if entry.name in self._entries:
             raise ConfigError(
                 "controller",
@@ -73,6 +79,18 @@ def register_controller(name: str, description: str) -> Callable[[C], C]:
     """Class decorator: register a :class:`~rotorswarm.control.base.Controller` dataclass under ``name``.
 
     A name that is taken already is refused with a :class:`~rotorswarm.errors.ConfigError`.
+
+    Parameters
+    ----------
+    name : str
+        The controller's name in scenarios (``controller = "name"``) and on the command line.
+    description : str
+        One line for ``rotorswarm list``.
+
+    Returns
+    -------
+    callable
+        The decorator; it returns the class unchanged, with ``cls.name`` set to ``name``.
     """
     if not isinstance(name, str) or not name or not name.strip() == name:
         raise ConfigError("controller", f"a controller's name must be a non-empty word, got {name!r}")
@@ -101,7 +119,25 @@ def controller_parameters(name: str) -> set[str]:
 
 
 def make_controller(name: str, model: Any, n: int = 1, params: dict[str, Any] | None = None, rate_hz: float = 100.0):
-    """Instantiate a registered controller by name; unknown names and parameters are refused."""
+    """Instantiate a registered controller by name; unknown names and parameters are refused.
+
+    Parameters
+    ----------
+    name : str
+        A registered controller's name (``CONTROLLERS``).
+    model : VehicleModel
+        The controller's nominal model of the vehicle.
+    n : int
+        The number of vehicles.
+    params : dict, optional
+        Values for the controller's own fields (its gains), as in a scenario's ``controller_params``.
+    rate_hz : float
+        The control rate (Hz).
+
+    Returns
+    -------
+    Controller
+    """
     cls = CONTROLLERS.entry(name).cls
     params = dict(params or {})
     allowed = controller_parameters(name)

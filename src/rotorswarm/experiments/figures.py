@@ -1,4 +1,8 @@
-"""Figures of the reproductions, after the thesis's Figs 3.5–3.14 (PNG, matplotlib Agg)."""
+"""Figures of the reproductions, after the thesis's Figs 3.5–3.14, 4.3, 4.5 and 5.8–5.16 (matplotlib Agg).
+
+Each public function takes ``formats`` (some of png, pdf, svg; PNG at
+:data:`rotorswarm.sim.plots.DPI`); the file names given are the PNG's, the other formats take the same
+stem. 3D views have equal axes (:func:`rotorswarm.sim.plots.equal_axes_3d`)."""
 
 from __future__ import annotations
 
@@ -10,18 +14,25 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from rotorswarm.sim.plots import (
+    draw_obstacles_3d,
+    draw_shape_3d,
+    equal_axes_3d,
+    finish_top_view,
+    obstacle_points,
+    save_figure,
+)
+
 COLORS = {"robor+": "C3", "robor": "C0", "geotrack": "C2"}
 LABELS = {"robor+": "RobOR+", "robor": "RobOR", "geotrack": "GeoTrack"}
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+def _save(fig, path: Path, formats: tuple[str, ...] = ("png",)) -> Path:
+    """Write ``fig`` in every format; returns the path of the first."""
+    return save_figure(fig, path, formats)[0]
 
 
-def _axes_response(results, trial: int, path: Path, title: str) -> Path:
+def _axes_response(results, trial: int, path: Path, title: str, formats=("png",)) -> Path:
     fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     for f, _info, log in results:
         if f.trial != trial:
@@ -38,10 +49,12 @@ def _axes_response(results, trial: int, path: Path, title: str) -> Path:
     axs[0].legend(ncol=4, fontsize=8, loc="upper right")
     axs[-1].set_xlabel("time [s]")
     fig.suptitle(title)
-    return _save(fig, path)
+    return _save(fig, path, formats)
 
 
-def _boxes(rm: dict[str, list[float]], path: Path, title: str, thesis: dict[str, float] | None = None) -> Path:
+def _boxes(
+    rm: dict[str, list[float]], path: Path, title: str, thesis: dict[str, float] | None = None, formats=("png",)
+) -> Path:
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     names = list(rm)
     ax.boxplot([rm[c] for c in names], tick_labels=[LABELS[c] for c in names])
@@ -58,16 +71,18 @@ def _boxes(rm: dict[str, list[float]], path: Path, title: str, thesis: dict[str,
     ax.grid(alpha=0.3, axis="y")
     if thesis:
         ax.legend()
-    return _save(fig, path)
+    return _save(fig, path, formats)
 
 
-def waypoint_figures(results, rm, trials, out: Path) -> None:
+def waypoint_figures(results, rm, trials, out: Path, formats: tuple[str, ...] = ("png",)) -> None:
     from rotorswarm.experiments.thesis import THESIS
 
     first, last = min(f.trial for f, _, _ in results), max(f.trial for f, _, _ in results)
-    _axes_response(results, first, out / "fig3_8_first_trial.png", f"waypoints, trial {first + 1} (full battery)")
-    _axes_response(results, last, out / "fig3_9_last_trial.png", f"waypoints, trial {last + 1} (battery low)")
-    _boxes(rm, out / "fig3_10_rmse_boxes.png", "waypoint RMSE per trial", THESIS["waypoint"]["rmse_cm"])
+    _axes_response(
+        results, first, out / "fig3_8_first_trial.png", f"waypoints, trial {first + 1} (full battery)", formats
+    )
+    _axes_response(results, last, out / "fig3_9_last_trial.png", f"waypoints, trial {last + 1} (battery low)", formats)
+    _boxes(rm, out / "fig3_10_rmse_boxes.png", "waypoint RMSE per trial", THESIS["waypoint"]["rmse_cm"], formats)
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for c, v in rm.items():
         ax.plot(trials, v, "o-", color=COLORS[c], label=LABELS[c])
@@ -75,29 +90,32 @@ def waypoint_figures(results, rm, trials, out: Path) -> None:
     ax.set_ylabel("RMSE [cm]")
     ax.grid(alpha=0.3)
     ax.legend()
-    _save(fig, out / "rmse_by_trial.png")
+    _save(fig, out / "rmse_by_trial.png", formats)
 
 
-def eight_figures(results, rm, out: Path, suffix: str = "") -> None:
+def eight_figures(results, rm, out: Path, suffix: str = "", formats: tuple[str, ...] = ("png",)) -> None:
     from rotorswarm.experiments.thesis import THESIS
 
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
     done = set()
+    pts = []
     for f, _info, log in results:
         if f.controller in done:
             continue
         done.add(f.controller)
         p = log["position"][:, 0]
         ax.plot(p[:, 0], p[:, 1], p[:, 2], color=COLORS[f.controller], lw=1, label=LABELS[f.controller])
+        pts.append(p)
     tp = results[0][2]["target_position"][:, 0]
     ax.plot(tp[:, 0], tp[:, 1], tp[:, 2], "k:", lw=1.5, label="path (3.62)")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_zlabel("z [m]")
+    ax.set_zlabel("z [m]", labelpad=8)
+    equal_axes_3d(ax, [*pts, tp])
     ax.legend()
     ax.set_title(f"tilted eight, V = {results[0][0].speed:g} m/s")
-    _save(fig, out / f"fig3_11_eight_3d{suffix}.png")
+    _save(fig, out / f"fig3_11_eight_3d{suffix}.png", formats)
     fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     done = set()
     for f, _info, log in results:
@@ -113,16 +131,17 @@ def eight_figures(results, rm, out: Path, suffix: str = "") -> None:
         axs[k].grid(alpha=0.3)
     axs[0].legend(ncol=3, fontsize=8)
     axs[-1].set_xlabel("time [s]")
-    _save(fig, out / f"fig3_12_eight_errors{suffix}.png")
+    _save(fig, out / f"fig3_12_eight_errors{suffix}.png", formats)
     _boxes(
         rm,
         out / f"fig3_13_rmse_boxes{suffix}.png",
         "eight RMSE per trial",
         THESIS["eight"]["rmse_cm"] if not suffix else None,
+        formats,
     )
 
 
-def gust_figures(results, rm, out: Path) -> None:
+def gust_figures(results, rm, out: Path, formats: tuple[str, ...] = ("png",)) -> None:
     worst = int(np.argmax(rm))
     fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     for idx, color, label in (
@@ -142,10 +161,10 @@ def gust_figures(results, rm, out: Path) -> None:
     axs[0].legend(fontsize=8)
     axs[-1].set_xlabel("time [s] (grey: fans on)")
     fig.suptitle("RobOR+ hovering in gusts")
-    _save(fig, out / "fig3_14_gust_errors.png")
+    _save(fig, out / "fig3_14_gust_errors.png", formats)
 
 
-def observer_figures(la, bF0, bT0, lb, trF, trT, out: Path) -> None:
+def observer_figures(la, bF0, bT0, lb, trF, trT, out: Path, formats: tuple[str, ...] = ("png",)) -> None:
     t = la["t"]
     fig, axs = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
     est = la["ctrl_force_estimate"][:, 0] - bF0
@@ -164,7 +183,7 @@ def observer_figures(la, bF0, bT0, lb, trF, trT, out: Path) -> None:
     axs[1].legend(fontsize=8, ncol=3)
     for a in axs:
         a.grid(alpha=0.3)
-    _save(fig, out / "fig3_5_to_3_7_observer.png")
+    _save(fig, out / "fig3_5_to_3_7_observer.png", formats)
     fig, axs = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
     for k, c in enumerate(("C3", "C2", "C0")):
         axs[0].plot(lb["t"], lb["ctrl_force_estimate"][:, 0, k], color=c, lw=1)
@@ -177,10 +196,10 @@ def observer_figures(la, bF0, bT0, lb, trF, trT, out: Path) -> None:
     axs[1].set_xlabel("time [s]")
     for a in axs:
         a.grid(alpha=0.3)
-    _save(fig, out / "observer_vs_truth.png")
+    _save(fig, out / "observer_vs_truth.png", formats)
 
 
-def square_figure(results, out: Path) -> Path:
+def square_figure(results, out: Path, formats: tuple[str, ...] = ("png",)) -> Path:
     """Like Fig. 4.3: per-axis response of the three MPC variants on the square (first trial)."""
     colors = {"robust-mpc": "C3", "tube-mpc": "C0", "mpc": "C9"}
     labels = {"robust-mpc": "robust MPC", "tube-mpc": "tube MPC", "mpc": "nominal MPC"}
@@ -202,7 +221,7 @@ def square_figure(results, out: Path) -> Path:
     axs[0].legend(ncol=3, fontsize=8)
     axs[-1].set_xlabel("time [s]")
     fig.suptitle("square waypoints, nominal mass 1.4 kg (plant 1.605 kg)")
-    return _save(fig, out / "fig4_3_square.png")
+    return _save(fig, out / "fig4_3_square.png", formats)
 
 
 def _draw_boxes_top(ax, obstacles) -> None:
@@ -219,82 +238,87 @@ def _draw_boxes_top(ax, obstacles) -> None:
         ax.text(b.center[0], b.center[1], f"{b.height:.1f} m", ha="center", va="center", fontsize=7)
 
 
-def _draw_boxes_3d(ax, obstacles) -> None:
-    for b in obstacles.boxes:
-        lo, hi = b.lo, b.hi
-        xs = [lo[0], hi[0], hi[0], lo[0], lo[0]]
-        ys = [lo[1], lo[1], hi[1], hi[1], lo[1]]
-        for z in (0.0, hi[2]):
-            ax.plot(xs, ys, [z] * 5, color="C0", lw=0.8)
-        for x, y in zip(xs[:4], ys[:4], strict=True):
-            ax.plot([x, x], [y, y], [0, hi[2]], color="C0", lw=0.8)
+def _square_limits(ax, pts: list[np.ndarray], margin: float = 0.3, least: float = 6.4) -> None:
+    """x and y limits of one span around every point (x, y, …), at least ``least`` metres wide."""
+    xy = np.concatenate([np.asarray(p, float).reshape(-1, np.shape(p)[-1])[:, :2] for p in pts])
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    lo, hi = xy.min(axis=0) - margin, xy.max(axis=0) + margin
+    span = max(float((hi - lo).max()), least)
+    mid = (lo + hi) / 2
+    ax.set_xlim(mid[0] - span / 2, mid[0] + span / 2)
+    ax.set_ylim(mid[1] - span / 2, mid[1] + span / 2)
 
 
-def obstacle_figures(results, names, out: Path) -> None:
+def _obstacles_of(f):
+    return f.obstacles if not callable(f.obstacles) or hasattr(f.obstacles, "boxes") else f.obstacles(0.0)
+
+
+def obstacle_figures(results, names, out: Path, formats: tuple[str, ...] = ("png",)) -> None:
     """Like Fig. 4.5: top view and 3D path for every obstacle scenario, boxes drawn."""
-    fig, axs = plt.subplots(1, len(results), figsize=(4.2 * len(results), 4.2))
+    import textwrap
+
+    fig, axs = plt.subplots(1, len(results), figsize=(4.4 * len(results), 5.0))
     for ax, name, (f, info, log) in zip(np.atleast_1d(axs), names, results, strict=True):
-        obstacles = f.obstacles if not callable(f.obstacles) or hasattr(f.obstacles, "boxes") else f.obstacles(0.0)
+        obstacles = _obstacles_of(f)
         _draw_boxes_top(ax, obstacles)
         p = log["position"][:, 0]
-        ax.plot(p[:, 0], p[:, 1], "C3", lw=1.3)
-        ax.plot(*f.start[:2], "go")
-        ax.plot(*f.goal[:2], "ko", mfc="none", ms=10)
+        ax.plot(p[:, 0], p[:, 1], "C3", lw=1.3, label="flown")
+        ax.plot(*f.start[:2], "go", label="start")
+        ax.plot(*f.goal[:2], "ko", mfc="none", ms=10, label="goal")
         ax.set_aspect("equal")
-        ax.set_xlim(-3.2, 3.2)
-        ax.set_ylim(-3.2, 3.2)
+        _square_limits(ax, [p, np.asarray(f.start), np.asarray(f.goal), *obstacle_points(obstacles)])
         ax.grid(alpha=0.3)
-        ax.set_title(f"scenario {name}: {info.get('decision_summary', '')}", fontsize=9)
-        ax.set_xlabel("x [m]")
-    np.atleast_1d(axs)[0].set_ylabel("y [m]")
-    _save(fig, out / "fig4_5_top.png")
-    for name, (f, _info, log) in zip(names, results, strict=True):
-        fig = plt.figure(figsize=(6.5, 5.5))
-        ax = fig.add_subplot(projection="3d")
-        obstacles = f.obstacles if hasattr(f.obstacles, "boxes") else f.obstacles(0.0)
-        _draw_boxes_3d(ax, obstacles)
-        p = log["position"][:, 0]
-        ax.plot(p[:, 0], p[:, 1], p[:, 2], "C3", lw=1.3)
-        ax.scatter(*f.goal, color="k", s=30)
+        title = f"scenario {name}: {info.get('decision_summary', '')}".strip().rstrip(":")
+        ax.set_title(textwrap.fill(title, 40), fontsize=9)
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
-        ax.set_zlabel("z [m]")
+    np.atleast_1d(axs)[0].legend(fontsize=7, loc="lower left")
+    _save(fig, out / "fig4_5_top.png", formats)
+    for name, (f, _info, log) in zip(names, results, strict=True):
+        fig = plt.figure(figsize=(7, 6))
+        ax = fig.add_subplot(projection="3d")
+        obstacles = _obstacles_of(f)
+        draw_obstacles_3d(ax, obstacles)
+        p = log["position"][:, 0]
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], "C3", lw=1.3, label="flown")
+        ax.scatter(*f.start, color="g", s=25, label="start")
+        ax.scatter(*f.goal, color="k", s=30, label="goal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_zlabel("z [m]", labelpad=8)
+        equal_axes_3d(ax, [p, np.asarray(f.start), np.asarray(f.goal), *obstacle_points(obstacles)])
+        ax.legend(fontsize=8, loc="upper left")
         ax.set_title(f"scenario {name}")
-        _save(fig, out / f"fig4_5_scenario_{name}_3d.png")
+        _save(fig, out / f"fig4_5_scenario_{name}_3d.png", formats)
 
 
-def formation_figures(runs, out: Path) -> None:
+def formation_figures(runs, out: Path, formats: tuple[str, ...] = ("png",)) -> None:
     """Top views (Figs 5.8–5.16: shape, start, end, trails) and a 3D view for 3D shapes."""
     from rotorswarm.formation.shapes import MovingShape, Sphere
 
     for case, res in runs:
         P = res.log["position"]
         t_end = float(res.log["t"][-1])
-        shape = case.shape.at(t_end) if isinstance(case.shape, MovingShape) else case.shape
-        base = shape.shape if isinstance(shape, MovingShape) else shape
-        fig = plt.figure(figsize=(5.5, 5))
+        base = case.shape.shape if isinstance(case.shape, MovingShape) else case.shape
         three_d = isinstance(base, Sphere)
+        fig = plt.figure(figsize=(6.5, 6) if three_d else (6, 5.5))
         ax = fig.add_subplot(projection="3d") if three_d else fig.add_subplot()
         if three_d:
-            u, v = np.mgrid[0 : 2 * np.pi : 30j, 0 : np.pi : 15j]
-            c = shape.center(t_end) if isinstance(shape, MovingShape) else base.center
-            r = (shape.scale(t_end) if isinstance(shape, MovingShape) else 1.0) * base.radius
-            ax.plot_wireframe(
-                c[0] + r * np.cos(u) * np.sin(v),
-                c[1] + r * np.sin(u) * np.sin(v),
-                c[2] + r * np.cos(v),
-                color="0.8",
-                lw=0.5,
-            )
+            pts = draw_shape_3d(ax, case.shape, t_end)
             for i in range(P.shape[1]):
                 ax.plot(P[:, i, 0], P[:, i, 1], P[:, i, 2], lw=1, color=f"C{i % 10}")
-                ax.scatter(*P[-1, i], s=25, color=f"C{i % 10}")
+                ax.scatter(*P[0, i], s=20, facecolors="none", edgecolors="0.4", label="start" if i == 0 else None)
+                ax.scatter(*P[-1, i], s=25, color=f"C{i % 10}", label="end" if i == 0 else None)
+            ax.set_xlabel("x [m]")
+            ax.set_ylabel("y [m]")
+            ax.set_zlabel("z [m]", labelpad=8)
+            equal_axes_3d(ax, [*pts, P])
+            ax.legend(loc="upper left", fontsize=8)
         else:
-            curve = shape.retract(
-                base.point_at(np.linspace(0, base.length, 400))
-                if not isinstance(shape, MovingShape)
-                else shape._to_world(base.point_at(np.linspace(0, base.length, 400)), t_end)
-            )
+            from rotorswarm.sim.plots import shape_outline
+
+            outline = shape_outline(case.shape, t_end)
+            curve = outline[1] if outline is not None and outline[0] == "curve" else np.zeros((0, 3))
             ax.plot(curve[:, 0], curve[:, 1], "k:", lw=1.2, label="shape at the end")
             obstacles = case.extra.get("obstacles")
             for k, cyl in enumerate(getattr(obstacles, "cylinders", ()) or ()):
@@ -303,12 +327,8 @@ def formation_figures(runs, out: Path) -> None:
                 ax.plot(P[:, i, 0], P[:, i, 1], lw=1, color=f"C{i % 10}")
                 ax.plot(*P[0, i, :2], "o", mfc="none", color="0.4", label="start" if i == 0 else None)
                 ax.plot(*P[-1, i, :2], "o", color=f"C{i % 10}", label="end" if i == 0 else None)
-            ax.set_aspect("equal")
-            ax.grid(alpha=0.3)
-            ax.set_xlabel("x [m]")
-            ax.set_ylabel("y [m]")
-            ax.legend(loc="best", fontsize=8)
+            finish_top_view(ax, 0.06)
         iu = np.triu_indices(P.shape[1], 1)
         sep = float(np.linalg.norm(P[:, :, None] - P[:, None], axis=3)[:, iu[0], iu[1]].min())
         ax.set_title(f"{case.name}: minimum separation {sep:.2f} m")
-        _save(fig, out / f"formation_{case.name}.png")
+        _save(fig, out / f"formation_{case.name}.png", formats)

@@ -90,18 +90,22 @@ def run(out: Path, quick: bool = False, jobs: int | None = None, progress=None) 
 
 
 def rows(m: dict[str, Any]) -> list[Row]:
+    """One row per quantity of each case, one value per cell, each with its unit."""
+
+    def num(v, fmt: str, unit: str, scale: float = 1.0) -> str:
+        return "—" if v is None else f"{scale * v:{fmt}} {unit}"
+
     out: list[Row] = []
     for k, v in m["cases"].items():
-        spread = "—" if v["arrival_spread_s"] is None else f"{v['arrival_spread_s']:.1f} s"
-        out.append(
-            (
-                f"5.4 {k}",
-                "converged; time; shape error; balance; min separation; arrival spread",
-                f"{v['converged']}; {v['time_s']} s; {100 * v['shape_error_m']:.1f} cm; "
-                f"{100 * v['balance_error']:.1f} %; {v['min_separation_m']:.2f} m; {spread}",
-                THESIS["formations"]["outcome"],
-            )
-        )
+        exp = f"5.4 {k}"
+        out += [
+            (exp, "converged", "yes" if v["converged"] else "no", THESIS["formations"]["outcome"]),
+            (exp, "converged at", num(v["time_s"], ".1f", "s"), "—"),
+            (exp, "shape error", num(v["shape_error_m"], ".1f", "cm", 100.0), "—"),
+            (exp, "balance error", num(v["balance_error"], ".1f", "%", 100.0), "—"),
+            (exp, "min separation", num(v["min_separation_m"], ".2f", "m"), "—"),
+            (exp, "arrival spread", num(v["arrival_spread_s"], ".1f", "s"), "—"),
+        ]
     return out
 
 

@@ -22,7 +22,24 @@ Progress = Callable[[int, int], None]  # (trials done, trials in all)
 
 @dataclass(frozen=True)
 class Experiment:
-    """A reproduction of one of the thesis's experiments."""
+    """A reproduction of one of the thesis's experiments.
+
+    Parameters
+    ----------
+    name : str
+        The name ``rotorswarm reproduce NAME`` takes.
+    section : str
+        The thesis's section, e.g. ``"3.6.2"``: experiments are listed and grouped in this order.
+    title : str
+        One line for ``--help`` and the summary.
+    run : callable
+        ``run(out, quick=..., jobs=..., progress=...) -> metrics``: flies the trials and writes
+        ``metrics.json`` and the figures to ``out``.
+    rows : callable
+        ``rows(metrics) -> [(experiment, quantity, rotorswarm, thesis), ...]``: the summary table's rows.
+    group : str, optional
+        A group (e.g. ``"chapter3"``) that runs this experiment with others.
+    """
 
     name: str
     section: str  # the thesis's section, e.g. "3.6.2": experiments are listed and grouped in this order
@@ -36,7 +53,18 @@ EXPERIMENTS: dict[str, Experiment] = {}
 
 
 def register_experiment(exp: Experiment) -> Experiment:
-    """Register ``exp``; a name that is taken (by an experiment or a group) is refused."""
+    """Register ``exp``; a name that is taken (by an experiment or a group) is refused.
+
+    Parameters
+    ----------
+    exp : Experiment
+        The experiment.
+
+    Returns
+    -------
+    Experiment
+        ``exp``.
+    """
     if exp.name in EXPERIMENTS or exp.name in groups():
         raise ConfigError("experiment", f"an experiment named {exp.name!r} is registered already")
     EXPERIMENTS[exp.name] = exp
@@ -94,6 +122,24 @@ def reproduce(
 
     ``progress(experiment)`` may return a ``(done, total)`` callback for that experiment's trials. A group
     writes each experiment to ``out/<experiment>``, then ``out/summary.md`` and ``out/metrics.json``.
+
+    Parameters
+    ----------
+    name : str
+        An experiment or a group (``rotorswarm reproduce --help`` lists them).
+    out : Path
+        The results folder.
+    quick : bool
+        Fewer or shorter trials (a smoke test, not the thesis's numbers).
+    jobs : int, optional
+        Worker processes for the trials (None: the experiment's default).
+    progress : callable, optional
+        See above.
+
+    Returns
+    -------
+    dict
+        Experiment name → its metrics.
     """
     from rotorswarm.sim.results import write_json
 

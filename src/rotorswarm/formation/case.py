@@ -26,6 +26,31 @@ class FormationCase:
 
     ``extra`` holds further :class:`~rotorswarm.formation.stack.FormationController` parameters
     (``min_separation``, ``limits``, ``obstacles``, ``schedule``, …).
+
+    Parameters
+    ----------
+    name : str
+        The case's name (for files and tables).
+    shape : Shape
+        The target shape (:func:`~rotorswarm.formation.specs.shape_from_spec` builds one from a spec).
+    start : ndarray, shape (N, 3)
+        The vehicles' start positions (m); N ≥ 2.
+    duration : float
+        How long the case is flown (s).
+    altitude : float or None
+        The height (m) a 2D shape is flown at; None for a 3D shape.
+    airframe : str
+        A built-in airframe's name (or a path to an airframe file) for every vehicle.
+    realistic : bool
+        Motion capture and IMU with noise and latency (True) or the perfect state (False).
+    nominal_mass_scale : float
+        What each vehicle's software believes of its mass, as a fraction of the true mass.
+    seed : int
+        Seeds the vehicles' spread and the sensors' noise.
+    rate_hz : float
+        The attitude loop's and observer's rate (Hz); the balancing law and its MPC run at 50 Hz.
+    extra : dict
+        Further formation-stack parameters (see above).
     """
 
     name: str

@@ -67,7 +67,28 @@ def balance(shape: Shape, t: float, x: np.ndarray, neighbours: np.ndarray | None
 def formation_errors(
     shape: Shape, t: float, x: np.ndarray, altitude: float | None, neighbours: np.ndarray | None = None
 ) -> tuple[float, float]:
-    """(shape error in m, balance error) of positions ``x`` ``(N, 3)`` against ``shape`` at ``t``."""
+    """(shape error in m, balance error) of positions ``x`` ``(N, 3)`` against ``shape`` at ``t``.
+
+    Parameters
+    ----------
+    shape : Shape
+        The target shape (a moving one is evaluated at ``t``).
+    t : float
+        The time (s).
+    x : ndarray, shape (N, 3)
+        The agents' positions (m).
+    altitude : float or None
+        The height (m) a 2D shape is flown at; None for a 3D shape.
+    neighbours : ndarray, shape (N, 2), optional
+        A closed curve's cycle graph; by default the agents' order along the curve.
+
+    Returns
+    -------
+    shape_error : float
+        The largest distance of an agent from the shape (m); NaN for fewer than 2 agents.
+    balance_error : float
+        See the module docstring; NaN for fewer than 2 agents.
+    """
     x = np.asarray(x, float)
     if len(x) < 2:
         return float("nan"), float("nan")
@@ -119,6 +140,35 @@ def formation_metrics(
     largest values; the balance as its trailing mean, with the instantaneous peak beside it), the minimum
     separation, each agent's arrival time on the shape and their spread, and the clearance from
     ``obstacles`` (an :class:`~rotorswarm.control.obstacles.ObstacleMap`) if given.
+
+    Parameters
+    ----------
+    t : ndarray, shape (T,)
+        Sample times (s), increasing.
+    P : ndarray, shape (T, N, 3)
+        The agents' positions (m) at those times.
+    shape : Shape
+        The target shape.
+    altitude : float or None
+        The height (m) a 2D shape is flown at; None for a 3D shape.
+    neighbours : ndarray, shape (N, 2), optional
+        A closed curve's cycle graph; by default the agents' order at the first sample.
+    obstacles : ObstacleMap, optional
+        Obstacles whose clearance is reported.
+    shape_tol : float
+        Converged: shape error below this (m).
+    balance_tol : float
+        Converged: balance error below this.
+    window_s : float
+        The trailing window (s) the balance error is averaged over.
+    final_s : float
+        The final stretch (s) over which the errors are reported.
+
+    Returns
+    -------
+    dict
+        ``converged``, ``time_s``, ``shape_error_m``, ``balance_error``, ``balance_error_peak``,
+        ``min_separation_m``, ``arrival_times_s``, ``arrival_spread_s``, ``min_obstacle_clearance_m``.
     """
     t = np.asarray(t, float)
     P = np.asarray(P, float)

@@ -36,7 +36,17 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 class Shape(ABC):
-    """A target shape M. ``dim`` is 2 or 3; points outside M's plane are retracted in 3D."""
+    """A target shape M. ``dim`` is 2 or 3; points outside M's plane are retracted in 3D.
+
+    A new kind of shape subclasses this with :meth:`retract`, :meth:`geodesic` and :meth:`capacity`
+    (the balancing law (5.4) needs nothing else) and is made available to specifications by a
+    :class:`~rotorswarm.formation.specs.ShapeType`.
+
+    Attributes
+    ----------
+    dim : int
+        2 for a planar shape (a closed curve), 3 for a surface.
+    """
 
     dim: int = 3
 
@@ -55,7 +65,19 @@ class Shape(ABC):
 
 @dataclass
 class ClosedCurve(Shape):
-    """A closed curve through ``points`` (M × 2 or M × 3, not repeating the first point at the end)."""
+    """A closed curve through ``points`` (M × 2 or M × 3, not repeating the first point at the end).
+
+    Parameters
+    ----------
+    points : ndarray, shape (M, 2) or (M, 3)
+        At least 3 points, not collinear; 2D points lie at z = 0. A repeated first point at the end is
+        dropped. After construction ``points`` is ``(M, 3)``.
+
+    Attributes
+    ----------
+    length : float
+        The curve's length L (m).
+    """
 
     points: np.ndarray
     _seg: np.ndarray = field(init=False, repr=False)
@@ -99,11 +121,13 @@ class ClosedCurve(Shape):
             self._block_r[b] = np.linalg.norm(v - c, axis=1).max()
 
     def point_at(self, s: np.ndarray) -> np.ndarray:
+        """The points ``(..., 3)`` at arc lengths ``s`` (m, taken modulo the length)."""
         s = np.mod(np.asarray(s, float), self.length)
         k = np.clip(np.searchsorted(self._s0, s, side="right") - 1, 0, len(self._len) - 1)
         return self._p0[k] + self._tan[k] * (s - self._s0[k])[..., None]
 
     def tangent_at(self, s: np.ndarray) -> np.ndarray:
+        """The unit tangents ``(..., 3)`` at arc lengths ``s``, in the direction of increasing s."""
         s = np.mod(np.asarray(s, float), self.length)
         k = np.clip(np.searchsorted(self._s0, s, side="right") - 1, 0, len(self._len) - 1)
         return self._tan[k]
@@ -130,11 +154,13 @@ class ClosedCurve(Shape):
         return self.project(x)[0]
 
     def arc(self, x: np.ndarray) -> np.ndarray:
+        """The arc lengths ``(N,)`` of the closest points to ``x``."""
         return self.project(x)[1]
 
     def geodesic_from_arc(
         self, si: np.ndarray, sj: np.ndarray, tangent: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`geodesic` for agents at arc lengths ``si`` and ``sj`` (``tangent``: the tangents at ``si``)."""
         L = self.length
         fwd = np.mod(sj - si, L)
         d = np.minimum(fwd, L - fwd)
@@ -251,6 +277,19 @@ def polygon(vertices: np.ndarray, corner_radius: float | None = None, per_corner
     The balancing theory of 5.2 assumes a smooth shape ("a triangle with smoothed out corners"): at a
     sharp corner a whole wedge of positions retracts to one point and agents pile up there. By default
     corners are rounded with a radius of 10 % of the shortest edge; ``corner_radius=0`` keeps them sharp.
+
+    Parameters
+    ----------
+    vertices : ndarray, shape (K, 2) or (K, 3)
+        At least 3 vertices of a convex polygon (m).
+    corner_radius : float, optional
+        Radius of the rounded corners (m); None for 10 % of the shortest edge, 0 for sharp corners.
+    per_corner : int
+        Points per rounded corner.
+
+    Returns
+    -------
+    ClosedCurve
     """
     v = np.asarray(vertices, float)
     if v.ndim != 2 or v.shape[1] not in (2, 3) or len(v) < 3:
@@ -288,6 +327,16 @@ SMOOTH_SIN = 0.2  # sin θ below which a sphere's geodesic direction is faded ou
 
 @dataclass
 class Sphere(Shape):
+    """A sphere: agents spread over its surface on the complete graph (thesis 5.2).
+
+    Parameters
+    ----------
+    center : ndarray, shape (3,)
+        Centre (m).
+    radius : float
+        Radius R (m), > 0.
+    """
+
     center: np.ndarray
     radius: float
 
@@ -322,7 +371,23 @@ class Sphere(Shape):
 
 @dataclass
 class MovingShape(Shape):
-    """``shape`` placed at ``center(t)``, scaled by ``scale(t)`` and rotated by ``rotation(t)`` (3×3)."""
+    """``shape`` placed at ``center(t)``, scaled by ``scale(t)`` and rotated by ``rotation(t)`` (3×3).
+
+    Call :meth:`at` with the time before using it as a shape.
+
+    Parameters
+    ----------
+    shape : Shape
+        The shape about the origin, at scale 1.
+    center : callable
+        ``center(t) -> (3,)``: where the shape's origin is at time t (m).
+    scale : callable
+        ``scale(t) -> float``: its size factor at t.
+    rotation : callable
+        ``rotation(t) -> (3, 3)``: its rotation at t.
+    t : float
+        The time the shape is evaluated at (set by :meth:`at`).
+    """
 
     shape: Shape
     center: Callable[[float], np.ndarray] = lambda t: np.zeros(3)
@@ -331,6 +396,7 @@ class MovingShape(Shape):
     t: float = 0.0
 
     def at(self, t: float) -> MovingShape:
+        """This shape, evaluated at time ``t`` from now on (returns itself)."""
         self.t = t
         return self
 

@@ -164,7 +164,18 @@ _REGISTRY: dict[str, ShapeType] = {}
 
 
 def register_shape(kind: ShapeType) -> ShapeType:
-    """Add a shape type; returns it. A name (or preset name) already taken is refused with ConfigError."""
+    """Add a shape type; returns it. A name (or preset name) already taken is refused with ConfigError.
+
+    Parameters
+    ----------
+    kind : ShapeType
+        The type, with a name (and presets) not yet registered.
+
+    Returns
+    -------
+    ShapeType
+        ``kind``.
+    """
     if not isinstance(kind, ShapeType):
         raise ConfigError("shape.type", f"must be registered as a ShapeType, got {type(kind).__name__}")
     if not isinstance(kind.name, str) or not kind.name:
@@ -207,6 +218,21 @@ def shape_from_spec(spec: Any, where: str = "shape", altitude: float | None = No
 
     2D shapes given by (x, y) points are placed at ``altitude`` (0 if None). A ``"motion"`` makes the
     shape a :class:`~rotorswarm.formation.shapes.MovingShape` (see the module docstring).
+
+    Parameters
+    ----------
+    spec : dict
+        The specification, e.g. ``{"type": "circle", "center": [0, 0], "radius": 1.5}``.
+    where : str
+        The field the specification came from, for errors (``"formation.shape"``).
+    altitude : float, optional
+        The height (m) of a 2D shape.
+
+    Returns
+    -------
+    shape : Shape
+    box : ndarray, shape (2, 3)
+        The bounding box (lower and upper corner); z is NaN for a 2D shape.
     """
     if not isinstance(spec, dict):
         raise ConfigError(where, f"must be an object with a 'type', got {type(spec).__name__}")

@@ -41,6 +41,30 @@ class SensingSpec:
 
     ``realistic=False`` gives the controller the true state (the perfect-state switch). The defaults are
     the ones every built-in flight uses (the thesis's lab: capture at 120 Hz with 8 ms latency).
+
+    Parameters
+    ----------
+    realistic : bool
+        Estimate the state from the sensors (True) or give the controller the true state (False).
+    mocap_hz : float
+        Motion-capture rate (Hz).
+    latency_s : float
+        Motion-capture latency (s).
+    position_noise_m : float
+        Motion-capture position noise, standard deviation (m).
+    attitude_noise_deg : float
+        Motion-capture attitude noise, standard deviation (deg).
+    imu_hz : float
+        IMU rate (Hz).
+    imu_noise : dict of str to float
+        IMU noise and bias fields (:class:`~rotorswarm.sensing.imu.IMU`) → value; the IMU's defaults
+        for the others.
+    velocity_cutoff_hz : float
+        Cut-off of the filtered-difference velocity (Hz).
+    attitude_k_p, attitude_k_i : float
+        Gains of the complementary filter on SO(3).
+    accel_cutoff_hz : float
+        Cut-off of the acceleration estimate's filter (Hz).
     """
 
     realistic: bool = False
@@ -93,6 +117,43 @@ class FlightSpec:
     ``(model, n, rate_hz) -> Controller``. ``disturbances`` is a :class:`Disturbances` or a function of the
     flight's random generator that makes one (for turbulence). ``mismatch`` gives the controller's nominal
     model and the plant's fixed imperfections; ``variation`` adds a random spread per vehicle.
+
+    Parameters
+    ----------
+    airframe : Airframe
+        Every vehicle's airframe.
+    controller : str or callable
+        A registered controller's name, or ``factory(model, n, rate_hz) -> Controller``.
+    reference : Trajectory
+        The reference (a :class:`~rotorswarm.trajectory.Planner` is re-planned online).
+    start : ndarray, shape (N, 3) or (3,)
+        Start positions (m); their number is the number of vehicles.
+    controller_params : dict
+        The controller's parameters, for a controller given by name.
+    velocity : ndarray, shape (N, 3) or (3,), optional
+        Initial velocity (m/s); default at rest.
+    attitude : ndarray, shape (3, 3) or (N, 3, 3), optional
+        Initial attitude; default level.
+    angular_velocity : ndarray, shape (N, 3) or (3,), optional
+        Initial body angular velocity (rad/s); default zero.
+    mismatch : ModelMismatch
+        The controller's nominal mass and inertia, the plant's centre-of-mass offset and rotor lean.
+    variation : PlantVariation, optional
+        A random spread of the plant per vehicle (replaces the mismatch's offset and lean).
+    disturbances : Disturbances or callable, optional
+        Wind, wrench and battery, or ``make(rng) -> Disturbances``; default none.
+    sensing : SensingSpec
+        The sensing chain (default: the perfect state).
+    seed : int
+        Seeds the flight's one random generator.
+    physics_hz : float
+        The plant's integration rate (Hz).
+    control_hz : float
+        The controller's rate (Hz), at most ``physics_hz``.
+    log_hz : float
+        The log rate (Hz).
+    clock : Clock, optional
+        The simulation's clock (default simulated time).
     """
 
     airframe: Airframe
@@ -115,6 +176,7 @@ class FlightSpec:
 
     @property
     def n(self) -> int:
+        """The number of vehicles."""
         return int(np.atleast_2d(self.start).shape[0])
 
 
@@ -125,7 +187,17 @@ def nominal_model(airframe: Airframe, mismatch: ModelMismatch) -> tuple[VehicleM
 
 
 def assemble(spec: FlightSpec) -> Simulation:
-    """Build the plant, disturbances, sensing, controller and allocator of ``spec`` into a simulation."""
+    """Build the plant, disturbances, sensing, controller and allocator of ``spec`` into a simulation.
+
+    Parameters
+    ----------
+    spec : FlightSpec
+        What to fly.
+
+    Returns
+    -------
+    Simulation
+    """
     if not spec.physics_hz > 0 or not spec.control_hz > 0:
         raise ConfigError("rates", "physics_hz and control_hz must be > 0")
     if spec.control_hz > spec.physics_hz:

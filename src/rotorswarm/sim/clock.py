@@ -25,16 +25,36 @@ class Clock(Protocol):
 
 
 class SimulatedClock:
-    """Simulation time, as fast as the computation goes (the default)."""
+    """Simulation time, as fast as the computation goes (the default).
+
+    Attributes
+    ----------
+    slips : int
+        Always 0: a simulated clock never falls behind.
+    """
 
     slips = 0
 
     def pace(self, t: float) -> None:
+        """Return at once: simulated time ``t`` may always begin."""
         return None
 
 
 class WallClock:
-    """Simulation time paced to the wall clock at ``speed`` × real time."""
+    """Simulation time paced to the wall clock at ``speed`` × real time.
+
+    Parameters
+    ----------
+    speed : float
+        Simulated seconds per wall-clock second (1 is real time).
+    max_lag_s : float
+        How far (wall-clock seconds) the computation may fall behind before the clock slips.
+
+    Attributes
+    ----------
+    slips : int
+        How many times the clock slipped.
+    """
 
     def __init__(self, speed: float = 1.0, max_lag_s: float = 0.25) -> None:
         if not (math.isfinite(speed) and speed > 0):
@@ -52,6 +72,7 @@ class WallClock:
         return self.wall0 + t / self.speed
 
     def pace(self, t: float) -> None:
+        """Sleep until simulation time ``t`` is due, or slip if the computation is too far behind."""
         lag = self.wall_at(t) - time.monotonic()
         if lag > 0:
             time.sleep(lag)

@@ -19,7 +19,19 @@ from rotorswarm.sim.scenario import Scenario, build_simulation
 
 @dataclass
 class Flown:
-    """A flown scenario: the run, its metrics and the files written (if any)."""
+    """A flown scenario: the run, its metrics and the files written (if any).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        What was flown.
+    result : SimResult
+        The run's log and statistics.
+    metrics : dict
+        The run's metrics (``metrics.json``): tracking errors, or a formation's.
+    paths : dict of str to Path
+        The files written, by kind.
+    """
 
     scenario: Scenario
     result: SimResult
@@ -28,6 +40,7 @@ class Flown:
 
     @property
     def interrupted(self) -> bool:
+        """Whether Ctrl-C (or SIGTERM) stopped the run early."""
         return bool(self.result.info["interrupted"])
 
 
@@ -47,26 +60,85 @@ def scenario_metrics(sc: Scenario, result: SimResult) -> dict[str, Any]:
     return m
 
 
+def scene(sc: Scenario) -> tuple[Any, Any, float | None]:
+    """What ``run.mcap`` and the plots draw besides the vehicles: the obstacles, a formation's shape and its
+    altitude."""
+    if sc.formation is not None:
+        return sc.obstacles, sc.formation.shape, sc.formation.altitude
+    return sc.obstacles, None, None
+
+
 def fly_scenario(
     sc: Scenario,
     out: Path | None = None,
     plots: bool = True,
     progress: Callable[[float], None] | None = None,
+    *,
+    overwrite: bool = False,
+    csv: bool = False,
+    mcap: bool = True,
+    formats: tuple[str, ...] = ("png",),
 ) -> Flown:
-    """Fly ``sc`` for its duration; with ``out``, write ``timeseries.csv``, ``metrics.json``,
-    ``scenario.json`` and the plots there. Ctrl-C stops the run and keeps what was logged."""
-    from rotorswarm.sim.results import write_results
+    """Fly ``sc`` for its duration; with ``out``, write the results folder there
+    (:func:`rotorswarm.sim.results.write_results`: ``timeseries.parquet``, ``run.mcap`` unless ``mcap`` is
+    False, ``timeseries.csv`` if ``csv``, ``metrics.json``, a self-contained ``scenario.json``, the plots in
+    ``formats``, ``COMPLETE``). A non-empty ``out`` is refused before flying unless ``overwrite``.
 
+    Ctrl-C (or SIGTERM turned into ``KeyboardInterrupt``) stops the run and keeps what was logged: the
+    folder is written, marked ``"interrupted": true``, and ``Flown.interrupted`` is True. Ctrl-C while the
+    results are written finishes the folder the same way and then raises ``KeyboardInterrupt``.
+
+    Parameters
+    ----------
+    sc : Scenario
+        The scenario (:func:`~rotorswarm.sim.scenario.load_scenario`).
+    out : Path, optional
+        The results folder; None writes nothing.
+    plots : bool
+        Write the plots too.
+    progress : callable, optional
+        ``progress(t)``: told the simulation time about every 0.1 s of wall time.
+    overwrite : bool
+        Write into a non-empty ``out``.
+    csv : bool
+        Also write ``timeseries.csv``.
+    mcap : bool
+        Write ``run.mcap``.
+    formats : tuple of str
+        The plots' file formats.
+
+    Returns
+    -------
+    Flown
+        The run, its metrics and the paths written.
+    """
+    from rotorswarm.sim.results import _plotter, check_out, scenario_table, write_results
+
+    if out is not None:
+        check_out(Path(out), overwrite)
+        if plots:
+            _plotter(formats)  # an unknown format is refused before flying, not after
     result = build_simulation(sc).run(sc.duration, progress=progress)
-    metrics = scenario_metrics(sc, result)
+    if len(result.t):
+        metrics = scenario_metrics(sc, result)
+    else:  # stopped before the first log sample: nothing to measure, but the folder still says so
+        metrics = {"scenario": sc.name, "controller": sc.controller, "interrupted": bool(result.info["interrupted"])}
     paths: dict[str, Path] = {}
     if out is not None:
+        obstacles, shape, altitude = scene(sc)
         paths = write_results(
             result,
             metrics,
-            sc.table | {"controller": sc.controller},
+            scenario_table(sc),
             Path(out),
             plots,
             title=f"{sc.name} — {sc.controller}",
+            overwrite=overwrite,
+            csv=csv,
+            mcap=mcap,
+            formats=formats,
+            obstacles=obstacles,
+            shape=shape,
+            altitude=altitude,
         )
     return Flown(sc, result, metrics, paths)

@@ -58,7 +58,22 @@ def formation_flight(case: FormationCase, clock: Clock | None = None, log_hz: fl
 
 
 def build_formation(case: FormationCase, clock: Clock | None = None, log_hz: float = 100.0) -> Simulation:
-    """The simulation of a formation case."""
+    """The simulation of a formation case: N vehicles, the formation stack on each, sensing and wind.
+
+    Parameters
+    ----------
+    case : FormationCase
+        What to fly.
+    clock : Clock, optional
+        The simulation's clock (default simulated time, as fast as it computes).
+    log_hz : float
+        The log rate (Hz).
+
+    Returns
+    -------
+    Simulation
+        Run it with ``sim.run(case.duration)``; :func:`formation_metrics` judges the result.
+    """
     return assemble(formation_flight(case, clock, log_hz))
 
 

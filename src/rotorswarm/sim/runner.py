@@ -33,12 +33,27 @@ from rotorswarm.vehicle.dynamics import Multirotors
 
 @dataclass
 class Disturbances:
+    """What acts on the vehicles from outside, updated at ``rate_hz`` and held in between.
+
+    Parameters
+    ----------
+    wind : WindField
+        Constant wind, gusts and turbulence (default still air).
+    wrench : ScheduledWrench
+        Scheduled external forces and torques (default none).
+    battery : Battery
+        Motor efficiency over time, a draining battery (default full).
+    rate_hz : float
+        Update rate (Hz).
+    """
+
     wind: WindField = field(default_factory=WindField)
     wrench: ScheduledWrench = field(default_factory=ScheduledWrench)
     battery: Battery = field(default_factory=Battery)
     rate_hz: float = 100.0
 
     def apply(self, t: float, plant: Multirotors) -> None:
+        """Set the plant's external wrench, wind and motor efficiency to their values at time ``t``."""
         f, tau = self.wrench(t)
         plant.f_ext[:] = f
         plant.tau_ext[:] = tau
@@ -48,7 +63,20 @@ class Disturbances:
 
 @dataclass
 class SimResult:
-    """Logged time series (``log``: name → array with time first) and run statistics."""
+    """Logged time series (``log``: name → array with time first) and run statistics.
+
+    Parameters
+    ----------
+    log : dict of str to ndarray
+        Signal → samples at the log rate, time first: ``t`` ``(T,)``, ``position`` ``(T, N, 3)``,
+        ``ref_position``, ``est_position``, ``euler``, ``thrust_cmd``, ``rotor_cmd``, ``f_ext``, … and the
+        controller's telemetry as ``ctrl_<key>``.
+    info : dict
+        Run statistics: ``sim_time_s``, ``wall_time_s``, ``realtime_factor``, ``interrupted``, the
+        allocator's and controller's counters, ``controller``, and a planner's ``planner_<key>``.
+    switch_times : list of float
+        The times (s) at which the reference gave a new waypoint.
+    """
 
     log: dict[str, np.ndarray]
     info: dict[str, float | int | bool | str]
@@ -56,6 +84,7 @@ class SimResult:
 
     @property
     def t(self) -> np.ndarray:
+        """The log's sample times ``(T,)`` (s)."""
         return self.log["t"]
 
 
@@ -79,7 +108,46 @@ CommandSource = Callable[[float, StateEstimate, Reference], np.ndarray]
 
 
 class Simulation:
-    """One closed loop: plant, sensing (or perfect state), controller, allocator, disturbances."""
+    """One closed loop: plant, sensing (or perfect state), controller, allocator, disturbances.
+
+    Usually built by :func:`~rotorswarm.sim.assembly.assemble` (or
+    :func:`~rotorswarm.sim.scenario.build_simulation`). :meth:`run` flies a whole duration;
+    :meth:`reset` and :meth:`step` drive the same loop one control period at a time.
+
+    Parameters
+    ----------
+    plant : Multirotors
+        The vehicles' dynamics.
+    controller : Controller
+        The controller (its ``rate_hz`` is the control rate).
+    allocator : Allocator
+        Thrust and torque → rotor speeds, on the controller's nominal airframe.
+    trajectory : Trajectory
+        The reference (a :class:`~rotorswarm.trajectory.Planner` is re-planned at its own rate).
+    estimator : Estimator, optional
+        The sensing chain; None gives the controller the true state.
+    disturbances : Disturbances, optional
+        Wind, wrench and battery; default none.
+    log_rate_hz : float
+        The log rate (Hz).
+    clock : Clock, optional
+        Paces the control instants (default :class:`~rotorswarm.sim.clock.SimulatedClock`).
+    command_source : callable, optional
+        ``(t, estimate, reference) -> rotor speeds (N, M)`` in place of the controller and allocator.
+
+    Attributes
+    ----------
+    estimate : StateEstimate or None
+        The estimate at the last control instant.
+    reference : Reference or None
+        The reference at the last control instant.
+    command : Command or None
+        The last command.
+    rotor_cmd : ndarray, shape (N, M)
+        The rotor speeds commanded (rad/s).
+    before_control, after_control : list of callable
+        Hooks called with ``t`` at each control instant, before the controller and after its command.
+    """
 
     def __init__(
         self,
@@ -114,6 +182,12 @@ class Simulation:
         # commands. The controller then only names the control rate, and the logged command is the wrench
         # of the rotor speeds.
         self.command_source = command_source
+        # The loop's schedule and where it stands (see _start); built by reset(), step() or run().
+        self._tasks: list[_Task] | None = None
+        self._logger: _Logger | None = None
+        self._control_index = 0
+        self._k = 0
+        self._next = 0
 
     # -- tasks --------------------------------------------------------------------------------
     def _disturb(self, t: float) -> None:
@@ -171,55 +245,165 @@ class Simulation:
         assert isinstance(self.trajectory, Planner)
         self.trajectory.update(t, self._estimated(t))
 
-    # -- run ----------------------------------------------------------------------------------
-    def run(self, duration: float, progress: Callable[[float], None] | None = None) -> SimResult:
-        """Simulate ``duration`` seconds. Ctrl-C stops early and keeps everything logged so far."""
-        if not duration > 0:
-            raise ConfigError("duration_s", f"must be > 0, got {duration}")
-        p = self.plant
-        dt = p.dt
-        n_end = round(duration / dt)
+    # -- the loop ------------------------------------------------------------------------------
+    def _start(self, log_duration: float | None) -> None:
+        """Build the task schedule from t = 0 (and the logger, for ``log_duration`` seconds if given)."""
+        dt = self.plant.dt
         tasks = [_Task("disturbance", self.disturbances.rate_hz, self._disturb, dt)]
         if self.estimator is not None:
             tasks.append(_Task("mocap", self.estimator.mocap.rate_hz, self._mocap, dt))
             tasks.append(_Task("imu", self.estimator.imu.rate_hz, self._imu, dt))
         if isinstance(self.trajectory, Planner):
             tasks.append(_Task("planner", self.trajectory.rate_hz, self._plan, dt))
+        self._control_index = len(tasks)
         tasks.append(_Task("control", self.controller.rate_hz, self._control_instant, dt))
-        logger = _Logger(p, int(duration * self.log_rate_hz) + 2)
-        tasks.append(_Task("log", self.log_rate_hz, lambda t: logger.record(t, self), dt))
-        wall0 = time.perf_counter()
-        interrupted = False
-        k = 0
-        last_progress = wall0
-        try:
-            while True:
-                t = k * dt
-                for task in tasks:
-                    if task.next_k <= k:
-                        task.fn(t)
-                        task.advance(dt)
-                if k >= n_end:
-                    break
-                k_next = min(min(task.next_k for task in tasks), n_end)
-                p.step(self.rotor_cmd, k_next - k)
-                k = k_next
-                if not np.isfinite(p.state).all():
-                    raise FloatingPointError(f"vehicle state became non-finite at t = {k * dt:.3f} s")
-                if progress is not None and time.perf_counter() - last_progress > 0.1:
-                    progress(k * dt)
-                    last_progress = time.perf_counter()
-        except KeyboardInterrupt:
-            interrupted = True
-        wall = time.perf_counter() - wall0
-        if progress is not None and not interrupted:
-            progress(k * dt)
-        sim_time = k * dt
-        info: dict[str, float | int | bool | str] = {
-            "sim_time_s": sim_time,
-            "wall_time_s": wall,
-            "realtime_factor": sim_time / wall if wall > 0 else float("inf"),
-            "interrupted": interrupted,
+        self._logger = None
+        if log_duration is not None:
+            logger = _Logger(self.plant, int(log_duration * self.log_rate_hz) + 2)
+            tasks.append(_Task("log", self.log_rate_hz, lambda t: logger.record(t, self), dt))
+            self._logger = logger
+        self._tasks = tasks
+        # Where the loop stands: physics step ``_k``, and the tasks at that instant before ``_next`` have run.
+        self._k = 0
+        self._next = 0
+
+    def _advance(self, k_end: int, stop: int, progress: Callable[[float], None] | None = None) -> None:
+        """Run the loop from where it stands to physics step ``k_end``, where only ``tasks[:stop]`` run.
+
+        At every instant the due tasks run in the order of the schedule, then the plant is integrated in
+        one call up to the next instant at which a task is due (or ``k_end``).
+        """
+        tasks, p = self._tasks, self.plant
+        dt = p.dt
+        k, i = self._k, self._next
+        last_progress = time.perf_counter()
+        while True:
+            t = k * dt
+            last = len(tasks) if k < k_end else stop
+            while i < last:
+                task = tasks[i]
+                if task.next_k <= k:
+                    task.fn(t)
+                    task.advance(dt)
+                i += 1
+                self._next = i
+            if k >= k_end:
+                break
+            k_next = min(min(task.next_k for task in tasks), k_end)
+            p.step(self.rotor_cmd, k_next - k)
+            k = k_next
+            i = 0
+            self._k, self._next = k, 0
+            if not np.isfinite(p.state).all():
+                raise FloatingPointError(f"vehicle state became non-finite at t = {k * dt:.3f} s")
+            if progress is not None and time.perf_counter() - last_progress > 0.1:
+                progress(k * dt)
+                last_progress = time.perf_counter()
+
+    @property
+    def time(self) -> float:
+        """Simulation time (s) where the loop stands: 0 before the first :meth:`reset`, :meth:`step` or :meth:`run`."""
+        return self._k * self.plant.dt
+
+    @property
+    def control_period(self) -> float:
+        """Seconds between two control instants (``1 / controller.rate_hz``)."""
+        return 1.0 / self.controller.rate_hz
+
+    def reset(
+        self, state: np.ndarray | None = None, *, log_duration: float | None = None, reset_controller: bool = True
+    ) -> float:
+        """Restart the loop at t = 0, paused at the first control instant.
+
+        Parameters
+        ----------
+        state : numpy.ndarray, optional
+            Plant state ``(N, 18 + M)`` to start from (see :mod:`rotorswarm.vehicle.dynamics`); by default the
+            plant keeps its current state. The plant's step counter restarts either way.
+        log_duration : float, optional
+            Log at ``log_rate_hz`` for this many seconds (read with :meth:`result`); by default nothing is
+            logged, which is what a reinforcement-learning loop wants.
+        reset_controller : bool, default True
+            Clear the controller's memory (:meth:`~rotorswarm.control.base.Controller.reset`).
+
+        Returns
+        -------
+        float
+            The simulation time, 0.0.
+
+        Notes
+        -----
+        The tasks due at t = 0 that come before the controller (disturbances, motion capture, IMU,
+        planner) have run when this returns, so :meth:`estimated` is the estimate the controller will
+        see; the first :meth:`step` runs the controller at t = 0. The estimator, disturbances and
+        reference keep their own state: for a fresh random flight build a new simulation with
+        :func:`rotorswarm.sim.assembly.assemble`.
+        """
+        p = self.plant
+        if state is not None:
+            arr = np.asarray(state, float)
+            if arr.shape != p.state.shape:
+                raise ConfigError("state", f"shape {arr.shape} does not match the plant's {p.state.shape}")
+            if not np.isfinite(arr).all():
+                raise ConfigError("state", "must be finite")
+            p.state[:] = arr
+        p.steps, p.time = 0, 0.0
+        if reset_controller:
+            self.controller.reset()
+        self.command = None
+        self.estimate = self.reference = None
+        self._start(log_duration)
+        self._advance(0, self._control_index)
+        return 0.0
+
+    def step(self, until: float | None = None) -> float:
+        """Advance the loop by one control period, or to the time ``until``.
+
+        Parameters
+        ----------
+        until : float, optional
+            Simulation time (s) to advance to; rounded to the physics step. By default the next control
+            instant after the current time.
+
+        Returns
+        -------
+        float
+            The simulation time reached.
+
+        Notes
+        -----
+        The order of the tasks is :meth:`run`'s: at each instant disturbances → sensors → planner →
+        controller (with the ``before_control`` hooks, the clock and the ``command_source``) →
+        ``after_control`` hooks → log. A step ends *before* the controller at the instant it reaches:
+        the sensors have measured there (:meth:`estimated` is fresh) and the next step starts by
+        computing the command, so an outside agent (e.g. a ``command_source`` reading a policy's action)
+        decides between two steps. Without a :meth:`reset` first, the loop starts at t = 0 as it stands.
+        """
+        if self._tasks is None:
+            self._start(None)
+        dt = self.plant.dt
+        if until is None:
+            control = self._tasks[self._control_index]
+            # The control task is due here and has not run yet (a pause), or it is due later.
+            k_end = control.next_k
+            if k_end <= self._k:
+                k_end = max(self._k + 1, math.ceil((control.next_t + control.period) / dt - 1e-9))
+        else:
+            k_end = round(until / dt)
+            if k_end < self._k:
+                raise ConfigError("until", f"{until} s lies before the simulation time {self.time:.6g} s")
+        self._advance(k_end, self._control_index)
+        return self.time
+
+    def estimated(self) -> StateEstimate:
+        """What the controller would see now: the estimator's state, or the true state (perfect sensing)."""
+        return self._estimated(self.time)
+
+    def result(self, info: dict[str, float | int | bool | str] | None = None) -> SimResult:
+        """The log since the last :meth:`reset` (with ``log_duration``) or :meth:`run`, and run statistics."""
+        out: dict[str, float | int | bool | str] = {
+            "sim_time_s": self.time,
+            **(info or {}),
             "saturated_commands": self.allocator.saturated_count,
             "yaw_limited_commands": self.allocator.yaw_limited_count,
             "total_commands": self.allocator.command_count,
@@ -227,9 +411,54 @@ class Simulation:
             "controller": self.controller.name,
         }
         for key, value in getattr(self.trajectory, "stats", dict)().items():
-            info[f"planner_{key}"] = value
+            out[f"planner_{key}"] = value
         switch = getattr(self.trajectory, "switch_times", lambda: [0.0])()
-        return SimResult(logger.finish(), info, list(switch))
+        log = self._logger.finish() if self._logger is not None else {}
+        return SimResult(log, out, list(switch))
+
+    def run(self, duration: float, progress: Callable[[float], None] | None = None) -> SimResult:
+        """Simulate ``duration`` seconds from t = 0 and log them.
+
+        Parameters
+        ----------
+        duration : float
+            Seconds to simulate; the tasks due at ``duration`` run too (the last log row is there).
+        progress : callable, optional
+            Called with the simulation time about every 0.1 s of wall time, and at the end.
+
+        Returns
+        -------
+        SimResult
+            The log and the run's statistics (``sim_time_s``, ``wall_time_s``, ``realtime_factor``,
+            ``interrupted``, allocator and controller counters, the planner's statistics).
+
+        Notes
+        -----
+        The same loop as :meth:`reset` and :meth:`step` (the schedule restarts at t = 0; the plant, the
+        controller and the rest keep their state). Ctrl-C stops early and keeps everything logged so far.
+        """
+        if not duration > 0:
+            raise ConfigError("duration_s", f"must be > 0, got {duration}")
+        n_end = round(duration / self.plant.dt)
+        self._start(duration)
+        wall0 = time.perf_counter()
+        interrupted = False
+        try:
+            self._advance(n_end, len(self._tasks), progress)
+        except KeyboardInterrupt:
+            interrupted = True
+        wall = time.perf_counter() - wall0
+        if progress is not None and not interrupted:
+            progress(self.time)
+        sim_time = self.time
+        return self.result(
+            {
+                "sim_time_s": sim_time,
+                "wall_time_s": wall,
+                "realtime_factor": sim_time / wall if wall > 0 else float("inf"),
+                "interrupted": interrupted,
+            }
+        )
 
 
 def _broadcast_reference(ref: Reference, n: int) -> Reference:

@@ -25,7 +25,7 @@ from rotorswarm.formation.case import FormationCase, grid_start
 from rotorswarm.formation.metrics import is_planar
 from rotorswarm.formation.stack import FormationController
 from rotorswarm.geometry import euler_to_rotation
-from rotorswarm.sensing.imu import IMU
+from rotorswarm.schema import LIMITS, SCENARIO, check_tree, short
 from rotorswarm.sensing.imu import NOISE_FIELDS as IMU_NOISE_FIELDS
 from rotorswarm.sim.assembly import FlightSpec, SensingSpec, assemble
 from rotorswarm.sim.formation import formation_flight
@@ -33,31 +33,43 @@ from rotorswarm.sim.runner import Disturbances, Simulation
 from rotorswarm.trajectory import Circle, Hover, Lemniscate, Waypoints
 from rotorswarm.vehicle.airframe import Airframe, load_airframe
 
-TOP_FIELDS = {
-    "name",
-    "description",
-    "airframe",
-    "controller",
-    "controller_params",
-    "duration_s",
-    "seed",
-    "initial",
-    "rates",
-    "reference",
-    "sensing",
-    "disturbances",
-    "metrics",
-    "planner",
-    "obstacles",
-    "formation",
-}
+TOP_FIELDS = SCENARIO.children("")
 FORMATION_CONTROLLER = "formation"  # the per-UAV stack of 5.3 (not in the controller registry: it needs a shape)
-FORMATION_FIELDS = {"shape", "agents", "start_m", "altitude_m", "nominal_mass_scale"}
+FORMATION_FIELDS = SCENARIO.children("formation")
 
 
 @dataclass
 class Scenario:
-    """A parsed, validated scenario. ``table`` keeps the raw data for writing it back out."""
+    """A parsed, validated scenario. ``table`` keeps the raw data for writing it back out.
+
+    Made by :func:`load_scenario` or :func:`scenario_from_table`; flown by :func:`build_simulation` (or
+    :func:`~rotorswarm.sim.fly.fly_scenario`).
+
+    Parameters
+    ----------
+    name : str
+        The scenario's name.
+    description : str
+        One line for ``rotorswarm list``.
+    airframe : Airframe
+        The vehicle.
+    controller : str
+        A registered controller's name (``"formation"`` for a ``[formation]`` scenario).
+    controller_params : dict
+        The controller's parameters.
+    duration : float
+        How long it is flown (s).
+    seed : int
+        Seeds the flight's random draws (turbulence, sensor noise).
+    table : dict
+        The scenario's TOML data as parsed.
+    source : str, optional
+        The file it was read from.
+    metrics : dict of str to float
+        The ``[metrics]`` options (e.g. ``settle_s``).
+    formation : FormationCase, optional
+        A ``[formation]`` scenario's case: N vehicles flying to a shape.
+    """
 
     name: str
     description: str
@@ -75,6 +87,7 @@ class Scenario:
     _checked: tuple[tuple[str, int], Simulation] | None = field(default=None, repr=False, compare=False)
 
     def with_controller(self, name: str) -> Scenario:
+        """A copy flown by controller ``name`` (keeping ``controller_params`` only for the same controller)."""
         from dataclasses import replace
 
         if self.formation is not None and name != FORMATION_CONTROLLER:
@@ -84,11 +97,40 @@ class Scenario:
         params = self.controller_params if name == self.controller else {}
         return replace(self, controller=name, controller_params=params, _checked=None)
 
+    @property
+    def obstacles(self) -> ObstacleMap | None:
+        """The scenario's ``[obstacles]`` (a single-vehicle scenario's), or a formation's; None if it has none."""
+        if self.formation is not None:
+            return self.formation.extra.get("obstacles")
+        t = Table(self.table, "", self.source, SCENARIO)
+        return _obstacles(t.table("obstacles")) if t.has("obstacles") else None
+
     def checked(self) -> Scenario:
         """This scenario after building it once (every field checked); the next flight takes that build."""
+        check_duration(self.duration, "duration_s", self)  # cheap, and a caller may have set it since
         if self._checked is None or self._checked[0] != (self.controller, self.seed):
-            self._checked = ((self.controller, self.seed), _assemble(self, None))
+            check_controller_params(self.controller, self.controller_params, self.source)
+            try:
+                sim = _assemble(self, None)
+            except ConfigError:
+                raise
+            except BUILD_ERRORS as exc:
+                # A controller (or another part) that refuses a value of the wrong type or shape without
+                # naming it: the scenario's controller parameters are the input it comes from.
+                msg = (str(exc).splitlines() or [""])[0][:200]
+                raise ConfigError(_culprit(self), f"{type(exc).__name__}: {msg}", self.source) from None
+            self._checked = ((self.controller, self.seed), sim)
         return self
+
+    def with_duration(self, duration: Any) -> Scenario:
+        """This scenario flown for ``duration`` seconds (``--duration``), checked against the schema's bounds."""
+        self.duration = check_duration(duration, "--duration", self)
+        return self  # the duration is not part of the build: a checked build stays valid
+
+    def with_seed(self, seed: Any) -> Scenario:
+        """This scenario flown with ``seed`` (``--seed``): a whole number in the schema's range."""
+        self.seed = int(SCENARIO["seed"].check("--seed", seed, self.source))
+        return self  # a build checked with another seed is not handed out (build_simulation compares seeds)
 
 
 def builtin_scenario_dir() -> Path:
@@ -96,18 +138,167 @@ def builtin_scenario_dir() -> Path:
 
 
 def list_scenarios() -> list[str]:
+    """Names of the built-in scenarios (file stems), for :func:`load_scenario`.
+
+    Returns
+    -------
+    list of str
+    """
     return sorted(p.stem for p in builtin_scenario_dir().glob("*.toml"))
 
 
+BUILD_ERRORS = (TypeError, ValueError, ArithmeticError, AttributeError, KeyError, IndexError, MemoryError)
+
+
+def _culprit(sc: Scenario) -> str:
+    """The controller parameter that makes the controller fail to build on its own (else ``controller_params``,
+    or ``scenario`` without parameters): names the field of an error the controller did not name itself."""
+    if not sc.controller_params:
+        return "scenario"
+    if sc.formation is None:
+        from rotorswarm.control.base import VehicleModel
+        from rotorswarm.control.registry import make_controller
+
+        model = VehicleModel.of(sc.airframe, None, None)
+        for key, value in sc.controller_params.items():
+            try:
+                make_controller(sc.controller, model, 1, {key: value})
+            except BUILD_ERRORS:
+                return f"controller_params.{key}"
+            except ConfigError:
+                pass
+    return "controller_params"
+
+
+def check_duration(duration: Any, name: str = "duration_s", sc: Scenario | None = None) -> float:
+    """``duration`` (s) if it is in the schema's range (0, 3600] and, for ``sc``, its steps and logged samples
+    are bounded (``LIMITS['physics_steps']``, ``LIMITS['log_samples']``); else a ConfigError naming ``name``."""
+    d = SCENARIO["duration_s"].check_scalar(name, duration, None if sc is None else sc.source)
+    if sc is not None:
+        rates = Table(sc.table, "", sc.source, SCENARIO).table("rates")
+        n = 1 if sc.formation is None else len(sc.formation.start)
+        _check_run_size(rates, d, rates.number("physics_hz"), rates.number("log_hz"), name, n)
+    return d
+
+
+def _check_run_size(rates: Table, duration: float, physics_hz: float, log_hz: float, name: str, n: int = 1) -> None:
+    """At most ``LIMITS['physics_steps']`` steps, and ``LIMITS['log_samples']`` samples × vehicles logged."""
+    steps, samples = duration * physics_hz, duration * log_hz * n
+    if steps > LIMITS["physics_steps"]:
+        raise ConfigError(
+            name,
+            f"{duration:g} s at physics_hz {physics_hz:g} is {steps:.3g} steps, more than {LIMITS['physics_steps']:g}",
+            rates.source,
+        )
+    if samples > LIMITS["log_samples"]:
+        of = f" of {n} vehicles" if n > 1 else ""
+        raise rates.error(
+            "log_hz",
+            f"{duration:g} s at {log_hz:g} Hz logs {samples:.3g} samples{of}, more than {LIMITS['log_samples']:g}",
+        )
+
+
+def _annotation_ok(annotation: Any, value: Any) -> bool | None:
+    """Whether ``value`` fits a dataclass field's annotation; None when the annotation is not a simple one."""
+    text = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", repr(annotation))
+    kinds = set()
+    for part in text.split("|"):
+        base = part.split("[", 1)[0].strip()
+        if base in ("float", "int"):
+            kinds.add("number")
+        elif base in ("np.ndarray", "ndarray", "tuple", "list", "Sequence"):
+            kinds.add("array")
+        elif base in ("bool", "str"):
+            kinds.add(base)
+        elif base != "None":
+            return None
+    if isinstance(value, bool):
+        return "bool" in kinds
+    if isinstance(value, int | float):
+        return bool(kinds & {"number", "array"})
+    if isinstance(value, str):
+        return "str" in kinds
+    if isinstance(value, list):
+        stack = list(value)
+        while stack:
+            v = stack.pop()
+            if isinstance(v, list):
+                stack.extend(v)
+            elif isinstance(v, bool) or not isinstance(v, int | float):
+                return False
+        return "array" in kinds
+    return False
+
+
+def check_controller_params(controller: str, params: dict[str, Any], source: str | None = None) -> None:
+    """Refuse controller parameters whose type does not fit the controller's field (``k_p = "x"``), and
+    non-finite numbers anywhere in them."""
+    import dataclasses
+    import math
+
+    stack = [(f"controller_params.{k}", v) for k, v in params.items()]
+    while stack:
+        name, v = stack.pop()
+        if isinstance(v, dict):
+            stack.extend((f"{name}.{k}", x) for k, x in v.items())
+        elif isinstance(v, list):
+            stack.extend((f"{name}[{i}]", x) for i, x in enumerate(v))
+        elif isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(name, f"must be finite, got {v}", source)
+
+    from rotorswarm.control.registry import CONTROLLERS
+
+    if controller == FORMATION_CONTROLLER:
+        cls = FormationController
+    elif controller in CONTROLLERS:
+        cls = CONTROLLERS[controller]
+    else:
+        return  # the registry names the unknown controller
+    types = {f.name: f.type for f in dataclasses.fields(cls) if f.init}
+    for key, value in params.items():
+        if key in types and _annotation_ok(types[key], value) is False:
+            raise ConfigError(
+                f"controller_params.{key}",
+                f"must be {types[key]} (a parameter of {controller}), got {short(value)}",
+                source,
+            )
+
+
 def load_scenario(name_or_path: str | Path) -> Scenario:
-    """Load a built-in scenario by name or a scenario file by path, and validate all of it."""
+    """Load a built-in scenario by name or a scenario file by path, and validate all of it.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A built-in scenario's name (:func:`list_scenarios`) or the path of a TOML file.
+
+    Returns
+    -------
+    Scenario
+        Checked by building it once; a bad field raises :class:`~rotorswarm.errors.ConfigError` naming it.
+    """
     p = toml_file(name_or_path, builtin_scenario_dir(), "scenario")
     return scenario_from_table(load_toml(p), source=p.name)
 
 
 def scenario_from_table(data: dict[str, Any], source: str | None = None) -> Scenario:
-    t = Table(data, "", source)
-    t.check_unknown(TOP_FIELDS)
+    """A scenario from its parsed TOML data (the tables of a scenario file, as a dict), validated.
+
+    Parameters
+    ----------
+    data : dict
+        The scenario's fields, as in a scenario file (``name``, ``airframe``, ``controller``,
+        ``duration_s``, ``[reference]``, …).
+    source : str, optional
+        Where the data came from, for errors.
+
+    Returns
+    -------
+    Scenario
+    """
+    check_tree(data, source)  # size and nesting bounded before any element is read
+    t = Table(data, "", source, SCENARIO)
+    t.check_unknown()
     try:
         airframe = load_airframe(t.string("airframe"))
     except ConfigError as exc:
@@ -121,232 +312,195 @@ def scenario_from_table(data: dict[str, Any], source: str | None = None) -> Scen
         description=t.string("description", ""),
         airframe=airframe,
         controller=controller,
-        controller_params=dict(t.raw("controller_params", {})),
-        duration=t.number("duration_s", positive=True),
-        seed=int(t.number("seed", 0, nonnegative=True)),
+        controller_params=dict(t.table("controller_params").data),
+        duration=t.number("duration_s"),
+        seed=t.integer("seed"),
         table=data,
         source=source,
-        metrics={k: float(v) for k, v in t.raw("metrics", {}).items()},
+        metrics=_metrics(t.table("metrics")),
     )
     if formation:
         sc.formation = _formation(t, sc)
     return sc.checked()  # built once now, so every field is checked before anything flies
 
 
+def _metrics(t: Table) -> dict[str, float]:
+    t.check_unknown()
+    return {k: t.number(k) for k in t.data}
+
+
+def _reference_table(t: Table) -> Table:
+    """``[reference]`` as a table of its type (the schema's entries of that type)."""
+    return t.table("reference", variant=t.table("reference").string("type"))
+
+
 def _reference(t: Table):
-    kind = t.string("type", choices=("hover", "circle", "waypoints", "lemniscate"))
+    kind = t.variant
+    t.check_unknown()
     if kind == "lemniscate":
-        t.check_unknown({"type", "speed_m_s", "start_s", "duration_s"})
-        return Lemniscate(
-            t.number("speed_m_s", 1.25, positive=True),
-            t.number("duration_s", 60.0, positive=True),
-            t.number("start_s", 0.0, nonnegative=True),
-        )
+        return Lemniscate(t.number("speed_m_s"), t.number("duration_s"), t.number("start_s"))
     if kind == "hover":
-        t.check_unknown({"type", "position_m", "yaw_deg"})
-        return Hover(t.vector("position_m"), np.deg2rad(t.number("yaw_deg", 0.0)))
+        return Hover(t.vector("position_m"), np.deg2rad(t.number("yaw_deg")))
     if kind == "circle":
-        t.check_unknown({"type", "center_m", "radius_m", "speed_m_s", "ramp_s", "yaw_deg"})
         return Circle(
             t.vector("center_m"),
-            t.number("radius_m", positive=True),
-            t.number("speed_m_s", positive=True),
-            np.deg2rad(t.number("yaw_deg", 0.0)),
-            t.number("ramp_s", 0.0, nonnegative=True),
+            t.number("radius_m"),
+            t.number("speed_m_s"),
+            np.deg2rad(t.number("yaw_deg")),
+            t.number("ramp_s"),
         )
-    t.check_unknown({"type", "points_m", "hold_s", "transition_s", "yaw_deg", "start_s"})
-    pts = t.raw("points_m")
-    if not isinstance(pts, list) or not pts:
-        raise t.error("points_m", "must be a non-empty list of [x, y, z]")
-    arr = np.array([Table({"p": q}, t._name(f"points_m[{i}]"), t.source).vector("p") for i, q in enumerate(pts)])
     return Waypoints(
-        arr,
-        t.number("hold_s", positive=True),
-        t.number("transition_s", 0.0, nonnegative=True),
-        np.deg2rad(t.number("yaw_deg", 0.0)),
-        t.number("start_s", 0.0, nonnegative=True),
+        t.points("points_m"),
+        t.number("hold_s"),
+        t.number("transition_s"),
+        np.deg2rad(t.number("yaw_deg")),
+        t.number("start_s"),
     )
 
 
 def _mismatch(t: Table, af: Airframe) -> ModelMismatch:
-    t.check_unknown({"nominal_mass_kg", "nominal_inertia_kg_m2", "inertia_scale", "com_offset_m", "thrust_tilt_deg"})
+    t.check_unknown()
     J = None
     if t.has("nominal_inertia_kg_m2"):
-        J = np.diag(t.vector("nominal_inertia_kg_m2", positive=True))
+        J = np.diag(t.vector("nominal_inertia_kg_m2"))
     elif t.has("inertia_scale"):
-        J = np.diag(np.diag(af.inertia) * t.vector("inertia_scale", positive=True))
+        J = np.diag(np.diag(af.inertia) * t.vector("inertia_scale"))
     return ModelMismatch(
-        nominal_mass=t.number("nominal_mass_kg", positive=True) if t.has("nominal_mass_kg") else None,
+        nominal_mass=t.number("nominal_mass_kg") if t.has("nominal_mass_kg") else None,
         nominal_inertia=J,
-        com_offset_m=t.vector("com_offset_m", default=[0.0, 0.0, 0.0]),
-        thrust_tilt_deg=t.vector("thrust_tilt_deg", 2, default=[0.0, 0.0]),
+        com_offset_m=t.vector("com_offset_m"),
+        thrust_tilt_deg=t.vector("thrust_tilt_deg"),
     )
 
 
 def _disturbances(t: Table, n: int, rng: np.random.Generator, dt_dist: float) -> Disturbances:
-    t.check_unknown({"mismatch", "wind", "gusts", "dryden", "wrench", "battery", "rate_hz"})
-    wind_t = t.table("wind", {})
-    wind_t.check_unknown({"velocity_m_s"})
+    t.check_unknown()
+    wind_t = t.table("wind")
+    wind_t.check_unknown()
     gusts = []
     for g in t.tables("gusts"):
-        g.check_unknown({"t_on_s", "t_off_s", "velocity_m_s", "ramp_s"})
-        gusts.append(
-            Gust(
-                g.number("t_on_s", nonnegative=True),
-                g.number("t_off_s", positive=True),
-                g.vector("velocity_m_s"),
-                g.number("ramp_s", 0.5, nonnegative=True),
-            )
-        )
+        g.check_unknown()
+        gusts.append(Gust(g.number("t_on_s"), g.number("t_off_s"), g.vector("velocity_m_s"), g.number("ramp_s")))
     turb = None
     if t.has("dryden"):
         d = t.table("dryden")
-        d.check_unknown({"sigma_m_s", "length_m", "mean_speed_m_s", "direction"})
+        d.check_unknown()
         turb = DrydenTurbulence(
             d.vector("sigma_m_s"),
-            d.vector("length_m", positive=True),
-            d.number("mean_speed_m_s", positive=True),
+            d.vector("length_m"),
+            d.number("mean_speed_m_s"),
             dt_dist,
-            d.vector("direction", default=[1.0, 0.0, 0.0]),
+            d.vector("direction"),
             n=n,
             rng=rng,
         )
     steps = []
     for w in t.tables("wrench"):
-        w.check_unknown({"t_on_s", "t_off_s", "force_N", "torque_Nm"})
-        t_off = w.number("t_off_s", positive=True) if w.has("t_off_s") else float("inf")
-        steps.append(
-            WrenchStep(
-                w.number("t_on_s", nonnegative=True),
-                t_off,
-                w.vector("force_N", default=[0.0, 0.0, 0.0]),
-                w.vector("torque_Nm", default=[0.0, 0.0, 0.0]),
-            )
-        )
-    b = t.table("battery", {})
-    b.check_unknown({"efficiency_full", "efficiency_empty", "n_trials", "trial", "drain_per_s"})
+        w.check_unknown()
+        t_off = w.number("t_off_s") if w.has("t_off_s") else float("inf")
+        steps.append(WrenchStep(w.number("t_on_s"), t_off, w.vector("force_N"), w.vector("torque_Nm")))
+    b = t.table("battery")
+    b.check_unknown()
     battery = Battery(
-        b.number("efficiency_full", 1.0),
-        b.number("efficiency_empty", 1.0),
-        int(b.number("n_trials", 1, positive=True)),
-        int(b.number("trial", 0, nonnegative=True)),
-        b.number("drain_per_s", 0.0, nonnegative=True),
+        b.number("efficiency_full"),
+        b.number("efficiency_empty"),
+        b.integer("n_trials"),
+        b.integer("trial"),
+        b.number("drain_per_s"),
     )
     return Disturbances(
-        wind=WindField(ConstantWind(wind_t.vector("velocity_m_s", default=[0.0, 0.0, 0.0])), tuple(gusts), turb, n),
+        wind=WindField(ConstantWind(wind_t.vector("velocity_m_s")), tuple(gusts), turb, n),
         wrench=ScheduledWrench(tuple(steps)),
         battery=battery,
-        rate_hz=t.number("rate_hz", 100.0, positive=True),
+        rate_hz=t.number("rate_hz"),
     )
 
 
 def _sensing(t: Table) -> SensingSpec:
-    t.check_unknown({"mode", "mocap", "imu", "attitude_filter", "velocity_cutoff_hz", "accel_cutoff_hz"})
-    mode = t.string("mode", "perfect", choices=("perfect", "realistic"))
-    d = SensingSpec()
-    mc = t.table("mocap", {})
-    mc.check_unknown({"rate_hz", "latency_s", "position_noise_m", "attitude_noise_deg"})
-    it = t.table("imu", {})
-    it.check_unknown({"rate_hz", *IMU_NOISE_FIELDS})
-    af = t.table("attitude_filter", {})
-    af.check_unknown({"k_p", "k_i"})
-    defaults = IMU.__dataclass_fields__
+    t.check_unknown()
+    mc = t.table("mocap")
+    mc.check_unknown()
+    it = t.table("imu")
+    it.check_unknown()
+    af = t.table("attitude_filter")
+    af.check_unknown()
     return SensingSpec(
-        realistic=mode == "realistic",
-        mocap_hz=mc.number("rate_hz", d.mocap_hz, positive=True),
-        latency_s=mc.number("latency_s", d.latency_s, nonnegative=True),
-        position_noise_m=mc.number("position_noise_m", d.position_noise_m, nonnegative=True),
-        attitude_noise_deg=mc.number("attitude_noise_deg", d.attitude_noise_deg, nonnegative=True),
-        imu_hz=it.number("rate_hz", d.imu_hz, positive=True),
-        imu_noise={k: it.number(k, defaults[k].default, nonnegative=True) for k in IMU_NOISE_FIELDS},
-        velocity_cutoff_hz=t.number("velocity_cutoff_hz", d.velocity_cutoff_hz, positive=True),
-        attitude_k_p=af.number("k_p", d.attitude_k_p, nonnegative=True),
-        attitude_k_i=af.number("k_i", d.attitude_k_i, nonnegative=True),
-        accel_cutoff_hz=t.number("accel_cutoff_hz", d.accel_cutoff_hz, positive=True),
+        realistic=t.string("mode") == "realistic",
+        mocap_hz=mc.number("rate_hz"),
+        latency_s=mc.number("latency_s"),
+        position_noise_m=mc.number("position_noise_m"),
+        attitude_noise_deg=mc.number("attitude_noise_deg"),
+        imu_hz=it.number("rate_hz"),
+        imu_noise={k: it.number(k) for k in IMU_NOISE_FIELDS},
+        velocity_cutoff_hz=t.number("velocity_cutoff_hz"),
+        attitude_k_p=af.number("k_p"),
+        attitude_k_i=af.number("k_i"),
+        accel_cutoff_hz=t.number("accel_cutoff_hz"),
     )
 
 
 def _obstacle_planner(t: Table, target, obstacle_map: ObstacleMap | None):
     """The obstacle NMPC of 4.6 as an online planner in front of the controller (thesis 1.2, 4.8)."""
-    from rotorswarm.mpc.limits import OBSTACLE_LIMITS, OBSTACLE_WEIGHTS, MPCLimits
+    from rotorswarm.mpc.limits import OBSTACLE_LIMITS, MPCLimits
     from rotorswarm.mpc.obstacle_nlp import ObstacleNMPC
     from rotorswarm.mpc.obstacle_planner import ObstaclePlanner
 
-    t.check_unknown({"type", "solver", "rate_hz", "input_weight", "terminal_weight", "limits"})
-    lim = t.raw("limits", {})
-    if not isinstance(lim, dict):
-        raise t.error("limits", "must be a table")
+    t.check_unknown()
+    lim = t.table("limits").data
     nmpc = ObstacleNMPC(
         limits=MPCLimits.from_table(lim, t._name("limits")) if lim else OBSTACLE_LIMITS,
-        input_weight=t.number("input_weight", OBSTACLE_WEIGHTS["input_weight"], positive=True),
-        terminal=tuple(
-            t.vector("terminal_weight", 2, default=list(OBSTACLE_WEIGHTS["terminal_weight"]), positive=True)
-        ),
+        input_weight=t.number("input_weight"),
+        terminal=tuple(t.vector("terminal_weight")),
     )
     return ObstaclePlanner(
         target,
         StaticObstacles(obstacle_map or ObstacleMap()),
         nmpc,
-        rate_hz=t.number("rate_hz", 50.0, positive=True),
-        solver=t.string("solver", "sqp", choices=("sqp", "ipopt")),
+        rate_hz=t.number("rate_hz"),
+        solver=t.string("solver"),
     )
 
 
 def _planner(t: Table, target) -> TrajectoryPlanner:
     """The MPC planner of 3.5 in front of the controller; the scenario's reference becomes its target."""
-    t.check_unknown({"type", "mode", "dt_s", "horizon", "rate_hz", "limits", "weights"})
-    if t.string("type", "jerk", choices=("jerk", "obstacle")) != "jerk":
+    t.check_unknown()
+    if t.variant != "jerk":
         raise t.error("type", "internal: obstacle planners are built elsewhere")
-    lim = t.table("limits", {})
-    lim.check_unknown({"jerk_m_s3", "acceleration_m_s2", "velocity_m_s", "position_min_m", "position_max_m"})
-    d = PlannerLimits()
+    lim = t.table("limits")
+    lim.check_unknown()
     limits = PlannerLimits(
-        jerk=lim.vector("jerk_m_s3", default=d.jerk.tolist(), positive=True),
-        acceleration=lim.vector("acceleration_m_s2", default=d.acceleration.tolist(), positive=True),
-        velocity=lim.vector("velocity_m_s", default=d.velocity.tolist(), positive=True),
-        position_min=lim.vector("position_min_m", default=d.position_min.tolist()),
-        position_max=lim.vector("position_max_m", default=d.position_max.tolist()),
+        jerk=lim.vector("jerk_m_s3"),
+        acceleration=lim.vector("acceleration_m_s2"),
+        velocity=lim.vector("velocity_m_s"),
+        position_min=lim.vector("position_min_m"),
+        position_max=lim.vector("position_max_m"),
     )
-    w = t.table("weights", {})
-    w.check_unknown({"jerk", "waypoint_terminal", "path_stage"})
-    dw = PlannerWeights()
+    w = t.table("weights")
+    w.check_unknown()
     weights = PlannerWeights(
-        jerk=w.number("jerk", dw.jerk, positive=True),
-        waypoint_terminal=tuple(w.vector("waypoint_terminal", default=list(dw.waypoint_terminal))),
-        path_stage=tuple(w.vector("path_stage", default=list(dw.path_stage))),
+        jerk=w.number("jerk"),
+        waypoint_terminal=tuple(w.vector("waypoint_terminal")),
+        path_stage=tuple(w.vector("path_stage")),
     )
-    horizon = t.number("horizon", 20, positive=True)
-    if horizon != int(horizon):
-        raise t.error("horizon", f"must be a whole number, got {horizon}")
     return TrajectoryPlanner(
-        target,
-        t.number("dt_s", 0.05, positive=True),
-        int(horizon),
-        t.number("rate_hz", 20.0, positive=True),
-        limits,
-        weights,
-        t.string("mode", "auto", choices=("auto", "waypoint", "path")),
+        target, t.number("dt_s"), t.integer("horizon"), t.number("rate_hz"), limits, weights, t.string("mode")
     )
 
 
 def _obstacles(t: Table) -> ObstacleMap:
     """``[[obstacles.boxes]]`` (center_m [x, y], size_m [lx, ly], height_m) and ``[[obstacles.cylinders]]``
     (center_m, radius_m, height_m)."""
-    t.check_unknown({"boxes", "cylinders"})
+    t.check_unknown()
     boxes = []
     for b in t.tables("boxes"):
-        b.check_unknown({"center_m", "size_m", "height_m"})
-        c, sz = b.vector("center_m", 2), b.vector("size_m", 2, positive=True)
-        boxes.append(Box((float(c[0]), float(c[1])), (float(sz[0]), float(sz[1])), b.number("height_m", positive=True)))
+        b.check_unknown()
+        c, sz = b.vector("center_m"), b.vector("size_m")
+        boxes.append(Box((float(c[0]), float(c[1])), (float(sz[0]), float(sz[1])), b.number("height_m")))
     cyls = []
     for c in t.tables("cylinders"):
-        c.check_unknown({"center_m", "radius_m", "height_m"})
-        xy = c.vector("center_m", 2)
-        cyls.append(
-            Cylinder(
-                (float(xy[0]), float(xy[1])), c.number("radius_m", positive=True), c.number("height_m", positive=True)
-            )
-        )
+        c.check_unknown()
+        xy = c.vector("center_m")
+        cyls.append(Cylinder((float(xy[0]), float(xy[1])), c.number("radius_m"), c.number("height_m")))
     return ObstacleMap(tuple(boxes), tuple(cyls))
 
 
@@ -360,27 +514,22 @@ def _formation(t: Table, sc: Scenario) -> FormationCase:
     from rotorswarm.formation.specs import shape_from_spec, spec_center
 
     f = t.table("formation")
-    f.check_unknown(FORMATION_FIELDS)
+    f.check_unknown()
     for key in ("disturbances", "reference", "planner", "obstacles", "initial"):
         if t.has(key):
             raise t.error(key, "not used by a [formation] scenario (its vehicles and wind are the formation case's)")
-    altitude = f.number("altitude_m", 1.0, positive=True)
+    altitude = f.number("altitude_m")
     spec = f.raw("shape")
     shape, _ = shape_from_spec(spec, f._name("shape"), altitude)
     planar = is_planar(shape)
     if f.has("start_m"):
-        pts = f.raw("start_m")
-        if not isinstance(pts, list) or len(pts) < 2:
-            raise f.error("start_m", "must be a list of at least 2 [x, y, z] positions")
-        start = np.array([Table({"p": q}, f._name(f"start_m[{i}]"), t.source).vector("p") for i, q in enumerate(pts)])
-        if f.has("agents") and f.number("agents") != len(start):
-            raise f.error("agents", f"is {f.number('agents'):g} but start_m has {len(start)} positions")
+        start = f.points("start_m")
+        if f.has("agents") and f.integer("agents") != len(start):
+            raise f.error("agents", f"is {f.integer('agents')} but start_m has {len(start)} positions")
     else:
-        n = f.number("agents", positive=True)
-        if n != int(n) or not 2 <= n <= 1000:
-            raise f.error("agents", f"must be a whole number of UAVs from 2 to 1000, got {n:g}")
+        n = f.integer("agents")
         c = spec_center(spec, altitude)
-        start = grid_start(int(n), float(c[2]) if not planar else altitude, seed=sc.seed)
+        start = grid_start(n, float(c[2]) if not planar else altitude, seed=sc.seed)
         start[:, :2] += c[:2]
     params = dict(sc.controller_params)
     allowed = {fl.name for fl in fields(FormationController) if fl.init} - {"model", "n", "rate_hz", "shape"}
@@ -389,8 +538,11 @@ def _formation(t: Table, sc: Scenario) -> FormationCase:
             raise ConfigError(
                 f"controller_params.{key}", f"not a parameter of the formation stack ({', '.join(sorted(allowed))})"
             )
-    sensing = t.table("sensing", {})
-    rates = t.table("rates", {})
+    sensing = t.table("sensing")
+    sensing.check_unknown()
+    rates = t.table("rates")
+    rates.check_unknown()
+    _check_rates(rates, sc.duration, len(start))
     return FormationCase(
         sc.name,
         shape,
@@ -398,34 +550,33 @@ def _formation(t: Table, sc: Scenario) -> FormationCase:
         duration=sc.duration,
         altitude=altitude if planar else None,
         airframe=t.string("airframe"),
-        realistic=sensing.string("mode", "perfect", choices=("perfect", "realistic")) == "realistic",
-        nominal_mass_scale=f.number("nominal_mass_scale", 0.9, positive=True),
+        realistic=sensing.string("mode") == "realistic",
+        nominal_mass_scale=f.number("nominal_mass_scale"),
         seed=sc.seed,
-        rate_hz=rates.number("control_hz", 100.0, positive=True),
+        rate_hz=rates.number("control_hz"),
         extra=params,
     )
 
 
 def flight_spec(sc: Scenario, seed: int | None = None) -> FlightSpec:
     """What a scenario flies, checked field by field: the input of :func:`rotorswarm.sim.assembly.assemble`."""
-    t = Table(sc.table, "", sc.source)
+    t = Table(sc.table, "", sc.source, SCENARIO)
     af = sc.airframe
-    rates = t.table("rates", {})
-    rates.check_unknown({"physics_hz", "control_hz", "log_hz"})
-    physics_hz = rates.number("physics_hz", 1000.0, positive=True)
-    control_hz = rates.number("control_hz", 100.0, positive=True)
-    if control_hz > physics_hz:
-        raise rates.error("control_hz", f"must not exceed physics_hz ({physics_hz:g})")
-    dist_t = t.table("disturbances", {})
-    mm = _mismatch(dist_t.table("mismatch", {}), af)
-    dist_dt = 1.0 / dist_t.number("rate_hz", 100.0, positive=True)
+    rates = t.table("rates")
+    rates.check_unknown()
+    physics_hz, control_hz, log_hz = _check_rates(rates, sc.duration)
+    dist_t = t.table("disturbances")
+    mm = _mismatch(dist_t.table("mismatch"), af)
+    dist_dt = 1.0 / dist_t.number("rate_hz")
     _disturbances(dist_t, 1, np.random.default_rng(0), dist_dt)  # checked now; built from the flight's generator
-    init = t.table("initial", {})
-    init.check_unknown({"position_m", "velocity_m_s", "attitude_rpy_deg", "angular_velocity_rad_s"})
-    rpy = np.deg2rad(init.vector("attitude_rpy_deg", default=[0.0, 0.0, 0.0]))
-    start = init.vector("position_m", default=[0.0, 0.0, 1.0])
+    init = t.table("initial")
+    init.check_unknown()
+    rpy = np.deg2rad(init.vector("attitude_rpy_deg"))
+    start = init.vector("position_m")
     ctrl_params = dict(sc.controller_params)
-    obstacle_planner = t.has("planner") and t.table("planner").raw("type", "jerk") == "obstacle"
+    planner_t = t.table("planner", variant=t.table("planner").string("type")) if t.has("planner") else None
+    obstacle_planner = planner_t is not None and planner_t.variant == "obstacle"
+    ref_t = _reference_table(t)
     obstacle_map = None
     if t.has("obstacles"):
         if sc.controller != "obstacle-mpc" and not obstacle_planner:
@@ -435,41 +586,65 @@ def flight_spec(sc: Scenario, seed: int | None = None) -> FlightSpec:
                 '([planner] type = "obstacle")',
             )
         obstacle_map = _obstacles(t.table("obstacles"))
-        ref_t = t.table("reference")
-        goal = ref_t.vector("position_m") if ref_t.has("position_m") else None
+        goal = ref_t.vector("position_m") if ref_t.variant == "hover" else None
         if goal is not None:
             obstacle_map.check_route(start, goal)
+        elif ref_t.variant == "waypoints":
+            _check_waypoints_clear(obstacle_map, start, ref_t)
         if sc.controller == "obstacle-mpc":
             ctrl_params["obstacles"] = StaticObstacles(obstacle_map)
-    sensing = _sensing(t.table("sensing", {}))
-    reference = _reference(t.table("reference"))
+    sensing = _sensing(t.table("sensing"))
+    reference = _reference(ref_t)
     if obstacle_planner:
-        reference = _obstacle_planner(t.table("planner"), reference, obstacle_map)
-    elif t.has("planner"):
-        reference = _planner(t.table("planner"), reference)
+        reference = _obstacle_planner(planner_t, reference, obstacle_map)
+    elif planner_t is not None:
+        reference = _planner(planner_t, reference)
     return FlightSpec(
         airframe=af,
         controller=sc.controller,
         controller_params=ctrl_params,
         reference=reference,
         start=start,
-        velocity=init.vector("velocity_m_s", default=[0.0, 0.0, 0.0]),
+        velocity=init.vector("velocity_m_s"),
         attitude=euler_to_rotation(*rpy),
-        angular_velocity=init.vector("angular_velocity_rad_s", default=[0.0, 0.0, 0.0]),
+        angular_velocity=init.vector("angular_velocity_rad_s"),
         mismatch=mm,
         disturbances=lambda rng: _disturbances(dist_t, 1, rng, dist_dt),
         sensing=sensing,
         seed=sc.seed if seed is None else seed,
         physics_hz=physics_hz,
         control_hz=control_hz,
-        log_hz=rates.number("log_hz", 100.0, positive=True),
+        log_hz=log_hz,
     )
+
+
+def _check_rates(rates: Table, duration: float, n: int = 1) -> tuple[float, float, float]:
+    """``physics_hz, control_hz, log_hz``: control and log rates at most the physics rate, and the run's steps
+    and logged samples bounded."""
+    physics_hz, control_hz, log_hz = rates.number("physics_hz"), rates.number("control_hz"), rates.number("log_hz")
+    for key, value in (("control_hz", control_hz), ("log_hz", log_hz)):
+        if value > physics_hz:
+            raise rates.error(key, f"must not exceed physics_hz ({physics_hz:g})")
+    _check_run_size(rates, duration, physics_hz, log_hz, "duration_s", n)
+    return physics_hz, control_hz, log_hz
+
+
+def _check_waypoints_clear(obstacle_map: ObstacleMap, start: np.ndarray, ref_t: Table, r_r: float = 0.5) -> None:
+    """Refuse a waypoint inside (or within the safety radius ``r_r`` of) an obstacle, naming it."""
+    obstacle_map.check_route(start, start, r_r)
+    for i, p in enumerate(ref_t.points("points_m")):
+        c = float(obstacle_map.clearance(p))
+        if c < r_r:
+            raise ref_t.error(
+                f"points_m[{i}]",
+                f"{p.tolist()} is {c:.2f} m from an obstacle, closer than the vehicle's safety radius {r_r} m",
+            )
 
 
 def _assemble(sc: Scenario, seed: int | None) -> Simulation:
     if sc.formation is not None:
         case = sc.formation if seed is None else replace(sc.formation, seed=seed)
-        log_hz = Table(sc.table, "", sc.source).table("rates", {}).number("log_hz", 100.0, positive=True)
+        log_hz = Table(sc.table, "", sc.source, SCENARIO).table("rates").number("log_hz")
         return assemble(formation_flight(case, log_hz=log_hz))
     return assemble(flight_spec(sc, seed))
 
@@ -478,6 +653,18 @@ def build_simulation(sc: Scenario, seed: int | None = None) -> Simulation:
     """Assemble plant, controller, allocator, sensing, disturbances and reference for a scenario.
 
     The simulation built when the scenario was loaded and checked is handed out the first time it fits.
+
+    Parameters
+    ----------
+    sc : Scenario
+        The scenario.
+    seed : int, optional
+        Another seed than the scenario's (for repeated trials).
+
+    Returns
+    -------
+    Simulation
+        Run it with ``sim.run(sc.duration)``, or drive it with ``reset`` and ``step``.
     """
     key = (sc.controller, sc.seed if seed is None else seed)
     if sc._checked is not None and sc._checked[0] == key:

@@ -318,9 +318,9 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
             Counter(world.motors.rejected) + Counter(world.states.rejected) + Counter(world.commands.rejected)
         )
         if run_dir:
-            from rotorswarm.sim.results import write_timeseries
+            from rotorswarm.sim.results import write_parquet
 
-            write_timeseries(res, run_dir / "world.csv")
+            write_parquet(res, run_dir / "world.parquet", {"swarm": cfg.name})
     if run_dir:
         (run_dir / "world.json").write_text(json.dumps(summary, indent=2, default=float))
     log.info("world done: %s", {k: summary.get(k) for k in ("shape_error_m", "balance_error", "min_separation_m")})

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from rotorswarm.config import Table, load_toml, toml_file
+from rotorswarm.schema import AIRFRAME, check_tree
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,31 @@ class Motor:
 
 @dataclass(frozen=True)
 class Airframe:
-    """A multirotor's rigid-body and actuator parameters (SI units)."""
+    """A multirotor's rigid-body and actuator parameters (SI units).
+
+    Load one with :func:`load_airframe`; :func:`list_airframes` names the built-in ones.
+
+    Parameters
+    ----------
+    name : str
+        The airframe's name.
+    mass : float
+        Mass (kg).
+    inertia : ndarray, shape (3, 3)
+        Inertia about the centre of mass (kg m²), body frame.
+    rotors : tuple of Rotor
+        The rotors (at least 4): position, spin and propeller coefficients.
+    motor : Motor
+        Motor speed limits and time constant.
+    drag_linear : ndarray, shape (3,)
+        Linear drag coefficients (N s/m), body axes.
+    drag_quadratic : float
+        Quadratic drag coefficient (N s²/m²).
+    propeller : str
+        The propeller's name.
+    description : str
+        One line for ``rotorswarm list``.
+    """
 
     name: str
     mass: float
@@ -65,22 +90,27 @@ class Airframe:
 
     @property
     def n_rotors(self) -> int:
+        """The number of rotors M."""
         return len(self.rotors)
 
     @property
     def c_T(self) -> np.ndarray:
+        """Thrust coefficients ``(M,)`` (N s²)."""
         return np.array([r.c_T for r in self.rotors])
 
     @property
     def c_Q(self) -> np.ndarray:
+        """Drag-torque coefficients ``(M,)`` (N m s²)."""
         return np.array([r.c_Q for r in self.rotors])
 
     @property
     def rotor_positions(self) -> np.ndarray:
+        """Rotor hub positions ``(M, 3)`` (m), body frame, from the geometric centre."""
         return np.array([r.position for r in self.rotors])
 
     @property
     def spins(self) -> np.ndarray:
+        """Spin signs ``(M,)`` (+1 or −1) of the rotors' reaction torques about body z."""
         return np.array([r.spin for r in self.rotors], dtype=float)
 
     def hover_speed(self, g: float = 9.81) -> float:
@@ -96,6 +126,7 @@ class Airframe:
         return _replace(self, mass=mass)
 
     def with_inertia(self, inertia: np.ndarray) -> Airframe:
+        """A copy with another inertia (for controller-model mismatch)."""
         return _replace(self, inertia=np.asarray(inertia, dtype=float))
 
 
@@ -105,16 +136,7 @@ def _replace(af: Airframe, **changes: object) -> Airframe:
     return replace(af, **changes)
 
 
-_AIRFRAME_FIELDS = {
-    "name",
-    "description",
-    "mass_kg",
-    "inertia_kg_m2",
-    "propeller",
-    "motor",
-    "drag",
-    "rotors",
-}
+_AIRFRAME_FIELDS = AIRFRAME.children("")
 
 
 def _inertia(t: Table) -> np.ndarray:
@@ -124,6 +146,8 @@ def _inertia(t: Table) -> np.ndarray:
     elif isinstance(raw, list) and len(raw) == 3 and all(isinstance(r, list) and len(r) == 3 for r in raw):
         rows = [Table({"row": r}, t._name("inertia_kg_m2"), t.source).vector("row", 3) for r in raw]
         J = np.array(rows)
+    elif raw is None or isinstance(raw, dict):
+        raise t.error("inertia_kg_m2", "must be 3 diagonal values or a 3x3 matrix, got a table")
     else:
         raise t.error("inertia_kg_m2", "must be 3 diagonal values or a 3x3 matrix")
     if not np.allclose(J, J.T, atol=1e-12):
@@ -144,44 +168,45 @@ def _inertia(t: Table) -> np.ndarray:
 
 def airframe_from_table(data: dict, source: str | None = None) -> Airframe:
     """Build and validate an :class:`Airframe` from a parsed TOML table."""
-    t = Table(data, "", source)
-    t.check_unknown(_AIRFRAME_FIELDS)
+    check_tree(data, source)  # size and nesting bounded before any element is read
+    t = Table(data, "", source, AIRFRAME)
+    t.check_unknown()
     name = t.string("name")
-    mass = t.number("mass_kg", positive=True)
+    mass = t.number("mass_kg")
     J = _inertia(t)
     prop = t.table("propeller")
-    prop.check_unknown({"name", "c_T", "c_Q"})
-    c_T = prop.number("c_T", positive=True)
-    c_Q = prop.number("c_Q", positive=True)
+    prop.check_unknown()
+    c_T = prop.number("c_T")
+    c_Q = prop.number("c_Q")
     mot = t.table("motor")
-    mot.check_unknown({"omega_min_rad_s", "omega_max_rad_s", "time_constant_s"})
+    mot.check_unknown()
     motor = Motor(
-        omega_min=mot.number("omega_min_rad_s", nonnegative=True),
-        omega_max=mot.number("omega_max_rad_s", positive=True),
-        time_constant=mot.number("time_constant_s", positive=True),
+        omega_min=mot.number("omega_min_rad_s"),
+        omega_max=mot.number("omega_max_rad_s"),
+        time_constant=mot.number("time_constant_s"),
     )
     if motor.omega_min >= motor.omega_max:
         raise mot.error("omega_min_rad_s", f"must be below omega_max_rad_s ({motor.omega_max:g})")
-    drag = t.table("drag", {})
-    drag.check_unknown({"linear_N_s_per_m", "quadratic_N_s2_per_m2"})
-    drag_lin = drag.vector("linear_N_s_per_m", 3, default=[0.0, 0.0, 0.0])
-    if (drag_lin < 0).any():
-        raise drag.error("linear_N_s_per_m", "must be >= 0")
-    drag_quad = drag.number("quadratic_N_s2_per_m2", 0.0, nonnegative=True)
+    drag = t.table("drag")
+    drag.check_unknown()
+    drag_lin = drag.vector("linear_N_s_per_m")
+    drag_quad = drag.number("quadratic_N_s2_per_m2")
     rotors = []
+    if not t.has("rotors"):
+        raise t.error("rotors", "missing required array of tables [[rotors]]")
     for rt in t.tables("rotors"):
-        rt.check_unknown({"angle_deg", "arm_m", "spin", "height_m", "c_T", "c_Q"})
+        rt.check_unknown()
         spin = rt.raw("spin")
         if spin not in (1, -1) or isinstance(spin, bool):
             raise rt.error("spin", f"must be +1 or -1, got {spin!r}")
         rotors.append(
             Rotor(
                 angle_deg=rt.number("angle_deg"),
-                arm_m=rt.number("arm_m", positive=True),
+                arm_m=rt.number("arm_m"),
                 spin=int(spin),
-                c_T=rt.number("c_T", c_T, positive=True),
-                c_Q=rt.number("c_Q", c_Q, positive=True),
-                height_m=rt.number("height_m", 0.0),
+                c_T=rt.number("c_T", c_T),
+                c_Q=rt.number("c_Q", c_Q),
+                height_m=rt.number("height_m"),
             )
         )
     if len(rotors) < 4:
@@ -214,11 +239,27 @@ def builtin_airframe_dir() -> Path:
 
 
 def list_airframes() -> list[str]:
-    """Names of the built-in airframes (file stems)."""
+    """Names of the built-in airframes (file stems).
+
+    Returns
+    -------
+    list of str
+    """
     return sorted(p.stem for p in builtin_airframe_dir().glob("*.toml"))
 
 
 def load_airframe(name_or_path: str | Path) -> Airframe:
-    """Load a built-in airframe by name (``"quadroxl"``) or any airframe TOML file by path."""
+    """Load a built-in airframe by name (``"quadroxl"``) or any airframe TOML file by path.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A built-in airframe's name (:func:`list_airframes`) or the path of a TOML file.
+
+    Returns
+    -------
+    Airframe
+        Validated; a bad field raises :class:`~rotorswarm.errors.ConfigError` naming it and the file.
+    """
     p = toml_file(name_or_path, builtin_airframe_dir(), "airframe")
     return airframe_from_table(load_toml(p), source=p.name)

@@ -37,6 +37,24 @@ class Allocator:
     Uses the (pseudo-)inverse of :func:`allocation_matrix` (exact inverse for a quadrotor, minimum-norm
     for more rotors). When a rotor would leave ``[ω_min, ω_max]`` the yaw torque is scaled down first
     (roll, pitch and thrust keep priority), then speeds are clipped. Every saturated command is counted.
+
+    Parameters
+    ----------
+    airframe : Airframe
+        The rotor geometry and motor limits (the controller's nominal airframe).
+
+    Attributes
+    ----------
+    B : ndarray, shape (4, M)
+        The allocation matrix (2.8)/(2.10), ``ω²`` → ``(T, τ)``.
+    B_pinv : ndarray, shape (M, 4)
+        Its pseudo-inverse.
+    saturated_count : int
+        Commands that were saturated (clipped, yaw-limited or non-finite).
+    yaw_limited_count : int
+        Commands whose yaw torque was scaled down.
+    command_count : int
+        Commands allocated (one per vehicle per call).
     """
 
     airframe: Airframe

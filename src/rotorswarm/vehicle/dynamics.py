@@ -333,6 +333,26 @@ class Multirotors:
 
     ``step(omega_cmd, n_steps)`` advances every vehicle by ``n_steps × dt`` with the rotor speed
     commands and the disturbances (``f_ext``, ``tau_ext``, ``wind``) held constant.
+
+    Parameters
+    ----------
+    params : PlantParameters
+        The vehicles' physical parameters (:meth:`PlantParameters.from_airframes`).
+    state : ndarray, shape (N, 18 + M)
+        The initial state (:func:`make_state`): position, velocity, R (row-major), ω, rotor speeds.
+    dt : float
+        The integration step (s).
+
+    Attributes
+    ----------
+    f_ext, tau_ext : ndarray, shape (N, 3)
+        External force (N, world frame) and torque (N m, body frame), set by the disturbances.
+    wind : ndarray, shape (N, 3)
+        Wind velocity (m/s), world frame.
+    efficiency : ndarray, shape (N, M)
+        Motor efficiency η (1 with a full battery).
+    time : float
+        Simulation time (s).
     """
 
     def __init__(self, params: PlantParameters, state: np.ndarray, dt: float = 1e-3) -> None:
@@ -355,22 +375,27 @@ class Multirotors:
 
     @property
     def n(self) -> int:
+        """The number of vehicles N."""
         return self.params.n
 
     @property
     def position(self) -> np.ndarray:
+        """Positions ``(N, 3)`` (m), world frame (a view of the state)."""
         return self.state[:, IX : IX + 3]
 
     @property
     def velocity(self) -> np.ndarray:
+        """Velocities ``(N, 3)`` (m/s), world frame."""
         return self.state[:, IV : IV + 3]
 
     @property
     def attitude(self) -> np.ndarray:
+        """Rotation matrices ``(N, 3, 3)``, body to world."""
         return self.state[:, IR : IR + 9].reshape(-1, 3, 3)
 
     @property
     def angular_velocity(self) -> np.ndarray:
+        """Body angular velocities ``(N, 3)`` (rad/s)."""
         return self.state[:, IW : IW + 3]
 
     @property
@@ -385,9 +410,11 @@ class Multirotors:
 
     @property
     def rotor_speed(self) -> np.ndarray:
+        """Rotor speeds ``(N, M)`` (rad/s)."""
         return self.state[:, IM:]
 
     def step(self, omega_cmd: np.ndarray, n_steps: int = 1) -> None:
+        """Advance ``n_steps`` steps of ``dt`` with rotor speed commands ``omega_cmd`` ``(N, M)`` (rad/s) held."""
         p = self.params
         cmd = omega_cmd
         if not (
