@@ -210,3 +210,11 @@ def test_bad_server_settings_are_refused():
         SimFormation(Geofence((0, 0, 0.2), (0, 5, 4)))
     with pytest.raises(ConfigError, match="ws_hz"):
         create_app(SimFormation(), ws_hz=0.0)
+
+
+def test_the_page_refuses_an_unknown_airframe_when_it_starts_not_at_start():
+    from rotorswarm.web.live import SimFormation
+
+    with pytest.raises(ConfigError) as e:
+        SimFormation(airframe="quadrotor")
+    assert e.value.field == "airframe" and "hexarotor" in str(e.value)

@@ -266,6 +266,9 @@ class SimFormation(LiveFormation):
         super().__init__(area, min_separation, max_uavs)
         if not (math.isfinite(speed) and 0.05 <= speed <= 20):
             raise ConfigError("speed", f"must be 0.05..20 × real time, got {speed}")
+        from rotorswarm.formation.case import case_airframe
+
+        case_airframe(airframe)  # an unknown airframe is refused now, not when the operator presses Start
         self.speed, self.airframe, self.realistic = speed, airframe, realistic
         self.frame_hz, self.duration, self.seed = frame_hz, duration, seed
         self._thread: threading.Thread | None = None
