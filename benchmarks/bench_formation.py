@@ -5,15 +5,21 @@
    scattered in a 50 m cube ("far", the start of a formation) and near the curve ("near").
 2. The complete graph on a sphere for 1,000 agents (all pairs, numpy): time per step.
 3. The whole-swarm simulation (1 kHz physics, capture and IMU, per-UAV velocity-mode MPC at 50 Hz,
-   attitude control and observer at 100 Hz, the law with the collision-avoidance filter) of 100 and 1,000
-   hexarotors on a circle: real-time factor.
+   attitude control and observer at 100 Hz, the law with the collision-avoidance filter) of 100, 1,000
+   and 10,000 hexarotors on a circle: real-time factor (median of 3 runs), and where the time goes (the
+   share of each part in one more run under cProfile). The two big swarms are logged at 10 Hz (a 10,000
+   vehicle log at 100 Hz holds 50 MB per second of flight).
 Baseline in the same run: 100 agents, to show the scaling.
 
-Run: ``python benchmarks/bench_formation.py`` (or ``make bench``).
+Run: ``python benchmarks/bench_formation.py`` (or ``make bench``); ``--swarm`` runs part 3 only (it also
+runs against an older checkout with ``PYTHONPATH``, for before/after figures).
 """
 
 from __future__ import annotations
 
+import cProfile
+import pstats
+import sys
 import time
 
 import numpy as np
@@ -30,6 +36,82 @@ def timed(fn, repeats: int) -> list[float]:
         t0 = time.perf_counter()
         fn()
         out.append(time.perf_counter() - t0)
+    return out
+
+
+# Where the whole-swarm simulation's time goes: (label, file suffix, function name), cumulative times.
+PARTS = (
+    ("plant (vehicle/dynamics.py)", "vehicle/dynamics.py", "step"),
+    ("MPC QPs (mpc/linear.py)", "formation/stack.py", "_mpc"),
+    ("safety filter (formation/avoidance.py)", "formation/avoidance.py", "safe_velocity"),
+    ("balancing law (formation/balancing.py)", "formation/balancing.py", "swarm_velocity"),
+    ("attitude control (control/mpc.py)", "control/mpc.py", "acceleration_to_command"),
+    ("observer (control/observer.py)", "control/observer.py", "update"),
+    ("sensing (sensing/*)", "sim/runner.py", "_sensing"),
+    ("allocation (vehicle/allocation.py)", "vehicle/allocation.py", "__call__"),
+    ("logger (sim/runner.py)", "sim/runner.py", "record"),
+)
+SWARMS = ((100, 15.0, 3.0, 100.0), (1000, 120.0, 2.0, 10.0), (10_000, 1200.0, 1.0, 10.0))  # n, R, s, log Hz
+
+
+def _swarm_case(n: int, radius: float, duration: float):
+    from rotorswarm.formation.case import FormationCase
+    from rotorswarm.formation.shapes import Circle
+    from rotorswarm.mpc.limits import MPCLimits
+
+    lim = MPCLimits(velocity=(1.5, 1.5, 1.0), position_min=(-5000, -5000, 0.2), position_max=(5000, 5000, 10))
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    start = np.column_stack([(radius + 1) * np.cos(ang), (radius + 1) * np.sin(ang), np.ones(n)])
+    return FormationCase(f"circle-{n}", Circle((0, 0, 1.0), radius), start, duration=duration, extra={"limits": lim})
+
+
+def _shares(stats: pstats.Stats, total: float) -> dict[str, float]:
+    cum: dict[str, float] = {}
+    for (file, _, func), (_, _, _, ct, _) in stats.stats.items():  # type: ignore[attr-defined]
+        file = file.replace("\\", "/")
+        for label, suffix, name in PARTS:
+            hit = func == name and file.endswith(suffix)
+            if name == "_mpc":  # the QPs, however the stack calls them
+                hit = file.endswith("mpc/linear.py") and func in ("solve_batch", "first_inputs")
+            if name == "_sensing":
+                hit = file.endswith(suffix) and func in ("_imu", "_mocap")
+            if hit:
+                cum[label] = cum.get(label, 0.0) + ct
+    shares = {label: round(cum.get(label, 0.0) / total, 3) for label, _, _ in PARTS}
+    shares["rest"] = round(1.0 - sum(shares.values()), 3)
+    return shares
+
+
+def swarm_rows(runs: int = 3) -> dict:
+    """Real-time factor (median of ``runs``) and per-part time shares of the whole-swarm simulation."""
+    from rotorswarm.sim.formation import build_formation
+
+    out = {}
+    for n, radius, dur, log_hz in SWARMS:
+        case = _swarm_case(n, radius, dur)
+        build_formation(case, log_hz=log_hz).run(0.05)  # compile
+        rtf, cpu = [], []
+        for _ in range(runs):
+            sim = build_formation(case, log_hz=log_hz)
+            c0 = time.process_time()
+            rtf.append(sim.run(dur).info["realtime_factor"])
+            cpu.append(time.process_time() - c0)
+        sim = build_formation(case, log_hz=log_hz)
+        prof = cProfile.Profile()
+        t0 = time.perf_counter()
+        prof.enable()
+        sim.run(dur)
+        prof.disable()
+        total = time.perf_counter() - t0
+        out[f"swarm_sim_{n}"] = {
+            "realtime_factor": float(np.median(rtf)),
+            "realtime_factor_runs": rtf,
+            "cpu_realtime_factor": dur / float(np.median(cpu)),  # flight time over the process's CPU time
+            "sim_s": dur,
+            "log_hz": log_hz,
+            "shares": _shares(pstats.Stats(prof), total),
+        }
+        print(f"- swarm_sim_{n}: {out[f'swarm_sim_{n}']}", flush=True)
     return out
 
 
@@ -51,19 +133,7 @@ def main() -> dict:
         x = rng.normal(size=(n, 3)) * 5
         ts = timed(lambda x=x: swarm_velocity(sph, x), 7)
         out[f"sphere_complete_{n}"] = {"ms_p50": 1e3 * pct(ts, 50), "ms_p99": 1e3 * pct(ts, 99)}
-    from rotorswarm.formation.case import FormationCase
-    from rotorswarm.formation.shapes import Circle
-    from rotorswarm.mpc.limits import MPCLimits
-    from rotorswarm.sim.formation import build_formation
-
-    lim = MPCLimits(velocity=(1.5, 1.5, 1.0), position_min=(-500, -500, 0.2), position_max=(500, 500, 10))
-    for n, R, dur in ((100, 15.0, 5.0), (1000, 120.0, 1.0)):
-        ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
-        start = np.column_stack([(R + 1) * np.cos(ang), (R + 1) * np.sin(ang), np.ones(n)])
-        case = FormationCase(f"circle-{n}", Circle((0, 0, 1.0), R), start, duration=dur, extra={"limits": lim})
-        build_formation(case).run(0.1)  # compile
-        res = build_formation(case).run(dur)
-        out[f"swarm_sim_{n}"] = {"realtime_factor": res.info["realtime_factor"], "sim_s": dur}
+    out.update(swarm_rows())
     print("## formation law (bench_formation.py)")
     for k, v in out.items():
         if "realtime_factor" in v:
@@ -75,4 +145,8 @@ def main() -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    if "--swarm" in sys.argv:  # ``--swarm [RESULT_NAME]``
+        rest = sys.argv[sys.argv.index("--swarm") + 1 :]
+        save(rest[0] if rest else "bench_formation_swarm", swarm_rows())
+    else:
+        main()

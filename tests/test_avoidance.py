@@ -148,3 +148,17 @@ def test_unknown_positions_of_others_are_left_out_and_own_nan_is_refused():
 def test_bad_separation_settings_are_refused(kw, field):
     with pytest.raises(ConfigError, match=field):
         Separation(**kw)
+
+
+def test_the_swarm_filter_gives_each_agent_its_own_onboard_answer():
+    """A crowded swarm of 400 (the k-d tree and the grouped rows) against each agent filtered alone,
+    as on board (direct distances, only its own rows)."""
+    rng = np.random.default_rng(4)
+    x = rng.uniform(-4, 4, (400, 3))
+    v = rng.normal(0, 1.0, (400, 3))
+    sep = Separation(0.6)
+    v_all, counts = safe_velocity(x, v, sep)
+    assert counts["filtered"] > 50
+    for a in range(0, 400, 7):
+        v_one, _ = safe_velocity(x, v[a : a + 1], sep, agents=np.array([a]))
+        np.testing.assert_allclose(v_all[a], v_one[0], atol=1e-9)

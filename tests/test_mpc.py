@@ -8,6 +8,7 @@ from rotorswarm.control.base import Reference, StateEstimate, VehicleModel
 from rotorswarm.control.mpc import lqr_gain, tube_tightening
 from rotorswarm.errors import ConfigError
 from rotorswarm.experiments import mpc_square
+from rotorswarm.mpc import linear
 from rotorswarm.mpc.condensed import condensed, double_integrator
 from rotorswarm.mpc.limits import MPCLimits
 from rotorswarm.mpc.linear import AxisMPC, BlockMPC
@@ -157,6 +158,40 @@ def test_solve_batch_screening_agrees_with_daqp():
     for s, e in zip(screened, exact, strict=True):
         assert s.ok and e.ok
         np.testing.assert_allclose(s.plan, e.plan, atol=1e-8)
+
+
+def test_first_inputs_are_solve_batchs_first_plans_and_daqps():
+    """The swarm's fast path :meth:`BlockMPC.first_inputs` gives ``solve_batch``'s ``plan[0]`` and ``ok``
+    exactly, and DAQP's optimum to rounding, with unconstrained, constrained and failing vehicles, over
+    more vehicles than one matrix-product block."""
+    rng = np.random.default_rng(7)
+    V = 3 * linear.BATCH_ROWS + 5
+    for axes in ((AxisMPC(DT, 15, 0.05, (0.0, 20.0)),) * 3, AxisMPC(DT, 12, 0.05, (60.0, 12.0))):
+        block = BlockMPC(axes, *MPCLimits().bounds(9.81))
+        lo, hi = np.array([-2.0, -2.0, 0.5]), np.array([2.0, 2.0, 3.0])
+        xi0 = np.stack([rng.uniform(lo, hi, (V, 3)), rng.uniform(-1, 1, (V, 3))], axis=2)
+        target = np.stack([rng.uniform(2 * lo, 2 * hi, (V, 3)), rng.uniform(-3, 3, (V, 3))], axis=2)
+        xi0[:3, 1, 1] = 10.0  # too fast to stop inside the box: DAQP finds no solution
+        first, ok = block.first_inputs(xi0, target)
+        batch = block.solve_batch(xi0, target)
+        exact = block.solve_batch(xi0, target, screen=False)
+        statuses = {r.status for r in batch}
+        assert {"unconstrained", "optimal", "infeasible"} <= statuses  # every path taken
+        np.testing.assert_array_equal(ok, [r.ok for r in batch])
+        np.testing.assert_array_equal(first, [r.plan[0] for r in batch])
+        assert not ok[:3].any() and (first[:3] == 0).all()
+        for f, e in zip(first[ok], np.array(exact)[ok], strict=True):
+            np.testing.assert_allclose(f, e.plan[0], atol=1e-8)
+        # The screen itself: blocks of rows give the products of one product of all rows, to rounding (BLAS
+        # may order a block's sums by its size).
+        plans, inside = block._screen(xi0, target)
+        old, linear.BATCH_ROWS = linear.BATCH_ROWS, 10 * V
+        try:
+            plans1, inside1 = block._screen(xi0, target)
+        finally:
+            linear.BATCH_ROWS = old
+        np.testing.assert_allclose(plans, plans1, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(inside, inside1)
 
 
 def test_an_infeasible_block_qp_is_a_failed_result_not_none():

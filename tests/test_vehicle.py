@@ -99,6 +99,29 @@ def test_compiled_kernel_matches_numpy_reference(quad):
     np.testing.assert_allclose(plant.state, expected, atol=1e-9)
 
 
+def test_threaded_and_serial_kernels_agree_bit_for_bit(hexa):
+    """``Multirotors.parallel`` only changes which cores integrate the vehicles, never the numbers."""
+    rng = np.random.default_rng(5)
+    n = 80
+    params = PlantParameters.from_airframes(hexa, n, com_offset=rng.normal(0, 0.01, (n, 3)))
+    state = make_state(
+        n,
+        6,
+        position=rng.normal(size=(n, 3)),
+        attitude=expm_so3(rng.normal(0, 0.3, size=(n, 3))),
+        angular_velocity=rng.normal(size=(n, 3)),
+        rotor_speed=rng.uniform(300, 600, (n, 6)),
+    )
+    plants = [Multirotors(params, state.copy()) for _ in range(2)]
+    plants[1].parallel = True
+    cmd = rng.uniform(200, 700, (n, 6))
+    for p in plants:
+        p.wind[:] = 0.5
+        p.step(cmd, 7)
+    np.testing.assert_array_equal(plants[0].state, plants[1].state)
+    np.testing.assert_array_equal(plants[0].acceleration, plants[1].acceleration)
+
+
 def test_motor_lag_and_efficiency(quad):
     """First-order lag to η·command: after one time constant the speed is 63 % of the way."""
     params = PlantParameters.from_airframes(quad, 1, efficiency=0.9, gravity=0.0)

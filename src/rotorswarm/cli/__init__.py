@@ -117,9 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--delay", type=float, nargs=2, default=[0.0, 0.0], metavar=("MIN", "MAX"), help="delay (s)")
     sw.add_argument("--seed", type=int, default=0)
     sw.add_argument("--name", default="swarm", help="swarm name (the key prefix)")
-    sw.add_argument(
-        "--airframe", default="hexarotor", help=f"one of {', '.join(list_airframes())} (default hexarotor)"
-    )
+    sw.add_argument("--airframe", default="hexarotor", help=f"one of {', '.join(list_airframes())} (default hexarotor)")
     sw.add_argument("--base-port", type=int, help="first port (default: a free range)")
     sw.set_defaults(func=cmd_swarm)
     w = sub.add_parser("world", help="the simulator process of a swarm", description="Run the world of a swarm.")

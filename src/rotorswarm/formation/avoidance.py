@@ -160,8 +160,14 @@ def safe_velocity(
         b.append(rhs)
     owner, G, b = np.concatenate(owner), np.concatenate(G), np.concatenate(b)
     unsafe = np.einsum("pk,pk->p", G, v_nom[owner]) < b - 1e-12
-    for a in np.unique(owner[unsafe]):  # only agents whose law velocity breaks a constraint
-        rows = owner == a
+    hit = np.unique(owner[unsafe])  # only agents whose law velocity breaks a constraint
+    # Each agent's rows in their order in ``owner``, found once (a stable sort) rather than by a scan of
+    # every row per agent, which grew as agents × pairs in a swarm of thousands.
+    order = np.argsort(owner, kind="stable")
+    starts = np.searchsorted(owner[order], hit, side="left")
+    ends = np.searchsorted(owner[order], hit, side="right")
+    for a, lo, hi in zip(hit, starts, ends, strict=True):
+        rows = order[lo:hi]
         Ga, ba = G[rows], b[rows]
         counts["filtered"] += 1
         A = np.vstack([np.column_stack([Ga, np.ones(len(ba))]), [0.0, 0.0, 0.0, 1.0]])

@@ -18,6 +18,7 @@ import numpy as np
 
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.shapes import SMOOTH_SIN, ClosedCurve, MovingShape, Shape, Sphere
+from rotorswarm.formation.spread import DEFAULT_SPACING_S, agent_push, check_spacing, swarm_push
 
 
 def cycle_order(shape: Shape, x: np.ndarray) -> np.ndarray:
@@ -37,6 +38,70 @@ def cycle_neighbours(order: np.ndarray) -> np.ndarray:
     prev = order[(pos - 1) % n]
     nxt = order[(pos + 1) % n]
     return np.stack([prev, nxt], axis=1)
+
+
+def arc_positions(shape: Shape, x: np.ndarray) -> tuple[np.ndarray, float]:
+    """The agents' arc lengths ``(N,)`` along a closed-curve shape (a moving one in its own frame) and the
+    curve's length: what the order repair compares."""
+    base = shape.shape if isinstance(shape, MovingShape) else shape
+    if not isinstance(base, ClosedCurve):
+        raise ConfigError("graph", "arc positions need a closed-curve shape")
+    xl = shape._to_local(x, shape.t) if isinstance(shape, MovingShape) else x
+    return base.arc(xl), base.length
+
+
+def _gap(length: float, sa: np.ndarray, sb: np.ndarray) -> np.ndarray:
+    f = np.mod(sb - sa, length)
+    return np.minimum(f, length - f)
+
+
+def out_of_order(
+    length: float, sp: np.ndarray, si: np.ndarray, sn: np.ndarray, sq: np.ndarray, tol: float = 1e-6
+) -> np.ndarray:
+    """Whether ring neighbours i and n (n next after i; p before i, q after n) should exchange places.
+
+    The rule both of them compute from the same four arc positions on a curve of length ``length``: they
+    swap if that shortens the ring's path along the shape, ``d(p, n) + d(i, q) < d(p, i) + d(n, q)`` (d the
+    geodesic gap), or if n lies behind i (the shorter way from i to n goes backwards) and the swap does not
+    lengthen it. On a ring in the agents' order along the shape neither holds (for 4 or more agents: the
+    sorted ring is the shortest, and a gap longer than half the curve makes any swap longer), so a correctly
+    ordered formation is never touched. ``tol`` is relative to the length."""
+    eps = tol * length
+    keep = _gap(length, sp, si) + _gap(length, sn, sq)
+    swap = _gap(length, sp, sn) + _gap(length, si, sq)
+    behind = np.mod(np.asarray(sn) - si, length) > 0.5 * length + eps
+    return (swap < keep - eps) | (behind & (swap <= keep + eps))
+
+
+def repair_order(length: float, s: np.ndarray, order: np.ndarray, phase: int = 0) -> np.ndarray:
+    """One round of the distributed order repair: the ring ``order`` (agent ids in ring slots) after the
+    disjoint ring-neighbour pairs of this ``phase`` that are :func:`out_of_order` have exchanged places.
+
+    Phases take turns (call with the law tick's count): pairs of slots (j, j + 1) with j even, then j odd,
+    and for an odd ring the pair across the end on its own, so no agent is in two pairs at once and each
+    pair decides from its own four agents only. Rings of 3 or fewer are left as they are (every order of
+    3 agents is the same graph)."""
+    order = np.array(order, int)
+    n = len(order)
+    if n < 4:
+        return order
+    k = phase % (2 if n % 2 == 0 else 3)
+    j = np.array([n - 1]) if k == 2 else np.arange(k, n - 1 if n % 2 else n, 2)
+    s = np.asarray(s, float)
+    i, nx = order[j], order[(j + 1) % n]
+    p, q = order[(j - 1) % n], order[(j + 2) % n]
+    flip = out_of_order(length, s[p], s[i], s[nx], s[q])
+    order[j[flip]], order[((j + 1) % n)[flip]] = nx[flip], i[flip]
+    return order
+
+
+def ring_order(neighbours: np.ndarray) -> np.ndarray:
+    """The ring order (agent ids from agent 0 along the next-pointers) of a cycle graph ``(N, 2)``."""
+    nb = np.asarray(neighbours, int)
+    order = [0]
+    for _ in range(len(nb) - 1):
+        order.append(int(nb[order[-1], 1]))
+    return np.array(order)
 
 
 def complete_weights(n: int) -> np.ndarray:
@@ -68,12 +133,17 @@ def agent_velocity(
     v_max: float | None = 2.0,
     ages: np.ndarray | None = None,
     max_age: float = 0.5,
+    spacing: str = "thesis",
+    spacing_s: float = DEFAULT_SPACING_S,
 ) -> np.ndarray:
     """(5.4) for one agent from its own position ``xi (3,)`` and its neighbours' ``(K, 3)``.
 
     If a neighbour's data are missing (None or NaN) or older than ``max_age`` seconds (``ages``), the
-    agent holds its position (zero velocity) instead of steering on old numbers.
+    agent holds its position (zero velocity) instead of steering on old numbers. ``spacing`` chooses the
+    spacing term on a sphere (:mod:`rotorswarm.formation.spread`): ``"thesis"`` (5.4) or ``"riesz"``
+    (exponent ``spacing_s``), computed from the same positions.
     """
+    spacing, spacing_s = check_spacing(spacing, spacing_s)
     if neighbours is None:
         return np.zeros(3)
     nb = np.asarray(neighbours, float)
@@ -83,6 +153,13 @@ def agent_velocity(
         return np.zeros(3)
     xi = _check(np.atleast_2d(xi))
     xn = _check(np.atleast_2d(neighbours))
+    if spacing != "thesis":  # a sphere's spacing potential on the complete graph (formation/spread.py)
+        ri = shape.retract(xi)
+        push = _tangential(agent_push(shape, ri[0], shape.retract(xn), spacing_s), ri[0] - xi[0])
+        v = _saturate(k_r * (ri[0] - xi[0]), v_max) + _saturate(k_b * push, v_max)
+        if isinstance(shape, MovingShape):
+            v = v + shape.feedforward(xi)[0]
+        return v
     if weights is None and len(xn) == 2:
         # The cycle graph (previous, next): exactly the swarm law's row for this agent, computed from
         # these three positions only.
@@ -126,12 +203,21 @@ def swarm_velocity(
     k_b: float = 1.0,
     d_min: float = 0.05,
     v_max: float | None = 2.0,
+    spacing: str = "thesis",
+    spacing_s: float = DEFAULT_SPACING_S,
 ) -> np.ndarray:
-    """(5.4) for every agent. Give ``neighbours (N, K)`` (e.g. the cycle graph) or a weight matrix ``W``."""
+    """(5.4) for every agent. Give ``neighbours (N, K)`` (e.g. the cycle graph) or a weight matrix ``W``.
+
+    ``spacing="riesz"`` replaces the spacing term on a sphere by the Riesz potential of
+    :mod:`rotorswarm.formation.spread` (complete graph, exponent ``spacing_s``); ``"thesis"`` is (5.4)."""
+    spacing, spacing_s = check_spacing(spacing, spacing_s)
     x = _check(x)
     n = len(x)
     base = shape.shape if isinstance(shape, MovingShape) else shape
-    if neighbours is not None:
+    if spacing != "thesis":
+        r = shape.retract(x)
+        push = swarm_push(shape, r, spacing_s)
+    elif neighbours is not None:
         nb = np.asarray(neighbours, int)
         if isinstance(base, ClosedCurve):  # arc lengths once, then the law in O(N·K)
             xl = shape._to_local(x, shape.t) if isinstance(shape, MovingShape) else x

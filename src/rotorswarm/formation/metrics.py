@@ -3,9 +3,10 @@
 The simulation (:mod:`rotorswarm.experiments.formations`), the swarm's world process and the draw-and-fly
 page all report these figures, so that the same positions give the same numbers everywhere:
 
-* **shape error** (m): the largest distance of an agent from the shape. For a 2D shape flown at an
-  altitude it is ``hypot(horizontal distance from the curve, z − altitude)`` (the vertical error is counted
-  once); otherwise the 3D distance to the retraction r(x).
+* **shape error** (m): the largest distance of an agent from the shape. For a horizontal closed curve
+  flown at an altitude it is ``hypot(horizontal distance from the curve, z − altitude)`` (the vertical error
+  is counted once); otherwise (a sphere, a closed curve that is not horizontal: the altitude is ignored) the
+  3D distance to the retraction r(x).
 * **balance error**: for a closed curve, the spread of the neighbour gaps along the cycle relative to their
   mean, ``(max − min)/mean`` (:func:`~rotorswarm.formation.balancing.balance_error`), with the cycle order
   taken once — at the first sample judged — unless the caller gives it; for a 3D shape (complete graph),
@@ -24,16 +25,30 @@ import numpy as np
 
 from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order, sphere_balance_error
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape
+from rotorswarm.formation.spread import spread_ratio
 
 SHAPE_TOLERANCE_M = 0.05  # converged: shape error below 5 cm …
 BALANCE_TOLERANCE = 0.03  # … and balance error below 3 %
 BALANCE_WINDOW_S = 1.0  # the balance is judged as its mean over this trailing window
 
 
-def is_planar(shape: Shape) -> bool:
-    """True for a closed curve (flown on the cycle graph at an altitude), also when it moves."""
+def uses_cycle(shape: Shape) -> bool:
+    """True for a closed curve, also when it moves: its agents balance on the cycle graph (erratum 14)."""
     base = shape.shape if isinstance(shape, MovingShape) else shape
     return isinstance(base, ClosedCurve)
+
+
+def holds_altitude(shape: Shape) -> bool:
+    """True for a horizontal closed curve (a 2D shape, or 3D points all at one height), also when it moves:
+    it is flown at an altitude. A closed curve that is not horizontal is flown in 3D, as a sphere is."""
+    base = shape.shape if isinstance(shape, MovingShape) else shape
+    return isinstance(base, ClosedCurve) and base.horizontal
+
+
+def is_planar(shape: Shape) -> bool:
+    """Deprecated name of :func:`uses_cycle` (a closed curve, flown on the cycle graph); whether it is flown
+    at an altitude is :func:`holds_altitude`."""
+    return uses_cycle(shape)
 
 
 def shape_at(shape: Shape, t: float) -> Shape:
@@ -45,7 +60,7 @@ def agent_errors(shape: Shape, t: float, x: np.ndarray, altitude: float | None) 
     """Each agent's distance from ``shape`` at ``t`` (m), ``(N,)``: see the module docstring."""
     s = shape_at(shape, t)
     d = s.retract(x) - x
-    if is_planar(shape) and altitude is not None:
+    if holds_altitude(shape) and altitude is not None:
         return np.hypot(np.linalg.norm(d[:, :2], axis=1), x[:, 2] - altitude)
     return np.linalg.norm(d, axis=1)
 
@@ -58,7 +73,7 @@ def cycle_of(shape: Shape, t: float, x: np.ndarray) -> np.ndarray:
 def balance(shape: Shape, t: float, x: np.ndarray, neighbours: np.ndarray | None = None) -> float:
     """The balance error of ``x`` at ``t``; a closed curve's cycle is ``neighbours`` or the order of ``x``."""
     s = shape_at(shape, t)
-    if is_planar(shape):
+    if uses_cycle(shape):
         nb = cycle_of(shape, t, x) if neighbours is None else neighbours
         return balance_error(s, x, nb)
     return sphere_balance_error(s, x)
@@ -168,7 +183,10 @@ def formation_metrics(
     -------
     dict
         ``converged``, ``time_s``, ``shape_error_m``, ``balance_error``, ``balance_error_peak``,
-        ``min_separation_m``, ``arrival_times_s``, ``arrival_spread_s``, ``min_obstacle_clearance_m``.
+        ``min_separation_m``, ``arrival_times_s``, ``arrival_spread_s``, ``min_obstacle_clearance_m``, and
+        for a sphere ``spread_ratio``: the smallest angular separation of two agents over the best known for
+        N (:func:`~rotorswarm.formation.spread.spread_ratio`; 1 at a best spread), its mean over the last
+        ``final_s`` (None for other shapes, or N beyond the table).
     """
     t = np.asarray(t, float)
     P = np.asarray(P, float)
@@ -179,7 +197,7 @@ def formation_metrics(
     nb = neighbours
     for k in range(len(t)):
         x = P[k]
-        if nb is None and is_planar(shape):
+        if nb is None and uses_cycle(shape):
             nb = cycle_of(shape, float(t[k]), x)
         e = agent_errors(shape, float(t[k]), x, altitude)
         bal_inst[k] = balance(shape, float(t[k]), x, nb)
@@ -204,4 +222,11 @@ def formation_metrics(
         "min_separation_m": min_separation(P),
         "arrival_times_s": arrivals,
         "arrival_spread_s": float(max(arr) - min(arr)) if len(arr) == n else None,
+        "spread_ratio": _spread(t[last], P[last], shape),
     }
+
+
+def _spread(t: np.ndarray, P: np.ndarray, shape: Shape) -> float | None:
+    """The mean spread ratio over samples ``P`` ``(T, N, 3)`` at ``t`` (None unless a sphere in the table)."""
+    vals = [spread_ratio(shape_at(shape, float(tk)), x) for tk, x in zip(t, P)]
+    return None if not vals or vals[0] is None else float(np.mean(vals))

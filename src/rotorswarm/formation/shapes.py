@@ -28,6 +28,7 @@ import numpy as np
 from rotorswarm.errors import ConfigError
 
 _BLOCK = 8  # consecutive segments per bounding ball in the closest-point search
+HORIZONTAL_TOL = 1e-3  # m: a closed curve whose points' heights differ by no more than this is horizontal
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -119,6 +120,13 @@ class ClosedCurve(Shape):
             c = 0.5 * (v.min(axis=0) + v.max(axis=0))
             self._block_c[b] = c
             self._block_r[b] = np.linalg.norm(v - c, axis=1).max()
+
+    @property
+    def horizontal(self) -> bool:
+        """Whether the curve lies in a horizontal plane (its points' heights within ``HORIZONTAL_TOL``): such a
+        curve is flown at an altitude; any other closed curve is flown in 3D, following its own height."""
+        z = np.asarray(self.points, float)[:, 2]
+        return bool(z.max() - z.min() <= HORIZONTAL_TOL)
 
     def point_at(self, s: np.ndarray) -> np.ndarray:
         """The points ``(..., 3)`` at arc lengths ``s`` (m, taken modulo the length)."""

@@ -2,10 +2,12 @@
 
 Each UAV runs the balancing law (5.4) on its own and its neighbours' positions; the law's output ẋ_i is
 the *terminal velocity reference* of an MPC in velocity mode (erratum 15): zero stage cost, terminal cost
-on the velocity error (and, for 2D shapes, on the altitude), N = 15 at 50 Hz, (5.16)–(5.19). The position
+on the velocity error (and, for horizontal closed curves, on the altitude; a closed curve that is not
+horizontal is flown in 3D like a sphere), N = 15 at 50 Hz, (5.16)–(5.19). The position
 law is F' = m ū[0] − b̂_F, the attitude law is that of chapter 3 with ω_ref = (0, 0, ψ_ref − ψ) and the
 observer's b̂_τ (5.21)–(5.24). The cycle graph's order is taken from the agents' order along the shape
-at the first step (erratum 14).
+at the first step (erratum 14), and repaired at law ticks if ring neighbours find themselves out of order
+along the shape (:func:`~rotorswarm.formation.balancing.repair_order`).
 
 Vectorised here over the vehicles for simulation; every quantity a vehicle uses is its own or its graph
 neighbours', so the same code runs per UAV in the swarm runtime.
@@ -23,8 +25,16 @@ from rotorswarm.control.mpc import acceleration_to_command
 from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.avoidance import Separation, safe_velocity
-from rotorswarm.formation.balancing import cycle_neighbours, cycle_order, swarm_velocity
+from rotorswarm.formation.balancing import (
+    arc_positions,
+    cycle_neighbours,
+    cycle_order,
+    repair_order,
+    ring_order,
+    swarm_velocity,
+)
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, compile_kernels
+from rotorswarm.formation.spread import DEFAULT_SPACING_S, check_spacing, sphere_of
 from rotorswarm.mpc.limits import MPCLimits
 from rotorswarm.mpc.linear import AxisMPC, BlockMPC
 
@@ -62,6 +72,9 @@ class FormationController(Controller):
     obstacle_clearance: float = 0.3  # m, from the obstacles' surfaces
     separation_rate: float = 1.5  # 1/s, γ of the barrier functions (formation/avoidance.py)
     schedule: tuple = ()  # ((t_s, shape, altitude), ...): switch the target shape in flight
+    spacing: str = "thesis"  # a sphere's spacing term: "thesis" (5.4) or "riesz" (formation/spread.py)
+    spacing_s: float = DEFAULT_SPACING_S  # the Riesz exponent of spacing="riesz"
+    order_repair: bool = True  # ring neighbours out of order along a closed curve exchange places
     name: ClassVar[str] = "formation"
 
     def __post_init__(self) -> None:
@@ -69,16 +82,23 @@ class FormationController(Controller):
             raise ConfigError("formation.shape", "a formation needs a target shape")
         positive_gain("formation.k_r", self.k_r, 1)
         positive_gain("formation.k_b", self.k_b, 1)
+        self.spacing, self.spacing_s = check_spacing(self.spacing, self.spacing_s)
+        if self.spacing != "thesis":
+            for sh in (self.shape, *(entry[1] for entry in self.schedule)):
+                b = sh.shape if isinstance(sh, MovingShape) else sh
+                if not isinstance(b, ClosedCurve) and sphere_of(sh) is None:
+                    raise ConfigError("formation.spacing", f"spacing {self.spacing!r} needs a sphere (or a 2D shape)")
         self._kw = positive_gain("formation.k_omega", self.k_omega)
         self.dt = 1.0 / self.mpc_rate_hz
         self._every = max(1, round(self.rate_hz / self.mpc_rate_hz))
         vel = AxisMPC(self.dt, self.horizon, self.input_weight, (0.0, self.velocity_weight))
         alt = AxisMPC(self.dt, self.horizon, self.input_weight, (self.altitude_weight, self.velocity_weight))
         base = self.shape.shape if isinstance(self.shape, MovingShape) else self.shape
-        self.planar = isinstance(base, ClosedCurve)
+        self.cycle = isinstance(base, ClosedCurve)  # the cycle graph (erratum 14)
+        self.planar = self.cycle and base.horizontal  # flown at an altitude; other curves follow their height
         for _, sh, sh_alt in self.schedule:
             b = sh.shape if isinstance(sh, MovingShape) else sh
-            if isinstance(b, ClosedCurve) and sh_alt is None and self.altitude is None:
+            if isinstance(b, ClosedCurve) and b.horizontal and sh_alt is None and self.altitude is None:
                 raise ConfigError("formation.schedule", "a 2D shape in the schedule needs an altitude")
         compile_kernels()  # any shape may be switched to in flight
         if self.planar and self.altitude is None:
@@ -110,6 +130,8 @@ class FormationController(Controller):
         self._next_switch = 0
         self._acc = np.zeros((self.n, 3))
         self.neighbours: np.ndarray | None = None
+        self._order: np.ndarray | None = None  # the ring's agents slot by slot (the order repair's state)
+        self.ring_swaps = 0
         self.failures = 0
         self.avoidance = {"filtered": 0, "slack": 0, "failed": 0}  # agent-steps the safety filter changed
         self.v_des = np.zeros((self.n, 3))
@@ -121,18 +143,39 @@ class FormationController(Controller):
         """Switch the target shape in flight; the cycle order is taken anew from the agents' positions."""
         self.shape = shape
         base = shape.shape if isinstance(shape, MovingShape) else shape
-        self.planar = isinstance(base, ClosedCurve)
+        self.cycle = isinstance(base, ClosedCurve)
+        self.planar = self.cycle and base.horizontal
         if altitude is not None:
             self.altitude = altitude
         self.neighbours = None
 
     def _law(self, t: float, x: np.ndarray) -> np.ndarray:
         shape = self.shape.at(t) if isinstance(self.shape, MovingShape) else self.shape
-        if self.planar:
+        if self.cycle:
             if self.neighbours is None:
-                self.neighbours = cycle_neighbours(cycle_order(shape, x))
+                self._order = cycle_order(shape, x)
+                self.neighbours = cycle_neighbours(self._order)
+            elif self.order_repair:
+                self._repair(shape, x)
             return swarm_velocity(shape, x, self.neighbours, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
-        return swarm_velocity(shape, x, None, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max)
+        return swarm_velocity(
+            shape, x, None, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max, spacing=self.spacing, spacing_s=self.spacing_s
+        )
+
+    def _repair(self, shape: Shape, x: np.ndarray) -> None:
+        """The distributed order repair (:func:`~rotorswarm.formation.balancing.repair_order`) at this law
+        tick: ring neighbours out of order along the curve exchange places in the cycle."""
+        if self.n < 4:  # every order of 3 agents is the same graph
+            return
+        if self._order is None or not np.array_equal(cycle_neighbours(self._order), self.neighbours):
+            self._order = ring_order(self.neighbours)  # a cycle set from outside
+        s, length = arc_positions(shape, x)
+        order = repair_order(length, s, self._order, self._tick // self._every)
+        swaps = int((order != self._order).sum()) // 2
+        if swaps:
+            self.ring_swaps += swaps
+            self._order = order
+            self.neighbours = cycle_neighbours(order)
 
     def _safe(self, x: np.ndarray, v: np.ndarray, agents: np.ndarray | None = None) -> np.ndarray:
         """The law's velocities of ``agents`` (default all) through the collision-avoidance filter
@@ -163,9 +206,7 @@ class FormationController(Controller):
             # A vehicle outside the position box (e.g. still on the ground, z = 0 < z_min) is planned for
             # from the box's edge: the QP stays feasible and the plan leads it back inside.
             xi0 = np.stack([np.clip(x, self._box[0], self._box[1]), est.velocity], axis=2)
-            results = self._blocks[self.planar].solve_batch(xi0, target)
-            ok = np.array([r.ok for r in results])
-            self._acc = np.array([r.plan[0] for r in results])
+            self._acc, ok = self._blocks[self.planar].first_inputs(xi0, target)  # solve_batch's plan[0], ok
             if not ok.all():
                 self.failures += int((~ok).sum())
                 self._acc[~ok] = np.clip(-2.0 * est.velocity[~ok], -3.0, 3.0)  # hold: brake to a stop

@@ -22,7 +22,7 @@ from rotorswarm.disturbance.wind import ConstantWind, DrydenTurbulence, Gust, Wi
 from rotorswarm.disturbance.wrench import ScheduledWrench, WrenchStep
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.case import FormationCase, grid_start
-from rotorswarm.formation.metrics import is_planar
+from rotorswarm.formation.metrics import holds_altitude
 from rotorswarm.formation.stack import FormationController
 from rotorswarm.geometry import euler_to_rotation
 from rotorswarm.schema import LIMITS, SCENARIO, check_tree, short
@@ -521,7 +521,7 @@ def _formation(t: Table, sc: Scenario) -> FormationCase:
     altitude = f.number("altitude_m")
     spec = f.raw("shape")
     shape, _ = shape_from_spec(spec, f._name("shape"), altitude)
-    planar = is_planar(shape)
+    planar = holds_altitude(shape)
     if f.has("start_m"):
         start = f.points("start_m")
         if f.has("agents") and f.integer("agents") != len(start):

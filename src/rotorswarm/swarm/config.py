@@ -14,8 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from rotorswarm.errors import ConfigError
+from rotorswarm.formation.metrics import holds_altitude, uses_cycle
 from rotorswarm.formation.shapes import Shape
-from rotorswarm.formation.specs import is_planar, shape_from_spec
+from rotorswarm.formation.specs import shape_from_spec
+from rotorswarm.formation.spread import DEFAULT_SPACING_S, check_spacing
 
 
 @dataclass
@@ -71,8 +73,11 @@ class SwarmConfig:
     realistic: bool = True
     geofence: Geofence = field(default_factory=Geofence)
     min_separation: float = 0.6
+    spacing: str = "thesis"  # a sphere's spacing term: "thesis" (5.4) or "riesz" (formation/spread.py)
+    spacing_s: float = DEFAULT_SPACING_S  # the Riesz exponent of spacing="riesz"
 
     def __post_init__(self) -> None:
+        self.spacing, self.spacing_s = check_spacing(self.spacing, self.spacing_s)
         if isinstance(self.geofence, dict):
             self.geofence = Geofence(**{k: tuple(v) for k, v in self.geofence.items()})
         if not isinstance(self.n, int) or self.n < 2:
@@ -80,8 +85,8 @@ class SwarmConfig:
         if self.n > 400:
             raise ConfigError("n", f"at most 400 agents per swarm (one port each), got {self.n}")
         shape, box = shape_from_spec(self.shape)
-        self.geofence.check(box, self.altitude if is_planar(shape) else None)
-        if is_planar(shape) and self.altitude is None:
+        self.geofence.check(box, self.altitude if holds_altitude(shape) else None)
+        if holds_altitude(shape) and self.altitude is None:
             raise ConfigError("altitude", "a 2D shape needs the altitude to fly it at")
         start = np.asarray(self.start, float)
         if start.shape != (self.n, 3) or not np.isfinite(start).all():
@@ -117,7 +122,7 @@ class SwarmConfig:
 
     def links(self, i: int) -> list[int]:
         """The agents agent ``i`` talks to: the complete graph for 3D shapes, else the cycle within ``reach``."""
-        if not is_planar(self.target()):
+        if not uses_cycle(self.target()):
             return [j for j in range(self.n) if j != i]
         out: list[int] = []
         for k in range(1, self.reach + 1):

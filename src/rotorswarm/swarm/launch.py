@@ -20,7 +20,7 @@ import numpy as np
 
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import cycle_order
-from rotorswarm.formation.metrics import is_planar
+from rotorswarm.formation.metrics import uses_cycle
 from rotorswarm.formation.specs import shape_from_spec
 from rotorswarm.swarm.config import SwarmConfig
 
@@ -46,7 +46,7 @@ def free_base_port(n: int, host: str = "127.0.0.1", start: int = 17400) -> int:
 def number_along_shape(spec: dict, start: np.ndarray) -> np.ndarray:
     """Start positions reordered so that agent ids follow the shape (the cycle graph is then the ring of ids)."""
     shape, _ = shape_from_spec(spec)
-    if not is_planar(shape):
+    if not uses_cycle(shape):
         return start
     return start[cycle_order(shape, start)]
 

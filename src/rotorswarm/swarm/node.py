@@ -28,7 +28,7 @@ from rotorswarm.control.base import Reference, StateEstimate
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import agent_velocity
 from rotorswarm.formation.case import FormationCase, onboard_model
-from rotorswarm.formation.metrics import is_planar, shape_at
+from rotorswarm.formation.metrics import holds_altitude, shape_at, uses_cycle
 from rotorswarm.formation.stack import FormationController, formation_limits
 from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.messages import Message, Mode, split_sensor
@@ -46,12 +46,17 @@ def case_of(cfg: SwarmConfig) -> FormationCase:
         shape,
         np.asarray(cfg.start, float),
         duration=cfg.duration,
-        altitude=cfg.altitude if is_planar(shape) else None,
+        altitude=cfg.altitude if holds_altitude(shape) else None,
         airframe=cfg.airframe,
         realistic=cfg.realistic,
         seed=cfg.seed,
         rate_hz=cfg.control_hz,
-        extra={"min_separation": cfg.min_separation, "limits": formation_limits(cfg.geofence.low, cfg.geofence.high)},
+        extra={
+            "min_separation": cfg.min_separation,
+            "limits": formation_limits(cfg.geofence.low, cfg.geofence.high),
+            "spacing": cfg.spacing,
+            "spacing_s": cfg.spacing_s,
+        },
     )
 
 
@@ -66,8 +71,17 @@ class OnboardFormation(FormationController):
         self.nearby = np.zeros((0, 3))
 
     def _law(self, t: float, x: np.ndarray) -> np.ndarray:
+        shape = shape_at(self.shape, t)
+        spacing = "thesis" if uses_cycle(shape) else self.spacing  # a sphere's spacing term (formation/spread.py)
         v = agent_velocity(
-            shape_at(self.shape, t), x[0], self.neighbour_positions, k_r=self.k_r, k_b=self.k_b, v_max=self.v_max
+            shape,
+            x[0],
+            self.neighbour_positions,
+            k_r=self.k_r,
+            k_b=self.k_b,
+            v_max=self.v_max,
+            spacing=spacing,
+            spacing_s=self.spacing_s,
         )
         return v[None, :]
 
@@ -143,12 +157,14 @@ class OnboardNode:
             altitude=case.altitude,
             min_separation=cfg.min_separation,
             limits=case.extra["limits"],
+            spacing=cfg.spacing,
+            spacing_s=cfg.spacing_s,
         )
         # The law runs on every `law_every`-th control step, as in the single-process stack.
         self.law_every = max(1, round(cfg.control_hz / self.stack.mpc_rate_hz))
         self.steps = 0
         self.links = cfg.links(agent_id)
-        self.planar = is_planar(case.shape)
+        self.planar = uses_cycle(case.shape)  # the ring of ids is the cycle graph
         self.mode = Mode.FLYING
         self.reason = ""
         self.ring = RingRecord()
@@ -199,7 +215,7 @@ class OnboardNode:
                 self.mode, self.reason = Mode.LANDING, "the operator asked to land"
                 return None, self.mode
             self.stack.set_shape(cmd.shape, cmd.altitude)
-            self.planar = is_planar(cmd.shape)
+            self.planar = uses_cycle(cmd.shape)
         p, v, R, w, a = split_sensor(sensor)
         if self.steps % self.law_every == 0:
             self._law_inputs(t, neighbours)

@@ -20,8 +20,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from rotorswarm.errors import ConfigError
+from rotorswarm.formation.metrics import holds_altitude
 from rotorswarm.formation.shapes import Shape
-from rotorswarm.formation.specs import is_planar, shape_from_spec
+from rotorswarm.formation.specs import shape_from_spec
 from rotorswarm.swarm.config import Geofence, SwarmConfig
 
 COMMAND_VERSION = 1
@@ -77,7 +78,7 @@ def check_shape(
     ):
         raise ConfigError(f"{where}.altitude", f"must be a number, got {altitude!r}")
     shape, box = shape_from_spec(spec, f"{where}.shape", altitude)
-    planar = is_planar(shape)
+    planar = holds_altitude(shape)
     if planar and altitude is None:
         raise ConfigError(f"{where}.altitude", "a 2D shape needs an altitude")
     geofence.check(box, altitude if planar else None, f"{where}.shape")

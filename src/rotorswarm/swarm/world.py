@@ -34,7 +34,7 @@ import numpy as np
 from rotorswarm.control.base import Reference, StateEstimate
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import cycle_neighbours
-from rotorswarm.formation.metrics import formation_metrics, is_planar
+from rotorswarm.formation.metrics import formation_metrics, uses_cycle
 from rotorswarm.formation.specs import shape_from_spec
 from rotorswarm.sim.clock import SimulatedClock, WallClock
 from rotorswarm.sim.formation import formation_parts
@@ -264,7 +264,7 @@ def swarm_metrics(
     out: dict[str, Any] = {"flying": ids.tolist(), "final_position": P[-1].tolist() if len(P) else []}
     if len(P) == 0 or len(ids) < 2:
         return out
-    ring = cycle_neighbours(np.arange(len(ids))) if is_planar(shape) else None  # ids follow the shape
+    ring = cycle_neighbours(np.arange(len(ids))) if uses_cycle(shape) else None  # ids follow the shape
     m = formation_metrics(t, P[:, ids], shape, altitude, neighbours=ring)
     out.update(
         converged=m["converged"],

@@ -150,7 +150,10 @@ def _require_finite(name: str, arr: np.ndarray) -> None:
         raise ConfigError(name, f"must be finite, got {arr[idx]} at index {idx}")
 
 
-@nb.njit(cache=True, fastmath=False, inline="always")
+# error_model="numpy": divisions follow IEEE (the divisors here, masses and motor time constants, are
+# validated positive) instead of testing for zero to raise ZeroDivisionError; the same results, and
+# the kernel took 0.41 instead of 0.98 µs of CPU per vehicle and step (1,000 hexarotors).
+@nb.njit(cache=True, fastmath=False, inline="always", error_model="numpy")
 def _deriv(s, ds, i, P):
     # P holds the inputs and parameters of all vehicles (a tuple, so numba compiles one specialisation).
     omega_cmd, f_ext, tau_ext, wind, mass, J, Jinv, arms, axes, cT, cQs, mtau, wmax, eff, dlin, dquad, g, M, acc_out = P
@@ -320,11 +323,16 @@ def _compile(parallel: bool):
         "_integrate_parallel" if parallel else "_integrate_serial",
     )
     fn.__qualname__ = fn.__name__
-    return nb.njit(cache=True, parallel=parallel)(fn)
+    return nb.njit(cache=True, parallel=parallel, error_model="numpy")(fn)
 
 
 _integrate_serial = _compile(False)
 _integrate_parallel = _compile(True)
+# The threaded kernel (one vehicle per iteration, split statically over the cores) is used only when a
+# plant asks for it (``Multirotors.parallel``). On the shared 2-core machine the serial kernel was faster
+# at every swarm size: a static split waits for the slowest core, and the idle OpenMP workers spin
+# against the main thread's controllers (whole-swarm simulation of 1,000 UAVs, alternating runs: 0.49x and
+# 0.52x real time threaded, 1.11x and 1.28x serial; benchmarks/bench_formation.py, docs/benchmarks.md).
 PARALLEL_MIN_VEHICLES = 64
 
 
@@ -353,7 +361,12 @@ class Multirotors:
         Motor efficiency η (1 with a full battery).
     time : float
         Simulation time (s).
+    parallel : bool
+        Integrate on all cores (numba threads) when there are at least ``PARALLEL_MIN_VEHICLES`` vehicles;
+        off by default (see ``PARALLEL_MIN_VEHICLES``). The results are the same either way.
     """
+
+    parallel: bool = False
 
     def __init__(self, params: PlantParameters, state: np.ndarray, dt: float = 1e-3) -> None:
         if not dt > 0:
@@ -426,7 +439,7 @@ class Multirotors:
             cmd = np.ascontiguousarray(np.broadcast_to(omega_cmd, (p.n, p.n_rotors)), dtype=float)
         if not np.isfinite(cmd).all():
             raise ConfigError("omega_cmd", "rotor speed command contains NaN or inf")
-        kernel = _integrate_parallel if p.n >= PARALLEL_MIN_VEHICLES else _integrate_serial
+        kernel = _integrate_parallel if self.parallel and p.n >= PARALLEL_MIN_VEHICLES else _integrate_serial
         kernel(
             self.state,
             cmd,

@@ -1,0 +1,173 @@
+"""Evenly spread spheres (beyond the thesis): spacing potentials of the Thomson/Tammes kind, and a spread metric.
+
+The thesis's spacing term on a sphere is the gradient of φ = Σ ln d_geo over the complete graph (5.1)–(5.4).
+That objective rewards antipodal pairs (THESIS-NOTES erratum 17): from most starts 4 agents end as a
+square on a great circle and 8 as a cube. What users mean by "evenly spread" is the Tammes kind of spread
+(the largest smallest distance between two agents: the regular tetrahedron for 4, the octahedron for 6,
+the icosahedron for 12), or the Thomson kind (the least electrostatic energy).
+
+``spacing="riesz"`` descends the Riesz s-energy on *chordal* distance, E_s = Σ_{i<j} |u_i − u_j|^(−s)
+(u the agents' unit vectors from the centre). Each agent follows its own part of the gradient, divided by
+its own Σ_j |u_i − u_j|^(−s) — a positive number per agent, so E_s still falls along every trajectory —
+which makes the term a soft-min of the agent's log-distances:
+
+    ẋ_i = k_r (r(x_i) − x_i) + k_b R P_i Σ_j w_ij (u_i − u_j)/|u_i − u_j|²,   w_ij = c_ij^(−s) / Σ_k c_ik^(−s)
+
+with P_i the projection on the tangent plane at u_i and c_ij = |u_i − u_j|. Far from balance the push is
+like the thesis's (1/distance from the nearest agents); s sets how much the nearest agents dominate:
+s = 0 is the chordal log energy, s = 1 Thomson's problem, and as s → ∞ the minimisers tend to the
+Tammes problem's best spreads. With s = 80 (the default) random starts end within 1 % of the best known
+smallest separation for N = 4 … 12 (``tests/test_spread.py``). Like the complete-graph law, agent i's velocity
+needs only its own and the other agents' positions.
+
+The spacing term's restoring rate near balance grows with s, up to about 0.9 s k_b (1/s) on a unit sphere
+(0.13 s k_b for 4 agents); with the vehicles' 50 Hz law and MPC that is fine for small N, and a smaller s
+(or k_b) is smoother for large N.
+
+Best-known spreads: :data:`TAMMES_DEG`, the largest smallest angular separation (degrees) of N points on a
+sphere, from N. J. A. Sloane's tables of spherical codes (R. H. Hardin, N. J. A. Sloane, W. D. Smith,
+"Spherical codes", http://neilsloane.com/packings/dim3/), which agree with the Tammes-problem literature:
+proved optimal for N ≤ 14 and N = 24 — Fejes Tóth 1943 (3, 4, 6, 12), Schütte & van der Waerden 1951
+(5, 7, 8, 9), Danzer 1963/1986 (10, 11), Robinson 1961 (24), Musin & Tarasov 2012/2015 (13, 14) — and the
+best known (conjectured optimal) for 15 … 23.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rotorswarm.errors import ConfigError
+from rotorswarm.formation.shapes import MovingShape, Shape, Sphere
+
+SPACINGS = {
+    "thesis": "(5.4) as printed: the gradient of Σ ln d_geo on the complete graph (rewards antipodal pairs)",
+    "riesz": "Riesz s-energy on chordal distance, per-agent soft-min (Thomson at s = 1, Tammes as s grows)",
+}
+DEFAULT_SPACING_S = 80.0
+SPACING_S_RANGE = (0.0, 500.0)
+
+# Largest smallest angular separation (degrees) of N points on a sphere (see the module docstring).
+TAMMES_DEG: dict[int, float] = {
+    2: 180.0,
+    3: 120.0,
+    4: 109.4712206,  # regular tetrahedron, arccos(−1/3)
+    5: 90.0,  # e.g. the triangular bipyramid (not unique)
+    6: 90.0,  # octahedron
+    7: 77.8695421,
+    8: 74.8584922,  # square antiprism
+    9: 70.5287794,
+    10: 66.1468220,
+    11: 63.4349488,  # icosahedron less one vertex
+    12: 63.4349488,  # icosahedron, arctan 2
+    13: 57.1367031,
+    14: 55.6705700,
+    15: 53.6578501,
+    16: 52.2443957,
+    17: 51.0903285,
+    18: 49.5566548,
+    19: 47.6919141,
+    20: 47.4310362,
+    21: 45.6132231,
+    22: 44.7401612,
+    23: 43.7099642,
+    24: 43.6907671,  # snub cube
+}
+
+
+def check_spacing(spacing: str, s: float = DEFAULT_SPACING_S) -> tuple[str, float]:
+    """``(spacing, s)`` validated; an unknown potential or an exponent out of range raises
+    ``ConfigError("formation.spacing", …)``."""
+    if not isinstance(spacing, str) or spacing not in SPACINGS:
+        raise ConfigError("formation.spacing", f"unknown spacing potential {spacing!r}; known: {', '.join(SPACINGS)}")
+    lo, hi = SPACING_S_RANGE
+    try:
+        s = float(s)
+    except (TypeError, ValueError):
+        raise ConfigError("formation.spacing_s", f"must be a number, got {s!r}") from None
+    if not (math.isfinite(s) and lo <= s <= hi):
+        raise ConfigError("formation.spacing_s", f"the Riesz exponent must be in [{lo:g}, {hi:g}], got {s}")
+    return spacing, s
+
+
+def best_known_angle(n: int) -> float:
+    """The best-known smallest angular separation (rad) of ``n`` points on a sphere (:data:`TAMMES_DEG`)."""
+    if n not in TAMMES_DEG:
+        raise ConfigError("n", f"the best-known spread is tabulated for N = 2 … {max(TAMMES_DEG)}, got {n}")
+    return math.radians(TAMMES_DEG[n])
+
+
+def sphere_of(shape: Shape) -> tuple[np.ndarray, float] | None:
+    """``(centre, radius)`` of a sphere, or of a moving sphere as it is now; None for any other shape."""
+    if isinstance(shape, Sphere):
+        return shape.center, float(shape.radius)
+    if isinstance(shape, MovingShape) and isinstance(shape.shape, Sphere):
+        base = shape.shape
+        return shape._to_world(base.center, shape.t), float(base.radius * shape.scale(shape.t))
+    return None
+
+
+def _units(x: np.ndarray, center: np.ndarray) -> np.ndarray:
+    d = np.asarray(x, float) - center
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    return d / np.maximum(n, 1e-12)
+
+
+def min_angle(shape: Shape, x: np.ndarray) -> float:
+    """The smallest angle (rad) between two agents seen from the sphere's centre."""
+    sph = sphere_of(shape)
+    if sph is None:
+        raise ConfigError("shape", "the angular spread is defined on a sphere")
+    U = _units(np.atleast_2d(x), sph[0])
+    C = np.clip(U @ U.T, -1.0, 1.0)
+    np.fill_diagonal(C, -1.0)
+    return float(np.arccos(C.max()))
+
+
+def spread_ratio(shape: Shape, x: np.ndarray) -> float | None:
+    """Smallest angular separation of the agents over the best known for their number: 1 at a best
+    spread, below 1 at a merely stationary one (the thesis's square of 4: 90°/109.47° = 0.822). None for
+    a shape other than a sphere, or N outside the table."""
+    x = np.asarray(x, float)
+    if sphere_of(shape) is None or len(x) not in TAMMES_DEG:
+        return None
+    return min_angle(shape, x) / best_known_angle(len(x))
+
+
+def riesz_push(ui: np.ndarray, uj: np.ndarray, s: float) -> np.ndarray:
+    """The spacing push on unit sphere of agents ``ui`` ``(M, 3)`` from others ``uj`` ``(M, K, 3)``
+    (each row its own others): P_i Σ_j w_ij (u_i − u_j)/c_ij², w the soft-min weights of the module docstring."""
+    D = ui[:, None, :] - uj
+    c2 = np.maximum(np.einsum("mkd,mkd->mk", D, D), 1e-12)
+    rho2 = c2.min(axis=1, keepdims=True)
+    w = (rho2 / c2) ** (0.5 * s)  # ≤ 1: no overflow at any s
+    w /= w.sum(axis=1, keepdims=True)
+    f = np.einsum("mk,mkd->md", w / c2, D)
+    return f - np.sum(f * ui, axis=1, keepdims=True) * ui
+
+
+def swarm_push(shape: Shape, r: np.ndarray, s: float) -> np.ndarray:
+    """The Riesz spacing term (m/s per unit k_b) of every agent retracted to ``r`` ``(N, 3)`` on the
+    complete graph."""
+    sph = sphere_of(shape)
+    if sph is None:
+        raise ConfigError("formation.spacing", "the riesz spacing potential needs a sphere")
+    U = _units(r, sph[0])
+    n = len(U)
+    if n < 2:
+        return np.zeros_like(U)
+    k = np.arange(n - 1)[None, :]
+    others = k + (k >= np.arange(n)[:, None])  # row i: every agent but i
+    return sph[1] * riesz_push(U, U[others], s)
+
+
+def agent_push(shape: Shape, ri: np.ndarray, rj: np.ndarray, s: float) -> np.ndarray:
+    """Agent i's Riesz spacing term from its own retraction ``ri`` ``(3,)`` and the others' ``rj`` ``(K, 3)``:
+    exactly its row of :func:`swarm_push`."""
+    sph = sphere_of(shape)
+    if sph is None:
+        raise ConfigError("formation.spacing", "the riesz spacing potential needs a sphere")
+    ui = _units(np.atleast_2d(ri), sph[0])
+    uj = _units(np.atleast_2d(rj), sph[0])
+    return sph[1] * riesz_push(ui, uj[None], s)[0]
