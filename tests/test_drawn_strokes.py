@@ -224,3 +224,34 @@ def test_bad_input_is_refused_naming_the_field():
         with pytest.raises(ConfigError) as e:
             fit_stroke(np.asarray(bad, float))
         assert e.value.field == "stroke"
+
+
+def test_a_triangle_drawn_on_the_page_is_a_triangle():
+    """A stroke recorded from the browser test (pointer events, 4 decimals): its sides hold collinear
+    retraces whose crossing test is pure rounding; it must not raise, and it is the triangle drawn."""
+    import json
+    from pathlib import Path
+
+    p = np.array(json.loads((Path(__file__).parent / "data" / "page_triangle_stroke.json").read_text()))
+    fit = fit_stroke(p)
+    assert fit.kind == "triangle"
+    want = np.array([[0.0, 1.8], [1.7, -1.2], [-1.7, -1.2]])
+    got = np.asarray(fit.vertices)
+    assert max(np.min(np.linalg.norm(got - w, axis=1)) for w in want) < 0.1
+
+
+def test_collinear_retraces_never_raise_anything_but_a_config_error():
+    rng = np.random.default_rng(11)
+    tri = np.array([[0.0, 1.8], [1.7, -1.2], [-1.7, -1.2]])
+    for _ in range(100):
+        pts = []
+        for k in range(3):
+            side = np.linspace(tri[k], tri[(k + 1) % 3], 30, endpoint=False)
+            m = rng.integers(2, 28)
+            back = side[m - rng.integers(1, 3) : m][::-1]  # the pen backs up along the side, then goes on
+            pts += [side[:m], back, side[m - 1 :]]
+        stroke = np.round(np.vstack([*pts, tri[:1]]), 4)
+        try:
+            fit_stroke(stroke)
+        except ConfigError:
+            pass

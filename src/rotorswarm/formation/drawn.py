@@ -98,6 +98,8 @@ def _crossings(q: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
     out = []
     for i, j in zip(*np.nonzero(hit), strict=True):
         den = d[i, 0] * d[j, 1] - d[i, 1] * d[j, 0]
+        if abs(den) <= 1e-9 * np.linalg.norm(d[i]) * np.linalg.norm(d[j]):
+            continue  # (nearly) collinear: the orientation signs are rounding, not a crossing (a spike's retrace)
         t = ((a[j, 0] - a[i, 0]) * d[j, 1] - (a[j, 1] - a[i, 1]) * d[j, 0]) / den
         out.append((int(i), int(j), a[i] + t * d[i]))
     return out
