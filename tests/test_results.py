@@ -352,3 +352,23 @@ def test_the_cli_checks_every_results_folder_before_anything_flies(tmp_path, cap
     assert main([*argv, "--out", str(tmp_path / "r"), "--overwrite", "--format", "svg"]) == 0
     assert not (tmp_path / "r" / "pid" / "old.png").exists()  # replaced, not mixed
     assert list((tmp_path / "r" / "pid").glob("*.svg")) and (tmp_path / "r" / "geotrack" / COMPLETE).exists()
+
+
+def test_a_formation_scenario_json_is_self_contained_too(tmp_path):
+    from rotorswarm.sim.scenario import scenario_from_table
+
+    table = {
+        "name": "three-on-a-circle",
+        "airframe": "hexarotor",
+        "duration_s": 1.0,
+        "seed": 2,
+        "formation": {"shape": {"type": "circle", "center": [0.0, 0.0], "radius": 1.0}, "agents": 3},
+    }
+    flown = fly_scenario(scenario_from_table(table), tmp_path / "r", plots=False)
+    saved = json.loads((tmp_path / "r" / "scenario.json").read_text())
+    assert isinstance(saved["airframe"], dict)  # by value, not by name
+    again = scenario_from_results(tmp_path / "r")
+    assert again.formation is not None and again.airframe.mass == flown.scenario.airframe.mass
+    np.testing.assert_array_equal(again.airframe.inertia, flown.scenario.airframe.inertia)
+    res = build_simulation(again).run(1.0)
+    np.testing.assert_allclose(res.log["position"], flown.result.log["position"], rtol=0, atol=1e-12)

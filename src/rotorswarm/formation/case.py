@@ -58,7 +58,7 @@ class FormationCase:
     start: np.ndarray  # (N, 3)
     duration: float = 20.0
     altitude: float | None = 1.0
-    airframe: str = "hexarotor"
+    airframe: str | Airframe = "hexarotor"  # a built-in airframe's name, a file's path, or the airframe
     realistic: bool = True
     nominal_mass_scale: float = 0.9
     seed: int = 0
@@ -66,8 +66,11 @@ class FormationCase:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def case_airframe(name: str) -> Airframe:
-    """The case's airframe; the thesis's hexarotor inertia warning is silenced (see docs/model.md)."""
+def case_airframe(name: str | Airframe) -> Airframe:
+    """The case's airframe (loaded if given by name or path); the thesis's hexarotor inertia warning is
+    silenced (see docs/model.md)."""
+    if isinstance(name, Airframe):
+        return name
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return load_airframe(name)

@@ -34,7 +34,6 @@ import secrets
 import shutil
 import signal
 import threading
-import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -502,32 +501,6 @@ def scenario_table(sc: Any) -> dict[str, Any]:
     return table
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"not an airframe value: {v!r}")
-
-
-def _airframe_toml(table: dict[str, Any]) -> str:
-    lines = [f"{k} = {_toml_value(v)}" for k, v in table.items() if not isinstance(v, dict) and k != "rotors"]
-    for k, v in table.items():
-        if isinstance(v, dict):
-            lines.append(f"[{k}]")
-            lines += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
-    for r in table.get("rotors", []):
-        lines.append("[[rotors]]")
-        lines += [f"{kk} = {_toml_value(vv)}" for kk, vv in r.items()]
-    return "\n".join(lines) + "\n"
-
-
 def scenario_from_results(data: dict[str, Any] | str | Path, source: str | None = None) -> Any:
     """The :class:`~rotorswarm.sim.scenario.Scenario` of a results folder's ``scenario.json`` (a path to it
     or its folder, or its parsed table), with the airframe it holds by value."""
@@ -538,25 +511,7 @@ def scenario_from_results(data: dict[str, Any] | str | Path, source: str | None 
         p = p / "scenario.json" if p.is_dir() else p
         source = source or str(p)
         data = json.loads(p.read_text())
-    af = data.get("airframe")
-    if not isinstance(af, dict):
-        return scenario_from_table(data, source)
-    # TODO(lead): once rotorswarm.sim.scenario accepts ``airframe`` as a table (airframe_from_table, and the
-    # formation case taking the Airframe), call scenario_from_table(data) directly and drop this detour: the
-    # airframe table is handed to it as a private TOML file, and the scenario keeps the by-value table.
-    import tempfile
-    from dataclasses import replace
-
-    with tempfile.TemporaryDirectory(prefix="rotorswarm-airframe-") as tmp:
-        path = Path(tmp) / "airframe.toml"
-        path.write_text(_airframe_toml(af))
-        tomllib.loads(path.read_text())  # a malformed table fails here, naming TOML, not later
-        sc = scenario_from_table({**data, "airframe": str(path)}, source)
-        if sc.formation is not None:
-            raise ConfigError(
-                "airframe", "a [formation] scenario with the airframe by value needs rotorswarm.sim.scenario support"
-            )
-    return replace(sc, table=data)
+    return scenario_from_table(data, source)
 
 
 # -- the results folder -------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ from rotorswarm.sim.assembly import FlightSpec, SensingSpec, assemble
 from rotorswarm.sim.formation import formation_flight
 from rotorswarm.sim.runner import Disturbances, Simulation
 from rotorswarm.trajectory import Circle, Hover, Lemniscate, Waypoints
-from rotorswarm.vehicle.airframe import Airframe, load_airframe
+from rotorswarm.vehicle.airframe import Airframe, airframe_from_table, load_airframe
 
 TOP_FIELDS = SCENARIO.children("")
 FORMATION_CONTROLLER = "formation"  # the per-UAV stack of 5.3 (not in the controller registry: it needs a shape)
@@ -300,7 +300,9 @@ def scenario_from_table(data: dict[str, Any], source: str | None = None) -> Scen
     t = Table(data, "", source, SCENARIO)
     t.check_unknown()
     try:
-        airframe = load_airframe(t.string("airframe"))
+        raw = data.get("airframe")
+        # By name or path (a scenario file), or by value (a results folder's self-contained scenario.json).
+        airframe = airframe_from_table(raw, source) if isinstance(raw, dict) else load_airframe(t.string("airframe"))
     except ConfigError as exc:
         raise ConfigError("airframe", str(exc), source) from None
     formation = t.has("formation")
@@ -549,7 +551,7 @@ def _formation(t: Table, sc: Scenario) -> FormationCase:
         start,
         duration=sc.duration,
         altitude=altitude if planar else None,
-        airframe=t.string("airframe"),
+        airframe=sc.airframe,
         realistic=sensing.string("mode") == "realistic",
         nominal_mass_scale=f.number("nominal_mass_scale"),
         seed=sc.seed,
