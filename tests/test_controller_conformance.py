@@ -3,6 +3,8 @@ right shapes, each vehicle controlled on its own state, and ``reset`` forgetting
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -10,11 +12,13 @@ from rotorswarm.control import CONTROLLERS, Reference, StateEstimate, VehicleMod
 from rotorswarm.control.obstacles import ObstacleMap, StaticObstacles
 from rotorswarm.errors import ConfigError
 from rotorswarm.geometry import euler_to_rotation
-from rotorswarm.vehicle.airframe import load_airframe
+from rotorswarm.vehicle.airframe import list_airframes, load_airframe
 from rotorswarm.vehicle.allocation import Allocator
 
-AF = load_airframe("quadroxl")
-MODEL = VehicleModel.of(AF)
+# Every built-in airframe: quadrotors and the hexarotor, 1.3 to 1.8 kg, 4 and 6 rotors.
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")  # the thesis's hexarotor inertia (docs/model.md)
+    AIRFRAMES = {name: load_airframe(name) for name in list_airframes()}
 # What a controller needs beyond the defaults to be built at all.
 REQUIRED = {"obstacle-mpc": {"obstacles": StaticObstacles(ObstacleMap()), "solver": "sqp"}}
 STEPS = 12  # 0.12 s at 100 Hz: six MPC solves at 50 Hz
@@ -31,8 +35,8 @@ def states(n: int) -> list[StateEstimate]:
     return [StateEstimate(p0 + k * 0.01 * v0, v0.copy(), R.copy(), w.copy(), np.zeros((n, 3))) for k in range(STEPS)]
 
 
-def fly(ctrl, ests: list[StateEstimate]) -> list[tuple[np.ndarray, np.ndarray]]:
-    alloc = Allocator(AF)
+def fly(ctrl, ests: list[StateEstimate], af: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    alloc = Allocator(AIRFRAMES[af])
     out = []
     for k, est in enumerate(ests):
         t = 0.01 * k
@@ -43,8 +47,8 @@ def fly(ctrl, ests: list[StateEstimate]) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-def build(name: str, n: int):
-    return make_controller(name, MODEL, n, REQUIRED.get(name, {}))
+def build(name: str, n: int, af: str):
+    return make_controller(name, VehicleModel.of(AIRFRAMES[af]), n, REQUIRED.get(name, {}))
 
 
 @pytest.fixture(params=sorted(CONTROLLERS))
@@ -52,21 +56,27 @@ def name(request) -> str:
     return request.param
 
 
-def test_one_vehicle_gets_finite_commands_of_the_right_shape(name):
-    cmds = fly(build(name, 1), states(1))
+@pytest.fixture(params=sorted(AIRFRAMES))
+def af(request) -> str:
+    return request.param
+
+
+def test_one_vehicle_gets_finite_commands_of_the_right_shape(name, af):
+    model = VehicleModel.of(AIRFRAMES[af])
+    cmds = fly(build(name, 1, af), states(1), af)
     for thrust, torque in cmds:
         assert thrust.shape == (1,) and torque.shape == (1, 3)
         assert np.isfinite(thrust).all() and np.isfinite(torque).all()
-        assert 0.3 * MODEL.mass * MODEL.gravity < thrust[0] < 3 * MODEL.mass * MODEL.gravity
+        assert 0.3 * model.mass * model.gravity < thrust[0] < 3 * model.mass * model.gravity
 
 
-def test_three_vehicles_are_each_controlled_on_their_own_state(name):
+def test_three_vehicles_are_each_controlled_on_their_own_state(name, af):
     try:
-        ctrl = build(name, 3)
+        ctrl = build(name, 3, af)
     except ConfigError as e:  # a controller may refuse a batch, but must say so clearly
         assert e.field == "n" and "vehicle" in str(e)
         return
-    batch = fly(ctrl, states(3))
+    batch = fly(ctrl, states(3), af)
     for thrust, torque in batch:
         assert thrust.shape == (3,) and torque.shape == (3, 3)
         assert np.isfinite(thrust).all() and np.isfinite(torque).all()
@@ -76,7 +86,7 @@ def test_three_vehicles_are_each_controlled_on_their_own_state(name):
     assert np.linalg.norm(rows[0] - rows[1]) > 1e-6 and np.linalg.norm(rows[1] - rows[2]) > 1e-6
     # … and each vehicle's are those it would get flying alone.
     for i in range(3):
-        alone = fly(build(name, 1), [StateEstimate(*(a[i : i + 1] for a in _fields(e))) for e in states(3)])
+        alone = fly(build(name, 1, af), [StateEstimate(*(a[i : i + 1] for a in _fields(e))) for e in states(3)], af)
         for (tb, qb), (ta, qa) in zip(batch, alone, strict=True):
             np.testing.assert_allclose(tb[i], ta[0], rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(qb[i], qa[0], rtol=1e-9, atol=1e-9)
@@ -86,11 +96,11 @@ def _fields(e: StateEstimate) -> tuple[np.ndarray, ...]:
     return e.position, e.velocity, e.attitude, e.angular_velocity, e.acceleration
 
 
-def test_reset_forgets_everything(name):
-    ctrl = build(name, 1)
-    first = fly(ctrl, states(1))
+def test_reset_forgets_everything(name, af):
+    ctrl = build(name, 1, af)
+    first = fly(ctrl, states(1), af)
     ctrl.reset()
-    again = fly(ctrl, states(1))
+    again = fly(ctrl, states(1), af)
     for (t1, q1), (t2, q2) in zip(first, again, strict=True):
         np.testing.assert_allclose(t1, t2, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(q1, q2, rtol=1e-12, atol=1e-12)
