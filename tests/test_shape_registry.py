@@ -10,7 +10,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.metrics import is_planar
+from rotorswarm.formation.metrics import uses_cycle
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape
 from rotorswarm.formation.specs import (
     ShapeType,
@@ -105,7 +105,7 @@ def test_the_built_in_types_and_presets_are_registered():
 def test_a_registered_type_builds_moves_and_is_taken_away_again(ellipse):
     assert shape_names()[-1] == "ellipse" and "oval" in preset_names()
     shape, box = shape_from_spec(OVAL, altitude=1.2)
-    assert isinstance(shape, Ellipse) and is_planar(shape) and np.allclose(box[:, :2], [[-1.0, -1.0], [2.0, 1.0]])
+    assert isinstance(shape, Ellipse) and uses_cycle(shape) and np.allclose(box[:, :2], [[-1.0, -1.0], [2.0, 1.0]])
     x = np.array([[2.5, 0.0, 1.2], [0.5, 3.0, 1.2]])
     assert np.allclose(shape.retract(x), [[2.0, 0.0, 1.2], [0.5, 1.0, 1.2]], atol=1e-9)
     with pytest.raises(ConfigError) as e:
@@ -113,7 +113,7 @@ def test_a_registered_type_builds_moves_and_is_taken_away_again(ellipse):
     assert e.value.field == "command.shape.b"
     # The generic parts: motion, the centre, a moved and scaled spec, the presets.
     moving, _ = shape_from_spec({**OVAL, "motion": {"velocity": [0.5, 0.0, 0.0]}}, altitude=1.0)
-    assert isinstance(moving, MovingShape) and is_planar(moving)
+    assert isinstance(moving, MovingShape) and uses_cycle(moving)
     assert np.allclose(moving.at(2.0).retract(np.array([[3.5, 0.0, 1.0]])), [[3.0, 0.0, 1.0]], atol=1e-9)
     assert np.allclose(spec_center(OVAL, 1.0), [0.5, 0.0, 1.0])
     assert moved_spec(OVAL, np.array([-1.0, 1.0]), 0.5) == {

@@ -45,12 +45,6 @@ def holds_altitude(shape: Shape) -> bool:
     return isinstance(base, ClosedCurve) and base.horizontal
 
 
-def is_planar(shape: Shape) -> bool:
-    """Deprecated name of :func:`uses_cycle` (a closed curve, flown on the cycle graph); whether it is flown
-    at an altitude is :func:`holds_altitude`."""
-    return uses_cycle(shape)
-
-
 def shape_at(shape: Shape, t: float) -> Shape:
     """The shape as it is at time ``t`` (a moving shape is evaluated; a fixed one returned as it is)."""
     return shape.at(t) if isinstance(shape, MovingShape) else shape

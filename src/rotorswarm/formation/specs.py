@@ -28,13 +28,11 @@ from typing import Any
 import numpy as np
 
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.metrics import is_planar
 from rotorswarm.formation.shapes import Circle, ClosedCurve, MovingShape, Shape, Sphere, polygon
 
 __all__ = [
     "ShapeType",
     "describe_shapes",
-    "is_planar",
     "local_shape",
     "moved_spec",
     "positive",

@@ -30,8 +30,9 @@ import numpy as np
 
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation import metrics
+from rotorswarm.formation.metrics import holds_altitude, uses_cycle
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, Sphere
-from rotorswarm.formation.specs import is_planar, local_shape, moved_spec, shape_from_spec, spec_center
+from rotorswarm.formation.specs import local_shape, moved_spec, shape_from_spec, spec_center
 from rotorswarm.swarm.config import Geofence, SwarmConfig
 from rotorswarm.swarm.operator import check_shape, next_command_seq, shape_command
 
@@ -154,7 +155,7 @@ class LiveFormation:
         if shape is None or len(x) < 2:
             e = b = float("nan")
         else:
-            if not is_planar(shape):
+            if not uses_cycle(shape):
                 self._cycle, self._cycle_of = None, None
             elif self._cycle_of != (version, len(x)):
                 self._cycle, self._cycle_of = metrics.cycle_of(shape, t, x), (version, len(x))
@@ -181,7 +182,7 @@ class LiveFormation:
                 "shape_version": version,
                 "spec": spec,
                 "altitude": self.altitude,
-                "planar": None if shape is None else is_planar(shape),
+                "planar": None if shape is None else uses_cycle(shape),
             }
         if snap is None:
             out.update(t=0.0, n=0, positions=[], status=[], converged=False)
@@ -399,7 +400,7 @@ class SwarmFormation(LiveFormation):
         self.heard = np.full(cfg.n, -np.inf)
         self.t = 0.0
         shape, _ = shape_from_spec(cfg.shape, altitude=cfg.altitude)
-        self._accept(cfg.shape, shape, cfg.altitude if is_planar(shape) else None)
+        self._accept(cfg.shape, shape, cfg.altitude if holds_altitude(shape) else None)
         self._last_move = 0.0
         self._base = cfg.shape  # what the operator last set; moves are relative to it
 
