@@ -90,14 +90,14 @@ def test_a_taken_name_or_preset_is_refused_with_the_field(ellipse):
 
 
 def test_the_built_in_types_and_presets_are_registered():
-    assert shape_names() == ("circle", "polygon", "curve", "sphere")
-    assert preset_names() == ("circle", "triangle", "square", "hexagon", "sphere")
+    assert shape_names() == ("circle", "polygon", "curve", "sphere", "ellipsoid")
+    assert preset_names() == ("circle", "triangle", "square", "hexagon", "sphere", "ellipsoid")
     assert preset_spec("sphere", [1.0, 2.0], 0.8, 1.5) == {"type": "sphere", "center": [1.0, 2.0, 1.5], "radius": 0.8}
     hexagon = np.array(preset_spec("hexagon", [0.0, 1.0], 1.0, 1.0)["vertices"])
     assert hexagon.shape == (6, 2) and np.allclose(np.linalg.norm(hexagon - [0.0, 1.0], axis=1), 1.0)
     with pytest.raises(ConfigError, match="unknown shape 'blob'"):
         preset_spec("blob", [0.0, 0.0], 1.0, 1.0)
-    with pytest.raises(ConfigError, match="must be one of circle, polygon, curve, sphere") as e:
+    with pytest.raises(ConfigError, match="must be one of circle, polygon, curve, sphere, ellipsoid") as e:
         shape_type("blob", "command.shape")
     assert e.value.field == "command.shape.type"
 
@@ -124,7 +124,7 @@ def test_a_registered_type_builds_moves_and_is_taken_away_again(ellipse):
     }
     assert preset_spec("oval", [0.0, 0.0], 1.0, 1.0) == {"type": "ellipse", "center": [0.0, 0.0], "a": 1.0, "b": 0.6}
     unregister_shape("ellipse")
-    with pytest.raises(ConfigError, match="must be one of circle, polygon, curve, sphere, got 'ellipse'"):
+    with pytest.raises(ConfigError, match="must be one of circle, polygon, curve, sphere, ellipsoid, got 'ellipse'"):
         shape_from_spec(OVAL)
     register_shape(ELLIPSE)  # for the fixture to take away
 

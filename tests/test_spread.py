@@ -13,7 +13,7 @@ from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import agent_velocity, sphere_balance_error, swarm_velocity
 from rotorswarm.formation.case import FormationCase, grid_start
 from rotorswarm.formation.shapes import MovingShape, Sphere
-from rotorswarm.formation.spread import TAMMES_DEG, check_spacing, min_angle, spread_ratio
+from rotorswarm.formation.spread import TAMMES_DEG, TAMMES_SPACING_S, check_spacing, min_angle, spread_ratio
 
 SPHERE = Sphere(np.zeros(3), 1.0)
 SEEDS = range(5)
@@ -27,7 +27,7 @@ def _flow(n: int, seed: int, spacing: str, steps: int = STEPS) -> np.ndarray:
     x = rng.normal(size=(n, 3))
     x *= rng.uniform(0.7, 1.3, (n, 1)) / np.linalg.norm(x, axis=1, keepdims=True)
     for _ in range(steps):
-        x = x + DT * swarm_velocity(SPHERE, x, None, spacing=spacing)
+        x = x + DT * swarm_velocity(SPHERE, x, None, spacing=spacing, spacing_s=TAMMES_SPACING_S)
     return x
 
 

@@ -11,7 +11,8 @@ page all report these figures, so that the same positions give the same numbers 
   mean, ``(max − min)/mean`` (:func:`~rotorswarm.formation.balancing.balance_error`), with the cycle order
   taken once — at the first sample judged — unless the caller gives it; for a 3D shape (complete graph),
   the largest net spacing push relative to the sum of its parts
-  (:func:`~rotorswarm.formation.balancing.sphere_balance_error`).
+  (:func:`~rotorswarm.formation.balancing.sphere_balance_error`; under ``spacing="riesz"`` the push of
+  that potential, :func:`~rotorswarm.formation.spread.riesz_balance_error`).
 * over a run: the balance is its mean over the trailing ``window_s`` (the vehicles' hover jitter moves the
   instantaneous figure by up to ±2 % on a sphere), and the formation has **converged** at the first sample
   from which both errors stay within ``shape_tol`` and ``balance_tol``.
@@ -25,7 +26,7 @@ import numpy as np
 
 from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order, sphere_balance_error
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape
-from rotorswarm.formation.spread import spread_ratio
+from rotorswarm.formation.spread import DEFAULT_SPACING_S, riesz_balance_error, spread_ratio
 
 SHAPE_TOLERANCE_M = 0.05  # converged: shape error below 5 cm …
 BALANCE_TOLERANCE = 0.03  # … and balance error below 3 %
@@ -64,17 +65,33 @@ def cycle_of(shape: Shape, t: float, x: np.ndarray) -> np.ndarray:
     return cycle_neighbours(cycle_order(shape_at(shape, t), x))
 
 
-def balance(shape: Shape, t: float, x: np.ndarray, neighbours: np.ndarray | None = None) -> float:
-    """The balance error of ``x`` at ``t``; a closed curve's cycle is ``neighbours`` or the order of ``x``."""
+def balance(
+    shape: Shape,
+    t: float,
+    x: np.ndarray,
+    neighbours: np.ndarray | None = None,
+    spacing: str = "thesis",
+    spacing_s: float = DEFAULT_SPACING_S,
+) -> float:
+    """The balance error of ``x`` at ``t``; a closed curve's cycle is ``neighbours`` or the order of ``x``; a 3D
+    shape's is judged by the potential its agents descend (``spacing``, ``spacing_s``)."""
     s = shape_at(shape, t)
     if uses_cycle(shape):
         nb = cycle_of(shape, t, x) if neighbours is None else neighbours
         return balance_error(s, x, nb)
+    if spacing == "riesz":
+        return riesz_balance_error(s, x, spacing_s)
     return sphere_balance_error(s, x)
 
 
 def formation_errors(
-    shape: Shape, t: float, x: np.ndarray, altitude: float | None, neighbours: np.ndarray | None = None
+    shape: Shape,
+    t: float,
+    x: np.ndarray,
+    altitude: float | None,
+    neighbours: np.ndarray | None = None,
+    spacing: str = "thesis",
+    spacing_s: float = DEFAULT_SPACING_S,
 ) -> tuple[float, float]:
     """(shape error in m, balance error) of positions ``x`` ``(N, 3)`` against ``shape`` at ``t``.
 
@@ -90,6 +107,8 @@ def formation_errors(
         The height (m) a 2D shape is flown at; None for a 3D shape.
     neighbours : ndarray, shape (N, 2), optional
         A closed curve's cycle graph; by default the agents' order along the curve.
+    spacing, spacing_s : str, float
+        The spacing potential a 3D shape's agents descend (``"thesis"`` or ``"riesz"``) and its exponent.
 
     Returns
     -------
@@ -101,7 +120,7 @@ def formation_errors(
     x = np.asarray(x, float)
     if len(x) < 2:
         return float("nan"), float("nan")
-    return float(agent_errors(shape, t, x, altitude).max()), balance(shape, t, x, neighbours)
+    return float(agent_errors(shape, t, x, altitude).max()), balance(shape, t, x, neighbours, spacing, spacing_s)
 
 
 def min_separation(P: np.ndarray) -> float:
@@ -142,6 +161,8 @@ def formation_metrics(
     balance_tol: float = BALANCE_TOLERANCE,
     window_s: float = BALANCE_WINDOW_S,
     final_s: float = 2.0,
+    spacing: str = "thesis",
+    spacing_s: float = DEFAULT_SPACING_S,
 ) -> dict[str, Any]:
     """The formation over a run: positions ``P`` ``(T, N, 3)`` at times ``t`` against ``shape``.
 
@@ -172,6 +193,9 @@ def formation_metrics(
         The trailing window (s) the balance error is averaged over.
     final_s : float
         The final stretch (s) over which the errors are reported.
+    spacing, spacing_s : str, float
+        The spacing potential a 3D shape's agents descend (``"thesis"`` or ``"riesz"``) and its exponent:
+        the balance is judged by it.
 
     Returns
     -------
@@ -194,7 +218,7 @@ def formation_metrics(
         if nb is None and uses_cycle(shape):
             nb = cycle_of(shape, float(t[k]), x)
         e = agent_errors(shape, float(t[k]), x, altitude)
-        bal_inst[k] = balance(shape, float(t[k]), x, nb)
+        bal_inst[k] = balance(shape, float(t[k]), x, nb, spacing, spacing_s)
         shape_err[k] = e.max()
         per_agent[k] = e
     bal = trailing_mean(t, bal_inst, window_s)

@@ -8,6 +8,10 @@ direction V_ij that the balancing law (5.4) needs.
   curves through their vertices (corners optionally rounded); :class:`Circle` is the analytic case (5.5)–(5.6).
 * :class:`Sphere` — r(x) = c + R (x − c)/‖x − c‖, d = R·angle, V_ij = −(unit tangent at r(x_i) of the great
   circle towards r(x_j)).
+* :class:`Ellipsoid` — beyond the thesis: r(x) the closest point of the ellipsoid (a root of one scalar
+  equation), d the chordal distance ``|r_j − r_i|`` and ``V_ij = −P_i (r_j − r_i)/d`` (P_i the projection on
+  the tangent plane at r_i), so that ``V_ij/d_ij`` is the tangential gradient of ``ln d_ij``: the law (5.4)
+  climbs Σ ln d over chords, the geodesic distance of an ellipsoid having no closed form.
 * :class:`MovingShape` — any shape moved, scaled and rotated over time; it also supplies the velocity of
   the retraction point under the shape's own motion, the feedforward that keeps a moving formation
   from lagging behind it.
@@ -375,6 +379,122 @@ class Sphere(Shape):
         if th >= math.pi:
             return 1
         return math.floor(2.0 / (1.0 - math.cos(th / 2.0)) + 1e-9)
+
+
+ELLIPSOID_NEWTON_STEPS = 60  # the closest-point iteration converges (monotonically) in far fewer
+
+
+@dataclass
+class Ellipsoid(Shape):
+    """An ellipsoid (beyond the thesis): agents spread over its surface on the complete graph.
+
+    Points are ``c + Q y`` with ``Σ (y_k / a_k)² = 1`` in the ellipsoid's own axes (``Q``'s columns).
+
+    Parameters
+    ----------
+    center : ndarray, shape (3,)
+        Centre c (m).
+    semi_axes : ndarray, shape (3,)
+        Semi-axes a (m), each > 0, along the axes of ``rotation``.
+    rotation : ndarray, shape (3, 3), optional
+        Q: the ellipsoid's axes as columns, in world coordinates (a rotation matrix); default the world axes.
+    """
+
+    center: np.ndarray
+    semi_axes: np.ndarray
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def __post_init__(self) -> None:
+        self.center = np.asarray(self.center, float)
+        if self.center.shape != (3,) or not np.isfinite(self.center).all():
+            raise ConfigError("shape.center", "must be 3 finite numbers")
+        a = np.asarray(self.semi_axes, float)
+        if a.shape != (3,) or not np.isfinite(a).all() or not (a > 0).all():
+            raise ConfigError("shape.semi_axes", f"must be 3 positive numbers, got {self.semi_axes!r}")
+        self.semi_axes = a
+        Q = np.asarray(self.rotation, float)
+        if Q.shape != (3, 3) or not np.isfinite(Q).all() or not np.allclose(Q.T @ Q, np.eye(3), atol=1e-6):
+            raise ConfigError("shape.rotation", "must be a 3×3 rotation matrix")
+        if np.linalg.det(Q) < 0:
+            raise ConfigError("shape.rotation", "must be a rotation (determinant +1), not a reflection")
+        self.rotation = Q
+
+    @property
+    def size(self) -> float:
+        """The radius of the sphere of the same volume, (a b c)^(1/3) (m)."""
+        return float(np.prod(self.semi_axes) ** (1.0 / 3.0))
+
+    def _closest_local(self, y: np.ndarray) -> np.ndarray:
+        # The closest point p of Σ (p_k/a_k)² = 1 to y satisfies p_k = a_k² y_k / (a_k² + t) for the root
+        # t > −min a_k² of F(t) = Σ (a_k y_k / (a_k² + t))² − 1. F is convex and decreasing there, so
+        # Newton's method from the left of the root rises monotonically onto it; t0 = max_k (a_k |y_k| − a_k²)
+        # is such a start (each term alone makes F ≥ 0 there).
+        a2 = self.semi_axes**2
+        lo = -a2.min() * (1.0 - 1e-12)
+        t = np.maximum(np.max(self.semi_axes * np.abs(y) - a2, axis=1), lo)
+        ay2 = a2 * y * y
+        for _ in range(ELLIPSOID_NEWTON_STEPS):
+            q = 1.0 / (a2 + t[:, None])
+            f = np.sum(ay2 * q * q, axis=1) - 1.0
+            df = -2.0 * np.sum(ay2 * q * q * q, axis=1)
+            step = f / np.where(df < 0, df, -1.0)
+            t_new = np.maximum(t - step, lo)
+            if np.all(np.abs(t_new - t) <= 1e-13 * (1.0 + np.abs(t))):
+                t = t_new
+                break
+            t = t_new
+        p = a2 * y / (a2 + t[:, None])
+        # A point on a plane of symmetry inside the ellipsoid may have its root at the pole −min a_k²
+        # (the closest point is then off that plane): complete the smallest axis from the others.
+        k = int(np.argmin(self.semi_axes))
+        rest = np.sum(np.delete((p / self.semi_axes) ** 2, k, axis=1), axis=1)
+        off = np.abs(np.sum((p / self.semi_axes) ** 2, axis=1) - 1.0) > 1e-9
+        if off.any():
+            sign = np.where(y[off, k] < 0, -1.0, 1.0)
+            p[off, k] = sign * self.semi_axes[k] * np.sqrt(np.maximum(0.0, 1.0 - rest[off]))
+        return p
+
+    def retract(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, float)
+        y = (np.atleast_2d(x) - self.center) @ self.rotation
+        r = self.center + self._closest_local(y) @ self.rotation.T
+        return r.reshape(x.shape)
+
+    def normal(self, r: np.ndarray) -> np.ndarray:
+        """The outward unit normal ``(N, 3)`` at points ``r`` ``(N, 3)`` of the surface."""
+        y = (np.asarray(r, float) - self.center) @ self.rotation
+        return _unit(y / self.semi_axes**2) @ self.rotation.T
+
+    def geodesic(self, ri: np.ndarray, rj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ri, rj = np.asarray(ri, float), np.asarray(rj, float)
+        chord = rj - ri
+        d = np.linalg.norm(chord, axis=-1)
+        nrm = self.normal(ri.reshape(-1, 3)).reshape(ri.shape)
+        w = chord - np.sum(chord * nrm, axis=-1, keepdims=True) * nrm
+        return d, -w / np.maximum(d, 1e-12)[..., None]
+
+    def area(self) -> float:
+        """The surface area (m²), by the midpoint rule on the (θ, φ) parametrisation (relative error ~1e-5)."""
+        a, b, c = self.semi_axes
+        th = (np.arange(400) + 0.5) * np.pi / 400
+        ph = (np.arange(800) + 0.5) * 2 * np.pi / 800
+        T, P = np.meshgrid(th, ph, indexing="ij")
+        st, ct, sp, cp = np.sin(T), np.cos(T), np.sin(P), np.cos(P)
+        # |∂r/∂θ × ∂r/∂φ| for r = (a sinθ cosφ, b sinθ sinφ, c cosθ)
+        n = np.stack([b * c * st * st * cp, a * c * st * st * sp, a * b * st * ct])
+        return float(np.linalg.norm(n, axis=0).sum() * (np.pi / 400) * (2 * np.pi / 800))
+
+    def capacity(self, separation: float) -> int:
+        # The sphere's cap bound (Sphere.capacity) on the sphere of the same area: an estimate (exact for a
+        # sphere), not a bound, on a surface whose curvature varies.
+        return Sphere(np.zeros(3), math.sqrt(self.area() / (4 * math.pi))).capacity(separation)
+
+    def outline(self, n: int = 180) -> np.ndarray:
+        """Points to draw it with: its three principal ellipses, ``n`` points in all."""
+        a = np.linspace(0, 2 * np.pi, max(3, n // 3), endpoint=False)
+        c, s, z = np.cos(a), np.sin(a), np.zeros_like(a)
+        loops = [np.column_stack(v) for v in ((c, s, z), (c, z, s), (z, c, s))]
+        return self.center + (np.vstack(loops) * self.semi_axes) @ self.rotation.T
 
 
 @dataclass

@@ -6,6 +6,8 @@ A shape specification is a small JSON object naming its ``"type"``; the built-in
     {"type": "polygon", "vertices": [[x, y], ...], "corner_radius": r}      (corner_radius optional)
     {"type": "curve",   "points": [[x, y(, z)], ...]}
     {"type": "sphere",  "center": [x, y, z], "radius": r}
+    {"type": "ellipsoid", "center": [x, y, z], "semi_axes": [a, b, c], "rotation_deg": [roll, pitch, yaw]}
+                                                                          (rotation_deg optional)
 
 optionally with ``"motion": {"velocity": [vx, vy, vz], "scale_rate": s, "t0": t}``: the shape's centre
 moves at ``velocity`` and its size changes by the factor ``1 + s (t − t0)`` (held in [0.25, 4]) from
@@ -28,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.shapes import Circle, ClosedCurve, MovingShape, Shape, Sphere, polygon
+from rotorswarm.formation.shapes import Circle, ClosedCurve, Ellipsoid, MovingShape, Shape, Sphere, polygon
 
 __all__ = [
     "ShapeType",
@@ -110,7 +112,7 @@ class ShapeType:
         Fields holding a point or a list of points: a moved spec translates and scales them about the
         spec's centre. The first one's mean is the spec's centre unless ``center`` is given.
     lengths
-        Fields holding lengths: a scaled spec multiplies them (when present).
+        Fields holding a length or a list of lengths: a scaled spec multiplies them (when present).
     center
         ``center(spec, altitude) -> (3,)`` if the default (the mean of the first points field, z the
         altitude of a 2D spec) does not fit.
@@ -154,7 +156,7 @@ class ShapeType:
             out[key] = np.round(c[:d] + scale * (p - c0[:d]), 4).tolist()
         for key in self.lengths:
             if spec.get(key) is not None:
-                out[key] = round(float(spec[key]) * scale, 4)
+                out[key] = np.round(np.asarray(spec[key], float) * scale, 4).tolist()
         return out
 
 
@@ -326,6 +328,27 @@ def _build_sphere(spec: dict, where: str, altitude: float | None) -> tuple[Shape
     return Sphere(c, r), np.array([c - r, c + r])
 
 
+def _build_ellipsoid(spec: dict, where: str, altitude: float | None) -> tuple[Shape, np.ndarray]:
+    c = vector(spec, "center", (3,), where)
+    a = vector(spec, "semi_axes", (3,), where)
+    if a.ndim != 1 or not (a > 0).all():
+        raise ConfigError(f"{where}.semi_axes", f"must be 3 positive lengths, got {spec['semi_axes']!r}")
+    Q = np.eye(3)
+    if spec.get("rotation_deg") is not None:
+        roll, pitch, yaw = np.deg2rad(vector(spec, "rotation_deg", (3,), where))
+        # R = Rz(yaw) Ry(pitch) Rx(roll): the ellipsoid's axes in world coordinates (z up).
+        cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+        Q = np.array(
+            [
+                [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                [-sp, cp * sr, cp * cr],
+            ]
+        )
+    half = np.sqrt(((Q * a) ** 2).sum(axis=1))  # the half-widths of the axis-aligned box around it
+    return Ellipsoid(c, a, Q), np.array([c - half, c + half])
+
+
 def _curve_points(spec: dict, key: str, where: str, altitude: float | None) -> tuple[np.ndarray, np.ndarray]:
     """A closed curve's points as given, at least 3 (x, y[, z]), and as 3D points (2D ones at the altitude)."""
     pts = vector(spec, key, (2, 3), where)
@@ -359,6 +382,11 @@ def _circle_preset(center: Sequence[float], radius: float, altitude: float) -> d
 def _sphere_preset(center: Sequence[float], radius: float, altitude: float) -> dict:
     c = list(center) if len(center) == 3 else [*center[:2], altitude]
     return {"type": "sphere", "center": c, "radius": radius}
+
+
+def _ellipsoid_preset(center: Sequence[float], radius: float, altitude: float) -> dict:
+    c = list(center) if len(center) == 3 else [*center[:2], altitude]
+    return {"type": "ellipsoid", "center": c, "semi_axes": [1.5 * radius, radius, 0.6 * radius]}
 
 
 def _regular_polygon(k: int) -> Preset:
@@ -417,5 +445,21 @@ register_shape(
         lengths=("radius",),
         local=lambda shape, c: Sphere(np.zeros(3), shape.radius),
         presets={"sphere": _sphere_preset},
+    )
+)
+register_shape(
+    ShapeType(
+        "ellipsoid",
+        _build_ellipsoid,
+        "an ellipsoid (3D: the swarm spreads over its surface)",
+        {
+            "center": "[x, y, z] (m)",
+            "semi_axes": "[a, b, c] (m), along its own axes",
+            "rotation_deg": "[roll, pitch, yaw] (deg) of its axes, R = Rz(yaw) Ry(pitch) Rx(roll) (optional)",
+        },
+        points=("center",),
+        lengths=("semi_axes",),
+        local=lambda shape, c: Ellipsoid(np.zeros(3), shape.semi_axes, shape.rotation),
+        presets={"ellipsoid": _ellipsoid_preset},
     )
 )

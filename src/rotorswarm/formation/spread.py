@@ -16,9 +16,20 @@ which makes the term a soft-min of the agent's log-distances:
 with P_i the projection on the tangent plane at u_i and c_ij = |u_i − u_j|. Far from balance the push is
 like the thesis's (1/distance from the nearest agents); s sets how much the nearest agents dominate:
 s = 0 is the chordal log energy, s = 1 Thomson's problem, and as s → ∞ the minimisers tend to the
-Tammes problem's best spreads. With s = 80 (the default) random starts end within 1 % of the best known
-smallest separation for N = 4 … 12 (``tests/test_spread.py``). Like the complete-graph law, agent i's velocity
+Tammes problem's best spreads. With s = 80 (:data:`TAMMES_SPACING_S`) random starts end within 1 % of the
+best known smallest separation for N = 4 … 12 (``tests/test_spread.py``). The default is s = 10
+(:data:`DEFAULT_SPACING_S`): within 5 % of the best known for N = 4 … 12 (N = 11 worst, 0.952), and gentle
+enough for vehicles — with s = 80 six hexarotors on a 1.2 m sphere, or an ellipsoid, never settle (the
+50 Hz law and MPC chase a restoring rate of tens per second: 5–7 cm shape error after 30 s), while with s = 10
+they settle to a millimetre (``tests/test_ellipsoid.py``). Like the complete-graph law, agent i's velocity
 needs only its own and the other agents' positions.
+
+On an :class:`~rotorswarm.formation.shapes.Ellipsoid` the same term acts on the agents' positions r_i
+(chords in metres) with the ellipsoid's tangent planes:
+``k_b L² P_i Σ_j w_ij (r_i − r_j)/|r_i − r_j|²`` with L its size (the radius of the sphere of the same
+volume) and P_i the projection on the tangent plane at r_i — on a sphere exactly the term above. No table
+of best spreads exists for ellipsoids; ``tests/test_ellipsoid.py`` checks the flow against a max–min-distance
+configuration that the test computes itself.
 
 The spacing term's restoring rate near balance grows with s, up to about 0.9 s k_b (1/s) on a unit sphere
 (0.13 s k_b for 4 agents); with the vehicles' 50 Hz law and MPC that is fine for small N, and a smaller s
@@ -39,13 +50,14 @@ import math
 import numpy as np
 
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.shapes import MovingShape, Shape, Sphere
+from rotorswarm.formation.shapes import Ellipsoid, MovingShape, Shape, Sphere
 
 SPACINGS = {
     "thesis": "(5.4) as printed: the gradient of Σ ln d_geo on the complete graph (rewards antipodal pairs)",
     "riesz": "Riesz s-energy on chordal distance, per-agent soft-min (Thomson at s = 1, Tammes as s grows)",
 }
-DEFAULT_SPACING_S = 80.0
+DEFAULT_SPACING_S = 10.0  # flies cleanly on vehicles (module docstring)
+TAMMES_SPACING_S = 80.0  # every random start within 1 % of the best-known spread, N = 4 … 12 (the law alone)
 SPACING_S_RANGE = (0.0, 500.0)
 
 # Largest smallest angular separation (degrees) of N points on a sphere (see the module docstring).
@@ -135,30 +147,63 @@ def spread_ratio(shape: Shape, x: np.ndarray) -> float | None:
     return min_angle(shape, x) / best_known_angle(len(x))
 
 
-def riesz_push(ui: np.ndarray, uj: np.ndarray, s: float) -> np.ndarray:
-    """The spacing push on unit sphere of agents ``ui`` ``(M, 3)`` from others ``uj`` ``(M, K, 3)``
-    (each row its own others): P_i Σ_j w_ij (u_i − u_j)/c_ij², w the soft-min weights of the module docstring."""
+def riesz_push(ui: np.ndarray, uj: np.ndarray, s: float, normals: np.ndarray | None = None) -> np.ndarray:
+    """The spacing push at points ``ui`` ``(M, 3)`` from others ``uj`` ``(M, K, 3)`` (each row its own others):
+    P_i Σ_j w_ij (u_i − u_j)/c_ij², w the soft-min weights of the module docstring and P_i the projection on
+    the tangent plane with unit normal ``normals`` ``(M, 3)`` (default ``ui``: unit vectors on a unit sphere)."""
     D = ui[:, None, :] - uj
     c2 = np.maximum(np.einsum("mkd,mkd->mk", D, D), 1e-12)
     rho2 = c2.min(axis=1, keepdims=True)
     w = (rho2 / c2) ** (0.5 * s)  # ≤ 1: no overflow at any s
     w /= w.sum(axis=1, keepdims=True)
     f = np.einsum("mk,mkd->md", w / c2, D)
-    return f - np.sum(f * ui, axis=1, keepdims=True) * ui
+    n = ui if normals is None else normals
+    return f - np.sum(f * n, axis=1, keepdims=True) * n
+
+
+def _surface(shape: Shape) -> tuple[Ellipsoid, MovingShape | None] | None:
+    """An ellipsoid (and the motion that carries it), or None for any other shape."""
+    if isinstance(shape, Ellipsoid):
+        return shape, None
+    if isinstance(shape, MovingShape) and isinstance(shape.shape, Ellipsoid):
+        return shape.shape, shape
+    return None
+
+
+def has_spread(shape: Shape) -> bool:
+    """Whether the riesz spacing potential acts on ``shape``: a sphere or an ellipsoid (moving or not)."""
+    return sphere_of(shape) is not None or _surface(shape) is not None
+
+
+def _ellipsoid_push(shape: Shape, ri: np.ndarray, rj: np.ndarray, s: float) -> np.ndarray:
+    """The Riesz term on an ellipsoid at points ``ri`` ``(M, 3)`` from ``rj`` ``(M, K, 3)`` (world frame)."""
+    base, moving = _surface(shape)  # type: ignore[misc]
+    if moving is None:
+        normals = base.normal(ri)
+    else:
+        normals = base.normal(moving._to_local(ri, moving.t)) @ moving.rotation(moving.t).T
+    size = _ellipsoid_scale(shape)
+    return size * size * riesz_push(ri, rj, s, normals)
+
+
+def _needs_surface() -> ConfigError:
+    return ConfigError("formation.spacing", "the riesz spacing potential needs a sphere or an ellipsoid")
 
 
 def swarm_push(shape: Shape, r: np.ndarray, s: float) -> np.ndarray:
     """The Riesz spacing term (m/s per unit k_b) of every agent retracted to ``r`` ``(N, 3)`` on the
     complete graph."""
     sph = sphere_of(shape)
-    if sph is None:
-        raise ConfigError("formation.spacing", "the riesz spacing potential needs a sphere")
-    U = _units(r, sph[0])
-    n = len(U)
+    if sph is None and _surface(shape) is None:
+        raise _needs_surface()
+    n = len(r)
     if n < 2:
-        return np.zeros_like(U)
+        return np.zeros_like(r)
     k = np.arange(n - 1)[None, :]
     others = k + (k >= np.arange(n)[:, None])  # row i: every agent but i
+    if sph is None:
+        return _ellipsoid_push(shape, r, r[others], s)
+    U = _units(r, sph[0])
     return sph[1] * riesz_push(U, U[others], s)
 
 
@@ -166,8 +211,35 @@ def agent_push(shape: Shape, ri: np.ndarray, rj: np.ndarray, s: float) -> np.nda
     """Agent i's Riesz spacing term from its own retraction ``ri`` ``(3,)`` and the others' ``rj`` ``(K, 3)``:
     exactly its row of :func:`swarm_push`."""
     sph = sphere_of(shape)
+    if sph is None and _surface(shape) is None:
+        raise _needs_surface()
     if sph is None:
-        raise ConfigError("formation.spacing", "the riesz spacing potential needs a sphere")
+        return _ellipsoid_push(shape, np.atleast_2d(ri), np.atleast_2d(rj)[None], s)[0]
     ui = _units(np.atleast_2d(ri), sph[0])
     uj = _units(np.atleast_2d(rj), sph[0])
     return sph[1] * riesz_push(ui, uj[None], s)[0]
+
+
+def riesz_balance_error(shape: Shape, x: np.ndarray, s: float = DEFAULT_SPACING_S) -> float:
+    """Balance under the riesz spacing: the largest net Riesz push ``|P_i Σ_j w_ij (r_i − r_j)/c_ij²|``
+    relative to the sum of its parts' sizes ``Σ_j w_ij / c_ij`` (0 at a stationary spread, at most 1), the
+    counterpart of :func:`~rotorswarm.formation.balancing.sphere_balance_error` for the thesis's law."""
+    r = shape.retract(np.asarray(x, float))
+    n = len(r)
+    if n < 2:
+        return float("nan")
+    k = np.arange(n - 1)[None, :]
+    others = r[k + (k >= np.arange(n)[:, None])]
+    c = np.maximum(np.linalg.norm(r[:, None, :] - others, axis=2), 1e-12)
+    w = (c.min(axis=1, keepdims=True) / c) ** s
+    w /= w.sum(axis=1, keepdims=True)
+    push = swarm_push(shape, r, s)
+    size = np.linalg.norm(push, axis=1) / np.sum(w / c, axis=1)
+    sph = sphere_of(shape)
+    scale = sph[1] if sph is not None else _ellipsoid_scale(shape)
+    return float(size.max() / scale**2)
+
+
+def _ellipsoid_scale(shape: Shape) -> float:
+    base, moving = _surface(shape)  # type: ignore[misc]
+    return base.size * (1.0 if moving is None else moving.scale(moving.t))

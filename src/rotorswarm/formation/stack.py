@@ -34,7 +34,7 @@ from rotorswarm.formation.balancing import (
     swarm_velocity,
 )
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, compile_kernels
-from rotorswarm.formation.spread import DEFAULT_SPACING_S, check_spacing, sphere_of
+from rotorswarm.formation.spread import DEFAULT_SPACING_S, check_spacing, has_spread
 from rotorswarm.mpc.limits import MPCLimits
 from rotorswarm.mpc.linear import AxisMPC, BlockMPC
 
@@ -86,8 +86,10 @@ class FormationController(Controller):
         if self.spacing != "thesis":
             for sh in (self.shape, *(entry[1] for entry in self.schedule)):
                 b = sh.shape if isinstance(sh, MovingShape) else sh
-                if not isinstance(b, ClosedCurve) and sphere_of(sh) is None:
-                    raise ConfigError("formation.spacing", f"spacing {self.spacing!r} needs a sphere (or a 2D shape)")
+                if not isinstance(b, ClosedCurve) and not has_spread(sh):
+                    raise ConfigError(
+                        "formation.spacing", f"spacing {self.spacing!r} needs a sphere or an ellipsoid (or a curve)"
+                    )
         self._kw = positive_gain("formation.k_omega", self.k_omega)
         self.dt = 1.0 / self.mpc_rate_hz
         self._every = max(1, round(self.rate_hz / self.mpc_rate_hz))

@@ -165,22 +165,26 @@ def draw_obstacles_top(ax, obstacles, label: str | None = "obstacle", heights: b
 
 def shape_outline(shape, t: float) -> tuple[str, Any] | None:
     """What to draw of a formation's shape at time ``t``: ``("curve", points (K, 3))`` of a closed curve,
-    ``("sphere", (centre, radius))`` of a sphere, or None for a shape it cannot draw."""
-    from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Sphere
+    ``("surface", grid (U, V, 3))`` of a sphere or an ellipsoid, or None for a shape it cannot draw."""
+    from rotorswarm.formation.shapes import ClosedCurve, Ellipsoid, MovingShape, Sphere
 
     base, moving = (shape.shape, shape) if isinstance(shape, MovingShape) else (shape, None)
     if isinstance(base, ClosedCurve):
         pts = np.asarray(base.point_at(np.linspace(0.0, base.length, 400)), float)
         return "curve", moving._to_world(pts, t) if moving is not None else pts
-    if isinstance(base, Sphere):
-        if moving is None:
-            return "sphere", (np.asarray(base.center, float), float(base.radius))
-        return "sphere", (moving._to_world(base.center, t), float(moving.scale(t)) * float(base.radius))
+    if isinstance(base, (Sphere, Ellipsoid)):
+        u, v = np.mgrid[0 : 2 * np.pi : 30j, 0 : np.pi : 15j]
+        unit = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], axis=-1)
+        if isinstance(base, Sphere):
+            grid = base.center + base.radius * unit
+        else:
+            grid = base.center + (unit * base.semi_axes) @ base.rotation.T
+        return "surface", moving._to_world(grid, t) if moving is not None else grid
     return None
 
 
 def draw_shape_3d(ax, shape, t: float, label: str = "shape at the end") -> list[np.ndarray]:
-    """The shape at ``t`` (dotted curve or wireframe sphere); returns its points (for the axis limits)."""
+    """The shape at ``t`` (dotted curve or wireframe surface); returns its points (for the axis limits)."""
     out = shape_outline(shape, t)
     if out is None:
         return []
@@ -188,11 +192,8 @@ def draw_shape_3d(ax, shape, t: float, label: str = "shape at the end") -> list[
     if kind == "curve":
         ax.plot(geo[:, 0], geo[:, 1], geo[:, 2], "k:", lw=1.2, label=label)
         return [geo]
-    c, r = geo
-    u, v = np.mgrid[0 : 2 * np.pi : 30j, 0 : np.pi : 15j]
-    xs, ys, zs = c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v), c[2] + r * np.cos(v)
-    ax.plot_wireframe(xs, ys, zs, color="0.75", lw=0.5, label=label)
-    return [np.stack([xs, ys, zs], axis=-1)]
+    ax.plot_wireframe(geo[..., 0], geo[..., 1], geo[..., 2], color="0.75", lw=0.5, label=label)
+    return [geo]
 
 
 def draw_shape_top(ax, shape, t: float, label: str = "shape at the end") -> None:
@@ -202,9 +203,13 @@ def draw_shape_top(ax, shape, t: float, label: str = "shape at the end") -> None
     kind, geo = out
     if kind == "curve":
         ax.plot(geo[:, 0], geo[:, 1], "k:", lw=1.2, label=label)
-    else:
-        c, r = geo
-        ax.add_patch(CirclePatch(c[:2], r, fill=False, ls=":", ec="k", lw=1.2, label=label))
+    else:  # a surface seen from above: the outline of its projection
+        from scipy.spatial import ConvexHull
+
+        xy = geo[..., :2].reshape(-1, 2)
+        hull = ConvexHull(xy).vertices
+        ring = xy[np.append(hull, hull[0])]
+        ax.plot(ring[:, 0], ring[:, 1], "k:", lw=1.2, label=label)
 
 
 def _vehicle_label(i: int, n: int, base: str) -> str | None:

@@ -265,7 +265,9 @@ def swarm_metrics(
     if len(P) == 0 or len(ids) < 2:
         return out
     ring = cycle_neighbours(np.arange(len(ids))) if uses_cycle(shape) else None  # ids follow the shape
-    m = formation_metrics(t, P[:, ids], shape, altitude, neighbours=ring)
+    m = formation_metrics(
+        t, P[:, ids], shape, altitude, neighbours=ring, spacing=cfg.spacing, spacing_s=cfg.spacing_s
+    )
     out.update(
         converged=m["converged"],
         converged_at_s=m["time_s"],

@@ -64,7 +64,7 @@ function proposal() {
     spec[key] = typeof spec[key][0] === "number" ? move(spec[key]) : spec[key].map(move);
   });
   kind.lengths.forEach((key) => {
-    if (spec[key] != null) spec[key] = +(spec[key] * k).toFixed(3);
+    if (spec[key] != null) spec[key] = Array.isArray(spec[key]) ? spec[key].map((v) => +(v * k).toFixed(3)) : +(spec[key] * k).toFixed(3);
   });
   return { spec, outline: rs.fitted.outline.map(move) };
 }
