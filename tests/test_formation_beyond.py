@@ -9,8 +9,8 @@ from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import (
     arc_positions,
     cycle_neighbours,
-    out_of_order,
-    repair_order,
+    repair_ring,
+    ring_in_order,
     ring_order,
     swarm_velocity,
 )
@@ -48,19 +48,28 @@ def gaps(shape: ClosedCurve, x: np.ndarray) -> np.ndarray:
     return np.diff(s, append=s[0] + length)
 
 
+def on_curve_start(seed: int, n: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Agents already on the curve (5 cm off), in a random ring order: rings that wind round it up to n/2
+    times (3 of the first 10 seeds wind twice or more, which no exchange of ring neighbours untangles)."""
+    rng = np.random.default_rng(seed)
+    s = np.sort(rng.uniform(0, ELLIPSE.length, n))
+    x = ELLIPSE.point_at(s) + rng.normal(0, 0.05, (n, 3)) * [1, 1, 0]
+    return x, rng.permutation(n)
+
+
 def fly_law(x: np.ndarray, order: np.ndarray, repair: bool, steps: int = 2500, dt: float = 0.02) -> np.ndarray:
-    for k in range(steps):
+    for _ in range(steps):
         if repair:
-            s, length = arc_positions(ELLIPSE, x)
-            order = repair_order(length, s, order, k)
+            order = repair_ring(ELLIPSE, x, order)
         x = x + dt * swarm_velocity(ELLIPSE, x, cycle_neighbours(order), v_max=1.0)
     return x
 
 
 # -- any starting order ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("start", [scrambled_start, on_curve_start])
 @pytest.mark.parametrize("seed", SEEDS)
-def test_scrambled_orders_on_an_ellipse_reach_equal_spacing_with_the_order_repair(seed):
-    x, order = scrambled_start(seed)
+def test_scrambled_orders_on_an_ellipse_reach_equal_spacing_with_the_order_repair(start, seed):
+    x, order = start(seed)
     g = gaps(ELLIPSE, fly_law(x, order, repair=True))
     assert g.min() > 0.5 * g.mean()
     assert (g.max() - g.min()) / g.mean() < 0.03
@@ -72,6 +81,10 @@ def test_without_the_repair_scrambled_orders_pile_agents_onto_one_point():
     worst = [gaps(ELLIPSE, fly_law(*scrambled_start(seed), repair=False)).min() for seed in SEEDS]
     mean = ELLIPSE.length / 8
     assert sum(w < 0.05 * mean for w in worst) >= 2
+    winding = [
+        not ring_in_order(ELLIPSE.length, arc_positions(ELLIPSE, x)[0], o) for x, o in map(on_curve_start, SEEDS)
+    ]
+    assert sum(winding) >= 1
 
 
 def test_the_stack_repairs_a_wrongly_ordered_cycle_at_its_law_ticks():
@@ -83,29 +96,36 @@ def test_the_stack_repairs_a_wrongly_ordered_cycle_at_its_law_ticks():
         x = x + 0.02 * ctrl._law(0.0, x)
         ctrl._tick += ctrl._every
     g = gaps(ELLIPSE, x)
-    assert ctrl.ring_swaps > 0 and g.min() > 0.5 * g.mean()
+    assert ctrl.ring_repairs > 0 and g.min() > 0.5 * g.mean()
     s, _ = arc_positions(ELLIPSE, x)
     ring = ring_order(ctrl.neighbours)
     assert np.array_equal(np.roll(ring, -int(np.argmin(s[ring]))), np.argsort(s))  # the ring follows the shape
 
 
 def test_a_ring_in_the_agents_order_is_never_changed():
-    """Sorted rings of 4..9 agents, spread or bunched on one side (a gap over half the curve), at every phase."""
+    """Sorted rings of 4..9 agents, spread or bunched on one side (a gap over half the curve), either way
+    round, with agents on one spot in either order: in order, so left alone."""
     rng = np.random.default_rng(3)
     length = 10.0
     for _ in range(300):
         n = int(rng.integers(4, 10))
         s = np.sort(rng.uniform(0, rng.choice([2.0, 5.0, 10.0]), n))
+        s[1] = s[0]  # two agents on one spot
         order = np.roll(np.argsort(s), int(rng.integers(n)))
-        for phase in range(6):
-            assert np.array_equal(repair_order(length, s, order, phase), order)
+        tied = np.where(order == 0, 1, np.where(order == 1, 0, order))  # the two on one spot the other way
+        for ring in (order, order[::-1], tied):
+            assert ring_in_order(length, s, ring)
 
 
-def test_the_rule_is_symmetric_in_what_both_agents_see():
-    """Both agents of a pair decide from the same four arc positions; the rule swaps inverted neighbours."""
-    assert out_of_order(10.0, np.array([0.0]), np.array([3.0]), np.array([2.0]), np.array([4.0]))[0]
-    assert not out_of_order(10.0, np.array([0.0]), np.array([2.0]), np.array([3.0]), np.array([4.0]))[0]
-    assert np.array_equal(repair_order(10.0, np.array([0.0, 1, 2, 3]), np.array([0, 1, 2]), 0), [0, 1, 2])
+def test_rings_out_of_order_are_found():
+    length = 10.0
+    s = np.array([0.0, 1.25, 2.5, 3.75, 5.0, 6.25, 7.5, 8.75])
+    assert not ring_in_order(length, s, [0, 2, 4, 6, 1, 3, 5, 7])  # winds twice
+    assert not ring_in_order(length, s, [0, 2, 1, 3, 4, 5, 6, 7])  # one pair inverted
+    assert ring_in_order(length, s, [0, 1, 2])  # 3 agents: every ring is the same graph
+    x = ELLIPSE.point_at(np.linspace(0, ELLIPSE.length, 8, endpoint=False))
+    assert np.array_equal(repair_ring(ELLIPSE, x, np.arange(8)), np.arange(8))
+    assert sorted(ring_order(cycle_neighbours(repair_ring(ELLIPSE, x, [0, 2, 4, 6, 1, 3, 5, 7])))) == list(range(8))
 
 
 # -- true 3D curves --------------------------------------------------------------------------------------------
@@ -169,7 +189,7 @@ def test_a_swarm_on_a_tilted_curve_needs_no_altitude_and_uses_the_ring():
     pts = tilted_circle(24).points
     start = np.array([[x, y, 1.5] for x in (-1.5, 1.5) for y in (-1.0, 0.0, 1.0)])
     cfg = SwarmConfig(6, {"type": "curve", "points": pts.tolist()}, altitude=None, start=start.tolist())
-    assert cfg.links(0) == [5, 1, 4, 2]
+    assert sorted(cfg.links(0)) == [1, 2, 3, 4, 5]  # a small swarm links every pair (the order repair)
     assert case_of(cfg).altitude is None
     node = OnboardNode(cfg, 0)
     assert node.planar and not node.stack.planar and node.stack.altitude is None  # the ring, flown in 3D

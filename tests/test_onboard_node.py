@@ -57,7 +57,7 @@ def test_the_node_flies_with_both_ring_sides_and_holds_without_one(cfg, node):
     assert node.law_tick
     speeds, mode = node.step(0.0, _sensor(cfg.start[1]), _neighbours(cfg, 0.0, [0, 2, 3, 5]))
     assert mode == Mode.FLYING and speeds.shape == (node.n_rotors,) and np.isfinite(speeds).all()
-    assert node.ring_now == (0, 2) and node.wanted == {0, 2}
+    assert node.ring_now == (0, 2) and node.wanted == {0, 2, 3, 4, 5}  # nearest along the curve, all heard
     assert not node.law_tick  # the law runs at 50 Hz, the step at 100 Hz
     speeds, mode = node.step(0.01, _sensor(cfg.start[1]), {})
     assert mode == Mode.FLYING and np.isfinite(speeds).all()
@@ -65,7 +65,7 @@ def test_the_node_flies_with_both_ring_sides_and_holds_without_one(cfg, node):
     speeds, mode = node.step(0.02, _sensor(cfg.start[1]), _neighbours(cfg, 0.02, [0]))  # 2 and 3 silent
     assert mode == Mode.HOLDING and np.isfinite(speeds).all()
     assert node.reason == "no live neighbour on one side of the ring" and node.ring_now is None
-    assert node.wanted == {0, 2, 3}  # listening outwards for a replacement
+    assert node.wanted == {0, 2, 3, 4, 5}  # listening to everyone for a replacement
 
 
 def test_a_stale_neighbour_is_not_live(cfg, node):
@@ -171,3 +171,33 @@ def test_the_onboard_software_imports_nothing_from_the_simulation():
     code = "import sys, rotorswarm.swarm.agent; print([m for m in sys.modules if m.startswith('rotorswarm.sim')])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_a_node_takes_its_neighbours_along_the_curve_whatever_their_ids():
+    """The order repair on board: agent 1 between agents 4 and 0 along the circle takes them as its ring
+    neighbours (not 0 and 2, its ring of ids), keeps them while they stay nearest, and switches when
+    another agent comes between."""
+    cfg = _cfg()
+    node = OnboardNode(cfg, 1)
+    ang = np.deg2rad([0.0, 60.0, 200.0, 250.0, 40.0, 300.0])  # agents 0 … 5
+    pos = np.column_stack([1.2 * np.cos(ang), 1.2 * np.sin(ang), np.ones(6)])
+    states = {j: _state(j, 0.0, pos[j]) for j in (0, 2, 3, 4, 5)}
+    node.step(0.0, _sensor(pos[1]), states)
+    assert node.ring_now == (4, 2)  # 40° behind, 200° ahead
+    pos[3] = [1.2 * np.cos(np.deg2rad(100)), 1.2 * np.sin(np.deg2rad(100)), 1.0]  # 3 moves in between
+    states[3] = _state(3, 0.02, pos[3])
+    node.step(0.01, _sensor(pos[1]), states)
+    node.step(0.02, _sensor(pos[1]), states)
+    assert node.ring_now == (4, 3)
+    assert [c.get("joined") for c in node.ring.changes if "joined" in c] == [3]
+
+
+def test_a_large_swarm_keeps_the_ring_of_ids():
+    n = 40
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    start = np.column_stack([2.5 * np.cos(ang), 2.5 * np.sin(ang), np.ones(n)])
+    cfg = SwarmConfig(
+        n=n, shape={"type": "circle", "center": [0, 0], "radius": 2.5}, altitude=1.0, start=start.tolist()
+    )
+    node = OnboardNode(cfg, 1)
+    assert not node.repairs and sorted(node.links) == [0, 2, 3, 39]

@@ -96,8 +96,11 @@ def _cfg(**kw) -> SwarmConfig:
 
 def test_links_follow_the_communication_graph():
     cfg = _cfg()
-    assert sorted(cfg.links(0)) == [1, 2, 4, 5]  # the ring with second neighbours, not the full mesh
-    assert sorted(_cfg(reach=1).links(3)) == [2, 4]
+    assert sorted(cfg.links(0)) == [1, 2, 3, 4, 5]  # a small swarm links every pair (order repair)
+    big = _cfg(n=40, start=np.zeros((40, 3)).tolist())
+    assert sorted(big.links(0)) == [1, 2, 38, 39]  # the ring with second neighbours, not the full mesh
+    assert sorted(_cfg(n=40, start=np.zeros((40, 3)).tolist(), reach=1).links(3)) == [2, 4]
+    assert big.linked(0, 38) and not big.linked(0, 3) and cfg.linked(0, 3)
     sphere = _cfg(shape={"type": "sphere", "center": [0, 0, 2], "radius": 1.0})
     assert sorted(sphere.links(0)) == [1, 2, 3, 4, 5]  # complete graph
     assert cfg.endpoint("world") == "tcp/127.0.0.1:7500" and cfg.endpoint(3) == "tcp/127.0.0.1:7504"

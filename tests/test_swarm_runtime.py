@@ -196,6 +196,32 @@ def test_the_formation_converges_with_20_percent_loss_and_50_to_150_ms_delay(swa
     assert min(res[f"agent-{i}"]["neighbour_age_ms"]["p50"] for i in range(6)) > 50.0
 
 
+def test_agents_in_any_id_order_reach_equal_spacing_on_an_ellipse(swarm_factory):
+    """Ids that do not follow the shape (a start written by hand, not numbered by ``swarm up``): the ring of
+    ids winds round the ellipse, and the order repair (each agent's neighbours taken along the curve) still
+    spaces all six evenly."""
+    from rotorswarm.formation.balancing import arc_positions, cycle_order, ring_in_order
+
+    a = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    ellipse = {"type": "curve", "points": np.column_stack([1.8 * np.cos(a), 1.1 * np.sin(a)]).round(4).tolist()}
+    start = number_along_shape(ellipse, grid_start(6, 1.0))[[0, 3, 1, 4, 2, 5]]  # ids 0, 2, 4, 1, 3, 5 along it
+    cfg = SwarmConfig(
+        n=6, shape=ellipse, altitude=1.0, start=start.tolist(), base_port=free_base_port(6), duration=25.0
+    )
+    shape = cfg.target()
+    s, length = arc_positions(shape, start)
+    assert not ring_in_order(length, s, np.arange(6))  # the ring of ids is out of order along the shape
+    sw = swarm_factory(cfg)
+    sw.start()
+    _, world = _finish(sw, 90)
+    assert world["shape_error_m"] < 0.05 and world["balance_error"] < 0.03, world
+    P = np.array(world["final_position"])
+    s, length = arc_positions(shape, P)
+    gaps = np.diff(np.sort(s), append=np.sort(s)[0] + length)
+    assert gaps.min() > 0.5 * gaps.mean(), gaps
+    assert list(cycle_order(shape, P)) != list(range(6))  # the agents did not have to re-sort themselves
+
+
 def test_agents_hold_then_land_when_the_world_goes_silent(swarm_factory):
     cfg = _config(n=3, duration=60.0)
     sw = swarm_factory(cfg)

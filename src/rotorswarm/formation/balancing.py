@@ -7,8 +7,8 @@ second is the gradient of φ = Σ W_ij ln d (5.1)–(5.3) and spaces neighbours 
 shape the velocity of the retraction point under the shape's motion is added as feedforward.
 
 Graphs (erratum 14): 2D shapes use the cycle graph, its order taken from the agents' order along the
-shape when the formation starts (so graph neighbours are shape neighbours); 3D shapes use the
-complete graph. The law is given twice: :func:`agent_velocity` needs only the agent's own position and
+shape when the formation starts (so graph neighbours are shape neighbours), and re-taken whenever the
+ring is found out of that order (:func:`repair_ring`, beyond the thesis); 3D shapes use the complete graph. The law is given twice: :func:`agent_velocity` needs only the agent's own position and
 its neighbours' (what one UAV computes on board), :func:`swarm_velocity` does all agents at once.
 """
 
@@ -50,49 +50,35 @@ def arc_positions(shape: Shape, x: np.ndarray) -> tuple[np.ndarray, float]:
     return base.arc(xl), base.length
 
 
-def _gap(length: float, sa: np.ndarray, sb: np.ndarray) -> np.ndarray:
-    f = np.mod(sb - sa, length)
-    return np.minimum(f, length - f)
+def ring_in_order(length: float, s: np.ndarray, order: np.ndarray, tol: float = 1e-6) -> bool:
+    """Whether the ring ``order`` (agent ids slot by slot) visits the agents in their order along a closed
+    curve of length ``length`` (arc positions ``s``), in one direction or the other: its forward (or
+    backward) steps add up to one turn, agents on the same spot (within ``tol`` × length) in either order.
 
-
-def out_of_order(
-    length: float, sp: np.ndarray, si: np.ndarray, sn: np.ndarray, sq: np.ndarray, tol: float = 1e-6
-) -> np.ndarray:
-    """Whether ring neighbours i and n (n next after i; p before i, q after n) should exchange places.
-
-    The rule both of them compute from the same four arc positions on a curve of length ``length``: they
-    swap if that shortens the ring's path along the shape, ``d(p, n) + d(i, q) < d(p, i) + d(n, q)`` (d the
-    geodesic gap), or if n lies behind i (the shorter way from i to n goes backwards) and the swap does not
-    lengthen it. On a ring in the agents' order along the shape neither holds (for 4 or more agents: the
-    sorted ring is the shortest, and a gap longer than half the curve makes any swap longer), so a correctly
-    ordered formation is never touched. ``tol`` is relative to the length."""
+    A ring that winds round the curve more than once (steps adding up to two or more turns) is not in order:
+    its ring neighbours balance their own gaps and agents that are not linked meet (all on a few points).
+    No exchange of two ring neighbours shortens such a ring, which is why the order repair re-sorts it
+    instead (:func:`repair_ring`)."""
+    order = np.asarray(order, int)
+    if len(order) < 3:
+        return True
     eps = tol * length
-    keep = _gap(length, sp, si) + _gap(length, sn, sq)
-    swap = _gap(length, sp, sn) + _gap(length, si, sq)
-    behind = np.mod(np.asarray(sn) - si, length) > 0.5 * length + eps
-    return (swap < keep - eps) | (behind & (swap <= keep + eps))
+    ss = np.asarray(s, float)[order]
+    for step in (np.mod(np.roll(ss, -1) - ss, length), np.mod(ss - np.roll(ss, -1), length)):
+        step = np.where(step > length - eps, step - length, step)  # a tie taken the other way round
+        if abs(step.sum() - length) <= len(order) * eps:
+            return True
+    return False
 
 
-def repair_order(length: float, s: np.ndarray, order: np.ndarray, phase: int = 0) -> np.ndarray:
-    """One round of the distributed order repair: the ring ``order`` (agent ids in ring slots) after the
-    disjoint ring-neighbour pairs of this ``phase`` that are :func:`out_of_order` have exchanged places.
-
-    Phases take turns (call with the law tick's count): pairs of slots (j, j + 1) with j even, then j odd,
-    and for an odd ring the pair across the end on its own, so no agent is in two pairs at once and each
-    pair decides from its own four agents only. Rings of 3 or fewer are left as they are (every order of
-    3 agents is the same graph)."""
-    order = np.array(order, int)
-    n = len(order)
-    if n < 4:
-        return order
-    k = phase % (2 if n % 2 == 0 else 3)
-    j = np.array([n - 1]) if k == 2 else np.arange(k, n - 1 if n % 2 else n, 2)
-    s = np.asarray(s, float)
-    i, nx = order[j], order[(j + 1) % n]
-    p, q = order[(j - 1) % n], order[(j + 2) % n]
-    flip = out_of_order(length, s[p], s[i], s[nx], s[q])
-    order[j[flip]], order[((j + 1) % n)[flip]] = nx[flip], i[flip]
-    return order
+def repair_ring(shape: Shape, x: np.ndarray, order: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """The order repair: the ring ``order`` if it is :func:`ring_in_order` for the agents at ``x`` on the
+    closed curve ``shape``, else the agents' order along it (:func:`cycle_order`). A ring in order is never
+    touched, so agents on one spot (a polygon's corner) keep their roles."""
+    s, length = arc_positions(shape, x)
+    if ring_in_order(length, s, order, tol):
+        return np.asarray(order, int)
+    return cycle_order(shape, x)
 
 
 def ring_order(neighbours: np.ndarray) -> np.ndarray:

@@ -6,8 +6,8 @@ on the velocity error (and, for horizontal closed curves, on the altitude; a clo
 horizontal is flown in 3D like a sphere), N = 15 at 50 Hz, (5.16)–(5.19). The position
 law is F' = m ū[0] − b̂_F, the attitude law is that of chapter 3 with ω_ref = (0, 0, ψ_ref − ψ) and the
 observer's b̂_τ (5.21)–(5.24). The cycle graph's order is taken from the agents' order along the shape
-at the first step (erratum 14), and repaired at law ticks if ring neighbours find themselves out of order
-along the shape (:func:`~rotorswarm.formation.balancing.repair_order`).
+at the first step (erratum 14), and re-taken at a law tick that finds the ring out of the agents' order
+along the shape (:func:`~rotorswarm.formation.balancing.repair_ring`).
 
 Vectorised here over the vehicles for simulation; every quantity a vehicle uses is its own or its graph
 neighbours', so the same code runs per UAV in the swarm runtime.
@@ -26,10 +26,9 @@ from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.avoidance import Separation, safe_velocity
 from rotorswarm.formation.balancing import (
-    arc_positions,
     cycle_neighbours,
     cycle_order,
-    repair_order,
+    repair_ring,
     ring_order,
     swarm_velocity,
 )
@@ -74,7 +73,7 @@ class FormationController(Controller):
     schedule: tuple = ()  # ((t_s, shape, altitude), ...): switch the target shape in flight
     spacing: str = "thesis"  # a sphere's spacing term: "thesis" (5.4) or "riesz" (formation/spread.py)
     spacing_s: float = DEFAULT_SPACING_S  # the Riesz exponent of spacing="riesz"
-    order_repair: bool = True  # ring neighbours out of order along a closed curve exchange places
+    order_repair: bool = True  # a ring out of the agents' order along a closed curve is re-taken from it
     name: ClassVar[str] = "formation"
 
     def __post_init__(self) -> None:
@@ -133,7 +132,7 @@ class FormationController(Controller):
         self._acc = np.zeros((self.n, 3))
         self.neighbours: np.ndarray | None = None
         self._order: np.ndarray | None = None  # the ring's agents slot by slot (the order repair's state)
-        self.ring_swaps = 0
+        self.ring_repairs = 0
         self.failures = 0
         self.avoidance = {"filtered": 0, "slack": 0, "failed": 0}  # agent-steps the safety filter changed
         self.v_des = np.zeros((self.n, 3))
@@ -165,17 +164,15 @@ class FormationController(Controller):
         )
 
     def _repair(self, shape: Shape, x: np.ndarray) -> None:
-        """The distributed order repair (:func:`~rotorswarm.formation.balancing.repair_order`) at this law
-        tick: ring neighbours out of order along the curve exchange places in the cycle."""
+        """The order repair (:func:`~rotorswarm.formation.balancing.repair_ring`) at this law tick: a ring out
+        of the agents' order along the curve is replaced by that order."""
         if self.n < 4:  # every order of 3 agents is the same graph
             return
         if self._order is None or not np.array_equal(cycle_neighbours(self._order), self.neighbours):
             self._order = ring_order(self.neighbours)  # a cycle set from outside
-        s, length = arc_positions(shape, x)
-        order = repair_order(length, s, self._order, self._tick // self._every)
-        swaps = int((order != self._order).sum()) // 2
-        if swaps:
-            self.ring_swaps += swaps
+        order = repair_ring(shape, x, self._order)
+        if order is not self._order and not np.array_equal(order, self._order):
+            self.ring_repairs += 1
             self._order = order
             self.neighbours = cycle_neighbours(order)
 

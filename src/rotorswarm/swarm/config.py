@@ -18,6 +18,7 @@ from rotorswarm.formation.metrics import holds_altitude, uses_cycle
 from rotorswarm.formation.shapes import Shape
 from rotorswarm.formation.specs import shape_from_spec
 from rotorswarm.formation.spread import DEFAULT_SPACING_S, check_spacing
+from rotorswarm.swarm.ring import FULL_LINKS_MAX
 
 
 @dataclass
@@ -121,8 +122,10 @@ class SwarmConfig:
         return f"tcp/{self.host}:{port}"
 
     def links(self, i: int) -> list[int]:
-        """The agents agent ``i`` talks to: the complete graph for 3D shapes, else the cycle within ``reach``."""
-        if not uses_cycle(self.target()):
+        """The agents agent ``i`` talks to: every other agent for 3D shapes, and for closed curves in a swarm
+        of up to :data:`~rotorswarm.swarm.ring.FULL_LINKS_MAX` (so that the order repair can make any two
+        agents neighbours); else the cycle of ids within ``reach``."""
+        if not uses_cycle(self.target()) or self.n <= FULL_LINKS_MAX:
             return [j for j in range(self.n) if j != i]
         out: list[int] = []
         for k in range(1, self.reach + 1):
@@ -130,6 +133,14 @@ class SwarmConfig:
                 if j != i and j not in out:
                     out.append(j)
         return out
+
+    def linked(self, a: int, b: int) -> bool:
+        """Whether agents ``a`` and ``b`` are linked (:meth:`links`)."""
+        if a == b:
+            return False
+        if self.n <= FULL_LINKS_MAX or not uses_cycle(self.target()):
+            return True
+        return min((a - b) % self.n, (b - a) % self.n) <= self.reach
 
     # -- files -----------------------------------------------------------------------------------
     def to_json(self) -> str:

@@ -7,8 +7,9 @@
 and the newest states of its neighbours to a rotor-speed command and a mode:
 
 * the law runs on every ``control_hz / mpc_rate_hz``-th step (50 Hz); on those *law ticks* the node picks
-  its ring neighbours among the live agents (healing, erratum 14: :mod:`.ring`) — for a 3D shape every
-  live agent — and holds (the law's velocity is zero: HOLDING) when a side of the ring is missing;
+  its ring neighbours among the live agents (healing, erratum 14, and the order repair: :mod:`.ring`) —
+  for a 3D shape every live agent — and holds (the law's velocity is zero: HOLDING) when a side of the
+  ring is missing;
 * operator commands are admitted by the one command-sequence rule (:class:`CommandGate`) and applied at
   the next step: a new shape, or landing.
 
@@ -26,14 +27,14 @@ import numpy as np
 
 from rotorswarm.control.base import Reference, StateEstimate
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.balancing import agent_velocity
+from rotorswarm.formation.balancing import agent_velocity, arc_positions
 from rotorswarm.formation.case import FormationCase, onboard_model
 from rotorswarm.formation.metrics import holds_altitude, shape_at, uses_cycle
 from rotorswarm.formation.stack import FormationController, formation_limits
 from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.messages import Message, Mode, split_sensor
 from rotorswarm.swarm.operator import OperatorCommand
-from rotorswarm.swarm.ring import RingRecord, live_states, ring_neighbours, wanted
+from rotorswarm.swarm.ring import FULL_LINKS_MAX, RingRecord, arc_neighbours, live_states, ring_neighbours, wanted
 
 STALE_COMMAND = "stale command sequence"
 
@@ -132,7 +133,9 @@ class OnboardNode:
     ring
         The ring flown on and its changes (:class:`~rotorswarm.swarm.ring.RingRecord`).
     ring_now
-        The ring neighbours found at the last law tick (None: a side is missing, or a 3D shape).
+        The ring neighbours found at the last law tick (None: a side is missing, or a 3D shape): the live
+        agents nearest behind and ahead along the curve in a swarm that links every pair (the order
+        repair), else the first live ones around the ring of ids within ``reach``.
     new_changes
         The ring changes of the last step (for the agent to report).
     wanted
@@ -218,7 +221,7 @@ class OnboardNode:
             self.planar = uses_cycle(cmd.shape)
         p, v, R, w, a = split_sensor(sensor)
         if self.steps % self.law_every == 0:
-            self._law_inputs(t, neighbours)
+            self._law_inputs(t, p, neighbours)
         self.steps += 1
         est = StateEstimate(p[None], v[None], R[None], w[None], a[None])
         out = self.stack.safe_update(t, est, Reference.hold(p[None], 0.0))
@@ -226,17 +229,29 @@ class OnboardNode:
         self.stack.applied(t, self.allocator.speeds_to_wrench(speeds))
         return speeds[0], self.mode
 
-    def _law_inputs(self, t: float, neighbours: Mapping[int, Message]) -> None:
+    @property
+    def repairs(self) -> bool:
+        """Whether the node picks its ring neighbours along the curve (the order repair: a swarm that links
+        every pair, :data:`~.ring.FULL_LINKS_MAX`) rather than around the ring of ids."""
+        return self.stack.order_repair and self.cfg.n <= FULL_LINKS_MAX
+
+    def _law_inputs(self, t: float, x: np.ndarray, neighbours: Mapping[int, Message]) -> None:
         """The law's neighbours (ring healing) and the agents to keep away from, and the mode they give."""
         cfg, stack = self.cfg, self.stack
         live = live_states(neighbours, t, cfg.neighbour_timeout, order=self.links)
         stack.nearby = np.array([m.body[:3] for m in live.values()]).reshape(-1, 3)
         if self.planar:
-            nb = ring_neighbours(self.i, cfg.n, cfg.reach, live)
+            if self.repairs:  # neighbours along the curve among every live agent (the order repair)
+                ids = list(live)
+                s, length = arc_positions(shape_at(stack.shape, t), np.array([x, *(live[j].body[:3] for j in ids)]))
+                nb = arc_neighbours(self.i, {self.i: s[0], **dict(zip(ids, s[1:], strict=True))}, length, self.ring_now)
+                self.wanted = set(self.links)
+            else:  # the ring of ids within reach (healing)
+                nb = ring_neighbours(self.i, cfg.n, cfg.reach, live)
+                self.wanted = wanted(self.i, cfg.n, cfg.reach, live)
             stack.neighbour_positions = None if nb is None else np.array([live[j].body[:3] for j in nb])
             self.new_changes = self.ring.update(t, nb, {j: m.stamp for j, m in neighbours.items()})
             self.ring_now = nb
-            self.wanted = wanted(self.i, cfg.n, cfg.reach, live)
         else:
             stack.neighbour_positions = stack.nearby if len(live) else None
         holding = stack.neighbour_positions is None

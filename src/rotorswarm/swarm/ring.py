@@ -11,6 +11,15 @@ HOLDING) and is younger than ``neighbour_timeout`` in world time. A lost agent i
 that time, and a restarted one is taken back as soon as its states arrive again. An agent listens
 outwards on each side only up to the first live agent (:func:`wanted`): normally its two ring
 neighbours, and a second neighbour only while the first one is gone.
+
+Order repair (beyond the thesis; :func:`~rotorswarm.formation.balancing.repair_ring` in one process): a
+swarm of up to :data:`FULL_LINKS_MAX` agents on a closed curve links every pair, and each agent listens to
+every linked agent and takes as its neighbours the live agents nearest behind and ahead of it *along the
+curve* (:func:`arc_neighbours`), keeping its current ones while they are still nearest within a tolerance
+(agents on one spot keep their roles). A ring in the agents' order is thereby never changed; any other —
+a scrambled start, a shape switch that reorders the agents, a ring that winds round the curve twice — is
+replaced by the agents' order along the curve at the next law tick, in every agent from the positions it
+hears. Larger swarms keep the ring of ids (links within ``reach`` only).
 """
 
 from __future__ import annotations
@@ -22,6 +31,8 @@ from rotorswarm.swarm.messages import Message, Mode
 
 STATE_MODE = 6  # index of the mode in a STATE body (position 3, velocity 3, mode 1)
 FLYING_MODES = (Mode.FLYING, Mode.HOLDING)
+FULL_LINKS_MAX = 32  # a closed-curve swarm of up to this many agents links every pair (order repair)
+ARC_TIE = 1e-3  # relative to the curve's length: nearer than this counts as equally near (keep neighbours)
 
 
 def state_mode(msg: Message) -> Mode | None:
@@ -57,6 +68,35 @@ def ring_neighbours(i: int, n: int, reach: int, live: Collection[int]) -> tuple[
     if prev is None or nxt is None:
         return None
     return prev, nxt
+
+
+def arc_neighbours(
+    i: int, s: Mapping[int, float], length: float, current: tuple[int, int] | None, tie: float = ARC_TIE
+) -> tuple[int, int] | None:
+    """(previous, next) of agent ``i`` by the arc positions ``s`` (id → arc length along a closed curve of
+    length ``length``; ``i`` and every live agent heard): the agents nearest behind and ahead along the
+    curve, the ``current`` ones kept while within ``tie`` × length of the nearest (ties broken by id). None
+    with fewer than two other agents."""
+    others = [j for j in s if j != i]
+    if len(others) < 2:
+        return None
+    eps = tie * length
+    fwd = {j: (s[j] - s[i]) % length for j in others}  # how far ahead along the curve, in [0, length)
+    back = {j: (s[i] - s[j]) % length for j in others}  # how far behind
+
+    def near(d: float) -> float:  # an agent on our own spot counts as at distance ~0, on either side
+        return d - length if d > length - eps else d
+
+    def between(dist: dict[int, float], nb: int, skip: int) -> bool:  # someone clearly nearer than nb?
+        return any(eps < dist[j] < near(dist[nb]) - eps for j in others if j not in (nb, skip))
+
+    if current is not None:
+        cp, cn = current
+        if cp != cn and cp in fwd and cn in fwd and not between(fwd, cn, cp) and not between(back, cp, cn):
+            return cp, cn
+    nxt = min(others, key=lambda j: (fwd[j], j))
+    prv = min((j for j in others if j != nxt), key=lambda j: (back[j], j))
+    return prv, nxt
 
 
 def wanted(i: int, n: int, reach: int, live: Collection[int]) -> set[int]:
