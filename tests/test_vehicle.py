@@ -80,6 +80,7 @@ def test_compiled_kernel_matches_numpy_reference(quad):
         rotor_speed=rng.uniform(300, 600, (n, 4)),
     )
     plant = Multirotors(params, state.copy(), dt=1e-3)
+    plant.ground_z = -np.inf  # the free dynamics (some start below z = 0)
     cmd = rng.uniform(200, 700, (n, 4))
     plant.f_ext[:] = rng.normal(size=(n, 3))
     plant.tau_ext[:] = rng.normal(0, 0.1, (n, 3))
@@ -235,3 +236,31 @@ def test_nan_in_a_state_is_refused():
         make_state(1, 4, position=[0.0, np.nan, 1.0])
     with pytest.raises(ConfigError, match="attitude"):
         make_state(1, 4, attitude=np.diag([1.0, 1.0, -1.0]))
+
+
+def test_the_ground_stops_a_falling_vehicle_and_records_the_impact(quad):
+    """Free fall from 2 m (no drag, rotors off): it lands at sqrt(2 g h), rests on the ground with nothing
+    sensed, and takes off again when its thrust exceeds its weight."""
+    params = replace(
+        PlantParameters.from_airframes(quad, 2),
+        drag_linear=np.zeros((2, 3)),
+        drag_quadratic=np.zeros(2),
+    )
+    plant = Multirotors(params, make_state(2, 4, position=np.array([[0, 0, 2.0], [1, 0, 0.0]]), rotor_speed=0.0))
+    assert list(plant.on_ground) == [False, True]  # the second starts on it: no touchdown
+    for _ in range(30):
+        plant.step(np.zeros((2, 4)), 50)
+    assert np.allclose(plant.position[:, 2], 0.0) and np.allclose(plant.velocity, 0.0)
+    assert plant.on_ground.all() and list(plant.touchdowns) == [1, 0]
+    assert plant.touchdown_speed[0] == pytest.approx(np.sqrt(2 * params.gravity * 2.0), rel=0.01)
+    assert np.isnan(plant.touchdown_speed[1]) and plant.impact_speed[1] == 0.0
+    assert np.allclose(plant.acceleration, 0.0)  # at rest: an accelerometer reads the ground's push only
+    plant.step(np.full((2, 4), 1.2 * quad.hover_speed()), 1000)
+    assert (plant.position[:, 2] > 0.1).all() and not plant.on_ground.any()
+
+
+def test_no_ground_when_asked(quad):
+    plant = Multirotors(PlantParameters.from_airframes(quad), make_state(1, 4, position=[0, 0, 1.0], rotor_speed=0.0))
+    plant.ground_z = -np.inf
+    plant.step(np.zeros((1, 4)), 1000)
+    assert plant.position[0, 2] < -1.0 and plant.touchdowns[0] == 0

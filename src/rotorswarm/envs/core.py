@@ -156,7 +156,7 @@ def reward_and_termination(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(reward (N,), terminated (N,), position error (N,))`` from the true state.
 
-    ``r = 1 − ‖e_p‖/far_m − 0.1 ‖e_v‖ − 0.05 ‖ω‖ − 0.01 ‖a‖²/A``; a crash (below the ground z < 0, tilt
+    ``r = 1 − ‖e_p‖/far_m − 0.1 ‖e_v‖ − 0.05 ‖ω‖ − 0.01 ‖a‖²/A``; a crash (on the ground z ≤ 0, tilt
     beyond 90°, farther than ``far_m`` from the reference, or a non-finite state) ends the episode with
     ``r = −10``.
     """
@@ -167,7 +167,7 @@ def reward_and_termination(
     an = np.einsum("ij,ij->i", a, a) / a.shape[1]
     reward = 1.0 - ep / far_m - W_VELOCITY * ev - W_RATE * wn - W_ACTION * an
     # A non-finite state compares False everywhere: the last test catches it.
-    crashed = (position[:, 2] < GROUND_Z_M) | (attitude[:, 2, 2] < 0.0) | ~(ep <= far_m)
+    crashed = (position[:, 2] <= GROUND_Z_M) | (attitude[:, 2, 2] < 0.0) | ~(ep <= far_m)
     reward = np.where(crashed, CRASH_REWARD, reward)
     return reward, crashed, ep
 

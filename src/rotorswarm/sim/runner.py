@@ -409,6 +409,8 @@ class Simulation:
             "total_commands": self.allocator.command_count,
             "nonfinite_commands": self.controller.nonfinite_count,
             "controller": self.controller.name,
+            "touchdowns": int(self.plant.touchdowns.sum()),  # vehicles that hit the ground (vehicle/dynamics.py)
+            "max_impact_speed_m_s": float(self.plant.impact_speed.max(initial=0.0)),
         }
         for key, value in getattr(self.trajectory, "stats", dict)().items():
             out[f"planner_{key}"] = value

@@ -16,6 +16,13 @@ velocity, external force ``b_F`` in the world frame and torque ``b_τ`` in the b
 The state of all vehicles is one ``(N, 18 + M)`` array: position, velocity, R (row-major), ω, Ω.
 Integration is classical RK4 at a fixed step (default 1 ms) with R re-orthonormalised after each
 step; inputs and disturbances are held constant across a call (zero-order hold).
+
+The ground (beyond the thesis, whose vehicles never touch it in flight) is the plane z = ``ground_z``
+under the centre of mass (landing gear not modelled): a step that ends below it puts the vehicle on it,
+at rest (vertical velocity, horizontal velocity and body rates set to zero: an inelastic contact with
+static friction; the attitude is kept), and a vehicle whose thrust lifts it leaves it. The downward speed
+at each touchdown is recorded (:attr:`Multirotors.touchdown_speed`, :attr:`Multirotors.impact_speed`), so
+that a crash is told from a landing; while a vehicle rests, its sensed acceleration is zero.
 """
 
 from __future__ import annotations
@@ -280,6 +287,9 @@ def _integrate_py(
     dquad,
     g,
     acc,
+    ground_z,
+    contact,
+    impact,
 ):
     N, D = state.shape
     M = D - IM
@@ -306,11 +316,22 @@ def _integrate_py(
             for d in range(D):
                 s[d] += dt / 6.0 * (k1[d] + 2.0 * k2[d] + 2.0 * k3[d] + k4[d])
             _orthonormalize(s)
+            if s[2] < ground_z:  # on the ground: at rest on it (inelastic contact, static friction)
+                if contact[i] == 0:
+                    contact[i] = 1
+                    if -s[5] > impact[i]:
+                        impact[i] = -s[5]
+                s[2] = ground_z
+                for d in (3, 4, 5, 15, 16, 17):
+                    s[d] = 0.0
+            elif s[2] > ground_z:
+                contact[i] = 0
         # Acceleration at the end state (what an accelerometer would see, plus gravity).
         _deriv(s, k1, i, P)
+        resting = contact[i] == 1 and k1[5] <= 0.0  # the ground holds it: no acceleration
         for d in range(3):
-            acc[i, d] = k1[3 + d]  # linear acceleration, world frame
-            acc[i, 3 + d] = k1[15 + d]  # angular acceleration, body frame
+            acc[i, d] = 0.0 if resting else k1[3 + d]  # linear acceleration, world frame
+            acc[i, 3 + d] = 0.0 if resting else k1[15 + d]  # angular acceleration, body frame
         for d in range(D):
             state[i, d] = s[d]
 
@@ -364,6 +385,16 @@ class Multirotors:
     parallel : bool
         Integrate on all cores (numba threads) when there are at least ``PARALLEL_MIN_VEHICLES`` vehicles;
         off by default (see ``PARALLEL_MIN_VEHICLES``). The results are the same either way.
+    ground_z : float
+        Height of the ground plane (m); ``-inf`` for none. Default 0.
+    on_ground : ndarray of bool, shape (N,)
+        Whether each vehicle rests on the ground.
+    touchdown_speed : ndarray, shape (N,)
+        Downward speed (m/s) at each vehicle's last touchdown; NaN if it has not touched the ground.
+    impact_speed : ndarray, shape (N,)
+        The largest downward speed at a touchdown so far (m/s); 0 if none.
+    touchdowns : ndarray of int, shape (N,)
+        How many times each vehicle has touched down.
     """
 
     parallel: bool = False
@@ -385,6 +416,12 @@ class Multirotors:
         self.efficiency = params.efficiency.copy()
         self.time = 0.0
         self.steps = 0
+        self.ground_z = 0.0
+        self._contact = (self.state[:, IX + 2] <= self.ground_z).astype(np.int8)  # starting on it
+        self.touchdown_speed = np.full(n, np.nan)
+        self.impact_speed = np.zeros(n)
+        self.touchdowns = np.zeros(n, dtype=int)
+        self._impact = np.zeros(n)
 
     @property
     def n(self) -> int:
@@ -422,6 +459,11 @@ class Multirotors:
         return self._accelerations[:, 3:]
 
     @property
+    def on_ground(self) -> np.ndarray:
+        """Whether each vehicle rests on the ground ``(N,)``."""
+        return self._contact.astype(bool)
+
+    @property
     def rotor_speed(self) -> np.ndarray:
         """Rotor speeds ``(N, M)`` (rad/s)."""
         return self.state[:, IM:]
@@ -440,6 +482,7 @@ class Multirotors:
         if not np.isfinite(cmd).all():
             raise ConfigError("omega_cmd", "rotor speed command contains NaN or inf")
         kernel = _integrate_parallel if self.parallel and p.n >= PARALLEL_MIN_VEHICLES else _integrate_serial
+        self._impact[:] = -1.0
         kernel(
             self.state,
             cmd,
@@ -462,7 +505,15 @@ class Multirotors:
             p.drag_quadratic,
             p.gravity,
             self._accelerations,
+            float(self.ground_z),
+            self._contact,
+            self._impact,
         )
+        down = self._impact >= 0.0  # touched down during this call (possibly after lifting off in it)
+        if down.any():
+            self.touchdown_speed[down] = self._impact[down]
+            self.impact_speed[down] = np.maximum(self.impact_speed[down], self._impact[down])
+            self.touchdowns[down] += 1
         self.steps += int(n_steps)
         self.time = self.steps * self.dt
 
