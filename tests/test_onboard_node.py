@@ -190,6 +190,11 @@ def test_a_node_takes_its_neighbours_along_the_curve_whatever_their_ids():
     node.step(0.02, _sensor(pos[1]), states)
     assert node.ring_now == (4, 3)
     assert [c.get("joined") for c in node.ring.changes if "joined" in c] == [3]
+    # Listening: everyone while things change, then the two nearest on each side along the curve.
+    assert node.wanted == {0, 2, 3, 4, 5}
+    for k in range(3, 260):
+        node.step(0.01 * k, _sensor(pos[1]), {j: _state(j, 0.01 * k, pos[j]) for j in (0, 2, 3, 4, 5)})
+    assert node.ring_now == (4, 3) and node.wanted == {4, 0, 3, 2}  # 40° and 0° behind, 100° and 200° ahead
 
 
 def test_a_large_swarm_keeps_the_ring_of_ids():

@@ -167,3 +167,19 @@ def test_header_layout_is_what_the_docs_say():
     data = _state(sender=5, seq=9, stamp=2.5, nonce=11, sent=3.0)
     magic, version, kind, sender, seq, stamp, sent, nonce = struct.unpack_from("<2sBBHIddI", data)
     assert (magic, version, kind, sender, seq, stamp, sent, nonce) == (b"RS", 1, 2, 5, 9, 2.5, 3.0, 11)
+
+
+def test_a_run_reports_what_went_wrong():
+    from rotorswarm.swarm.launch import run_problems
+
+    cfg = _cfg()
+    good = {"events": [], "min_separation_m": 0.8, "converged_at_s": 9.0, "interrupted": False, "missing_at_start": []}
+    assert run_problems(cfg, good) == []
+    bad = dict(good, converged_at_s=None, shape_error_m=0.31, balance_error=0.11, min_separation_m=0.002)
+    bad["events"] = [{"t": 3.5, "event": "landed", "vehicle": 2, "reason": "no command for 0.50 s (failsafe)"}]
+    lines = run_problems(cfg, bad)
+    assert any("vehicle 2 was landed at t = 3.50 s" in x for x in lines)
+    assert any("0.002 m apart" in x for x in lines)
+    assert any("not reached (shape error 0.310 m, balance 11.0%)" in x for x in lines)
+    assert run_problems(cfg, dict(good, converged_at_s=None, interrupted=True)) == []  # stopped early: not judged
+    assert "no summary" in run_problems(cfg, {})[0]

@@ -8,6 +8,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from rich.markup import escape
+
 from rotorswarm.cli.render import console, table
 
 
@@ -62,7 +64,7 @@ def _swarm_up(args: argparse.Namespace) -> int:
 
     from rotorswarm.formation.case import grid_start
     from rotorswarm.swarm.config import SwarmConfig
-    from rotorswarm.swarm.launch import SwarmProcesses, free_base_port, number_along_shape
+    from rotorswarm.swarm.launch import SwarmProcesses, free_base_port, number_along_shape, run_problems
 
     spec = shape_spec(args)
     start = grid_start(args.agents, args.altitude, seed=args.seed)
@@ -127,7 +129,12 @@ def _swarm_up(args: argparse.Namespace) -> int:
     formation = [(label, f"{world[key]:.4f}") for key, label in labels if isinstance(world.get(key), (int, float))]
     if formation:
         console.print(table("formation at the end", ("quantity", "value"), formation))
-    return 0
+    if world.get("interrupted"):
+        console.print("[yellow]the run was stopped before its end[/yellow]")
+    problems = run_problems(cfg, world)
+    for line in problems:
+        console.print(f"[red]problem:[/red] {escape(line)}")
+    return 1 if problems else 0
 
 
 def cmd_operator(args: argparse.Namespace) -> int:

@@ -164,3 +164,36 @@ def _alive(pid: int) -> bool:
             return fh.read().split()[2] != "Z"
     except OSError:
         return False
+
+
+SEPARATION_MARGIN_M = 0.05  # how far below min_separation two vehicles may come before a run fails
+
+
+def run_problems(cfg: SwarmConfig, world: dict[str, Any]) -> list[str]:
+    """What went wrong in a swarm run, one line each, from the world's summary (empty: nothing did).
+
+    A vehicle landed by the world's failsafe, two vehicles closer than ``min_separation`` − 5 cm, a world
+    that wrote no summary, and — unless the run was stopped before its end (``swarm down``, Ctrl-C) — a
+    formation that was not reached."""
+    if not world:
+        return ["the world wrote no summary (it was killed, or failed to start: see logs/world.out)"]
+    out = []
+    for e in world.get("events", []):
+        if e.get("event") == "landed":
+            out.append(
+                f"vehicle {e.get('vehicle')} was landed at t = {e.get('t', float('nan')):.2f} s: {e.get('reason')}"
+            )
+    sep = world.get("min_separation_m")
+    if isinstance(sep, (int, float)) and sep < cfg.min_separation - SEPARATION_MARGIN_M:
+        out.append(f"two vehicles came {sep:.3f} m apart (min_separation {cfg.min_separation:g} m)")
+    if world.get("missing_at_start"):
+        out.append(f"agents {world['missing_at_start']} were missing at the start")
+    if not world.get("interrupted") and world.get("converged_at_s") is None:
+        err, bal = world.get("shape_error_m"), world.get("balance_error")
+        detail = (
+            f" (shape error {err:.3f} m, balance {bal:.1%})"
+            if isinstance(err, float) and isinstance(bal, float)
+            else ""
+        )
+        out.append(f"the formation was not reached{detail}")
+    return out

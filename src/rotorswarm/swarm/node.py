@@ -37,6 +37,7 @@ from rotorswarm.swarm.operator import OperatorCommand
 from rotorswarm.swarm.ring import FULL_LINKS_MAX, RingRecord, arc_neighbours, live_states, ring_neighbours, wanted
 
 STALE_COMMAND = "stale command sequence"
+LISTEN_WIDE_S = 2.0  # s: the order repair listens to every agent this long after anything changes
 
 
 def case_of(cfg: SwarmConfig) -> FormationCase:
@@ -172,6 +173,7 @@ class OnboardNode:
         self.reason = ""
         self.ring = RingRecord()
         self.ring_now: tuple[int, int] | None = None
+        self._listen_wide_until = -1.0  # the order repair listens to everyone until then (world time)
         self.new_changes: list[dict[str, Any]] = []
         self.wanted: set[int] = set(self.links)
         self.commands = CommandGate()
@@ -219,6 +221,7 @@ class OnboardNode:
                 return None, self.mode
             self.stack.set_shape(cmd.shape, cmd.altitude)
             self.planar = uses_cycle(cmd.shape)
+            self._listen_wide_until = -1.0  # a new shape may reorder the agents: listen to everyone again
         p, v, R, w, a = split_sensor(sensor)
         if self.steps % self.law_every == 0:
             self._law_inputs(t, p, neighbours)
@@ -228,6 +231,19 @@ class OnboardNode:
         speeds = self.allocator(out.thrust, out.torque)
         self.stack.applied(t, self.allocator.speeds_to_wrench(speeds))
         return speeds[0], self.mode
+
+    def _listen(self, t: float, arcs: Mapping[int, float], length: float, nb: tuple[int, int] | None) -> None:
+        """Whom to hear under the order repair: every linked agent for ``LISTEN_WIDE_S`` after the start, a
+        shape switch or a change of ring (when any agent may become a neighbour), else the two agents
+        nearest on each side along the curve (the neighbours and the next ones, which a change needs)."""
+        if self._listen_wide_until < 0 or self.new_changes or nb is None:
+            self._listen_wide_until = t + LISTEN_WIDE_S
+        if t < self._listen_wide_until:
+            self.wanted = set(self.links)
+            return
+        others = [j for j in arcs if j != self.i]
+        ahead = sorted(others, key=lambda j: (arcs[j] - arcs[self.i]) % length)
+        self.wanted = set(ahead[:2]) | set(ahead[-2:]) | set(nb)
 
     @property
     def repairs(self) -> bool:
@@ -244,14 +260,16 @@ class OnboardNode:
             if self.repairs:  # neighbours along the curve among every live agent (the order repair)
                 ids = list(live)
                 s, length = arc_positions(shape_at(stack.shape, t), np.array([x, *(live[j].body[:3] for j in ids)]))
-                nb = arc_neighbours(self.i, {self.i: s[0], **dict(zip(ids, s[1:], strict=True))}, length, self.ring_now)
-                self.wanted = set(self.links)
+                arcs = {self.i: s[0], **dict(zip(ids, s[1:], strict=True))}
+                nb = arc_neighbours(self.i, arcs, length, self.ring_now)
             else:  # the ring of ids within reach (healing)
                 nb = ring_neighbours(self.i, cfg.n, cfg.reach, live)
                 self.wanted = wanted(self.i, cfg.n, cfg.reach, live)
             stack.neighbour_positions = None if nb is None else np.array([live[j].body[:3] for j in nb])
             self.new_changes = self.ring.update(t, nb, {j: m.stamp for j, m in neighbours.items()})
             self.ring_now = nb
+            if self.repairs:
+                self._listen(t, arcs, length, nb)
         else:
             stack.neighbour_positions = stack.nearby if len(live) else None
         holding = stack.neighbour_positions is None
