@@ -151,7 +151,9 @@ def test_a_killed_agent_is_skipped_and_a_restarted_one_rejoins(swarm_factory):
     time.sleep(9.0)
     sw.start_agent(2)
     res, world = _finish(sw, 60)
-    events = {e["event"]: e for e in world["events"]}
+    events = {e["event"]: e for e in world["events"] if e["vehicle"] == 2}
+    assert "took off" in events, world["events"]
+    assert events["landed"]["t"] < events["took off"]["t"], world["events"]
     t_landed, t_back = events["landed"]["t"], events["took off"]["t"]
     log = _world_log(sw)
     # The other five rebalance into an equidistant pentagon before agent 2 comes back...

@@ -36,7 +36,7 @@ from rotorswarm.geometry import yaw_of
 from rotorswarm.vehicle.allocation import Allocator
 
 
-LAND_HEIGHT_M = 0.03  # a descending vehicle this close to the ground (by its estimate) stops its motors
+LAND_HEIGHT_M = 0.005  # a descending vehicle this close to the ground (by its estimate) stops its motors
 
 
 class Flight(IntEnum):
@@ -80,10 +80,10 @@ class AutopilotSettings:
 
     hold_after_s: float = 0.015
     land_after_s: float = 0.5
-    descent_m_s: float = 0.7
-    final_descent_m_s: float = 0.3
-    final_height_m: float = 0.6
-    k_i: float = 2.0
+    descent_m_s: float = 0.5
+    final_descent_m_s: float = 0.25
+    final_height_m: float = 0.8
+    k_i: float = 4.0
     k_p: float = 4.0
     k_v: float = 4.0
     max_accel_m_s2: float = 4.0

@@ -10,10 +10,12 @@ newest rotor-speed command each agent has sent (zero-order hold).
 * Lock-step: at each control instant the world waits until every live agent has answered that instant
   (bounded by ``command_timeout``), so a run is repeatable and equals the single-process run.
 
-A vehicle whose agent is silent for ``command_timeout`` is treated as landed by its autopilot's failsafe:
-the world puts it on the ground below where it was (z = 0, level, rotors stopped) and keeps publishing
-its sensor data, so that a restarted agent finds it there and takes off again. The ground is a plane
-z = 0 that vehicles cannot sink through.
+Each vehicle has a flight controller under its agent (:mod:`.autopilot`), on the simulation's clock: a
+command that answers a sample more than one control period old is not held open loop — the vehicle holds
+its position, level, closed loop; after ``command_timeout`` without a fresh command it descends to a
+physical landing on the plant's ground (z = 0, vehicle/dynamics.py; its touchdown speed is reported) and
+stops its motors; a fresh command (a restarted agent) takes it back, from the air or the ground. The world
+keeps publishing every vehicle's sensor data throughout.
 
 The world is a :class:`~rotorswarm.sim.runner.Simulation` whose rotor-speed commands come from the
 agents (its ``command_source``) and whose clock is a :class:`~rotorswarm.sim.clock.WallClock` in real
@@ -33,11 +35,13 @@ import numpy as np
 
 from rotorswarm.control.base import Reference, StateEstimate
 from rotorswarm.errors import ConfigError
+from rotorswarm.formation.case import onboard_model
 from rotorswarm.formation.metrics import cycle_of, formation_metrics, uses_cycle
 from rotorswarm.formation.specs import shape_from_spec
 from rotorswarm.sim.clock import SimulatedClock, WallClock
 from rotorswarm.sim.formation import formation_parts
 from rotorswarm.sim.runner import Simulation
+from rotorswarm.swarm.autopilot import Autopilot, AutopilotSettings, Flight
 from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.messages import Kind, Message, encode, sensor_body
 from rotorswarm.swarm.node import CommandGate, case_of
@@ -68,6 +72,17 @@ class World(Simulation):
         self.seq = 0
         self.landed = np.zeros(n, bool)
         self.ever_commanded = np.zeros(n, bool)
+        model, allocator = onboard_model(self.case)  # what the vehicle's flight controller believes
+        self.autopilot = Autopilot(
+            model,
+            allocator,
+            n,
+            AutopilotSettings(
+                hold_after_s=1.5 / cfg.control_hz, land_after_s=max(cfg.command_timeout, 1.5 / cfg.control_hz)
+            ),
+        )
+        self.held_instants = np.zeros(n, int)  # control instants a vehicle was flown by its autopilot
+        self.agent_cmd = self.rotor_cmd.copy()  # each agent's newest rotor-speed command
         self.last_cmd_stamp = np.full(n, -np.inf)
         self.last_cmd_wall = np.full(n, -np.inf)
         self.agent_nonce: dict[int, int] = {}
@@ -85,6 +100,13 @@ class World(Simulation):
         self.control_pub = self.session.declare_publisher(key(cfg.name, "control"))
         self.status = Status(self.session, key(cfg.name, "status", "world"), "world", log)
         self._subs.append(self.session.declare_subscriber(key(cfg.name, "operator", "command"), self._on_command))
+        # Ground stations: ROTORSWARM_MAVLINK=host:port[,host:port] shows every vehicle as a MAVLink system
+        # (rotorswarm.bridges.mavlink.MavlinkTelemetry, watch only); unset, nothing is imported or sent.
+        self.mavlink = None
+        if os.environ.get("ROTORSWARM_MAVLINK"):
+            from rotorswarm.bridges.mavlink import MavlinkTelemetry
+
+            self.mavlink = MavlinkTelemetry.from_env(self, landed=lambda: self.landed)
 
     @property
     def late_ticks(self) -> int:
@@ -158,13 +180,13 @@ class World(Simulation):
 
     # -- the control instant -------------------------------------------------------------------------
     def _begin_instant(self, t: float) -> None:
-        """Before control instant ``t`` is sensed: note the time, keep landed vehicles on the ground."""
+        """Before control instant ``t`` is sensed: note the time."""
         self._t = t
-        self._ground()
 
     def _agents_command(self, t: float, est: StateEstimate, ref: Reference) -> np.ndarray:
         """The rotor speeds at control instant ``t``: publish every vehicle's sensor data, wait for the
-        agents' answers, hold the last command of a late one and land the vehicle of a silent one."""
+        agents' answers, and pass them through each vehicle's autopilot (:mod:`.autopilot`: a late agent's
+        vehicle holds, a silent one's lands)."""
         cfg = self.cfg
         self._publish(t, est)
         live = np.flatnonzero(~self.landed).tolist()
@@ -182,39 +204,35 @@ class World(Simulation):
             for i in live:
                 if not self._answered(i, t) and self.ever_commanded[i]:
                     self.late_commands[i] += 1
-        now = time.monotonic()
         for i in range(cfg.n):
             got = self.motors.get(i)
-            if got is not None and now - self.last_cmd_wall[i] <= cfg.command_timeout:
-                if self.landed[i]:
-                    self.landed[i] = False
-                    self._event("took off", i, "its agent sends commands again")
+            if got is not None:
                 self.ever_commanded[i] = True
-                self.rotor_cmd[i] = got[0].body
-            elif self.ever_commanded[i] and not self.landed[i]:
-                self.landed[i] = True
-                self._event("landed", i, f"no command for {cfg.command_timeout:.2f} s (failsafe)")
-        self._ground()
-        return self.rotor_cmd
+                self.agent_cmd[i] = got[0].body
+        p = self.plant
+        # A vehicle whose agent has not spoken yet counts its silence from the start (t = 0).
+        answered = np.where(np.isfinite(self.last_cmd_stamp), self.last_cmd_stamp, 0.0)
+        speeds, changes = self.autopilot(t, est, self.agent_cmd, answered, p.on_ground)
+        for i, before, now in changes:
+            if now == Flight.LANDED:
+                speed = p.touchdown_speed[i]
+                self._event(
+                    "landed",
+                    i,
+                    f"no command for {cfg.command_timeout:.2f} s (failsafe); touched down at {speed:.2f} m/s",
+                )
+            elif now == Flight.DESCEND:
+                self._event("descending", i, f"no command for {cfg.command_timeout:.2f} s (failsafe)")
+            elif before == Flight.LANDED:
+                self._event("took off", i, "its agent sends commands again")
+            elif before == Flight.DESCEND:
+                self._event("resumed", i, "its agent sends commands again")
+        self.landed = self.autopilot.flight == Flight.LANDED
+        self.held_instants += (self.autopilot.flight != Flight.AGENT) & self.ever_commanded
+        return speeds
 
     def _answered(self, i: int, t: float) -> bool:
         return self.last_cmd_stamp[i] >= t - 1e-9
-
-    def _ground(self) -> None:
-        p = self.plant
-        for i in np.flatnonzero(self.landed):
-            yaw = np.arctan2(p.attitude[i, 1, 0], p.attitude[i, 0, 0])
-            c, s = np.cos(yaw), np.sin(yaw)
-            p.position[i, 2] = 0.0
-            p.velocity[i] = 0.0
-            p.attitude[i] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-            p.angular_velocity[i] = 0.0
-            p.rotor_speed[i] = 0.0
-            self.rotor_cmd[i] = 0.0
-        below = p.position[:, 2] < 0
-        if below.any():
-            p.position[below, 2] = 0.0
-            p.velocity[below, 2] = np.maximum(p.velocity[below, 2], 0.0)
 
     def _publish(self, t: float, est: StateEstimate) -> None:
         acc = est.acceleration if est.acceleration is not None else np.zeros((self.cfg.n, 3))
@@ -230,6 +248,8 @@ class World(Simulation):
         self.status.event(what, f"vehicle {i}: {why}", vehicle=i, t=t)
 
     def close(self) -> None:
+        if self.mavlink is not None:
+            self.mavlink.close()
         try:
             self._control_msg(2)
             time.sleep(0.05)
@@ -314,6 +334,7 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
         summary["realtime_factor"] = res.info["realtime_factor"]
         summary["late_ticks"] = world.late_ticks
         summary["late_commands"] = world.late_commands.tolist()
+        summary["autopilot_instants"] = world.held_instants.tolist()  # instants flown by the autopilot
         summary["control_instants"] = round(res.info["sim_time_s"] * cfg.control_hz) + 1
         summary["rejected"] = dict(
             Counter(world.motors.rejected) + Counter(world.states.rejected) + Counter(world.commands.rejected)
