@@ -104,22 +104,23 @@ def test_the_simulation_the_world_and_the_page_report_the_same_errors(name):
     assert snap.min_separation == pytest.approx(sim["min_separation_m"]) == pytest.approx(world["min_separation_m"])
 
 
-def test_the_page_fixes_the_cycle_order_at_a_shapes_first_snapshot_as_the_simulation_does():
+def test_balance_follows_the_agents_physical_order_everywhere():
+    """Agents 0 and 1 swap places after the first sample (a ring re-taken by the order repair): the
+    simulation, the world and the page all judge the balance along the order the agents end in, not along
+    the order they started in (which would report a collapse that is not there)."""
     c = Circle((0.0, 0.0, 1.0), 1.0)
     spec = {"type": "circle", "center": [0.0, 0.0], "radius": 1.0}
     a = np.array([0.0, 1.0, 2.0, 3.2, 4.4])
     x0 = np.column_stack([np.cos(a), np.sin(a), np.ones(5)])
-    x1 = x0[[1, 0, 2, 3, 4]]  # agents 0 and 1 swap places after the first sample
+    x1 = x0[[1, 0, 2, 3, 4]]
     log = {"t": T.copy(), "position": np.array([x0] + [x1] * (len(T) - 1))}
     sim, world, page = _reports(spec, 1.0, log)
-    fixed = metrics.balance(c, 0.0, x1, metrics.cycle_of(c, 0.0, x0))
-    assert page.snapshot.balance_error == pytest.approx(fixed) == pytest.approx(sim["balance_error_peak"])
-    assert world["balance_error"] == pytest.approx(fixed)
-    assert not math.isclose(fixed, metrics.balance(c, 0.0, x1), rel_tol=1e-3)  # recomputing would differ
-    # A new shape version (or another number of UAVs) takes the order afresh.
-    page._accept(spec, c, 1.0)
-    page._snap(4.0, x1, ["flying"] * 5)
-    assert page.snapshot.balance_error == pytest.approx(metrics.balance(c, 0.0, x1))
+    physical = metrics.balance(c, 0.0, x1)
+    assert page.snapshot.balance_error == pytest.approx(physical) == pytest.approx(sim["balance_error_peak"])
+    assert world["balance_error"] == pytest.approx(sim["balance_error"])  # the same trailing mean
+    assert world["balance_error_peak"] == pytest.approx(physical)
+    stale = metrics.balance(c, 0.0, x1, metrics.cycle_of(c, 0.0, x0))
+    assert not math.isclose(stale, physical, rel_tol=1e-3)  # the starting order would differ
 
 
 def test_errors_vanish_at_the_balanced_circle_and_grow_when_disturbed():

@@ -8,8 +8,10 @@ page all report these figures, so that the same positions give the same numbers 
   is counted once); otherwise (a sphere, a closed curve that is not horizontal: the altitude is ignored) the
   3D distance to the retraction r(x).
 * **balance error**: for a closed curve, the spread of the neighbour gaps along the cycle relative to their
-  mean, ``(max − min)/mean`` (:func:`~rotorswarm.formation.balancing.balance_error`), with the cycle order
-  taken once — at the first sample judged — unless the caller gives it; for a 3D shape (complete graph),
+  mean, ``(max − min)/mean`` (:func:`~rotorswarm.formation.balancing.balance_error`), along the agents'
+  physical order on the curve — over a run, their order at its last sample (the ring the formation ends
+  in: the order repair re-takes a ring that is out of order, so an earlier order can be stale), unless the
+  caller gives the cycle; for a 3D shape (complete graph),
   the largest net spacing push relative to the sum of its parts
   (:func:`~rotorswarm.formation.balancing.sphere_balance_error`; under ``spacing="riesz"`` the push of
   that potential, :func:`~rotorswarm.formation.spread.riesz_balance_error`).
@@ -182,7 +184,7 @@ def formation_metrics(
     altitude : float or None
         The height (m) a 2D shape is flown at; None for a 3D shape.
     neighbours : ndarray, shape (N, 2), optional
-        A closed curve's cycle graph; by default the agents' order at the first sample.
+        A closed curve's cycle graph; by default the agents' order along it at the last sample.
     obstacles : ObstacleMap, optional
         Obstacles whose clearance is reported.
     shape_tol : float
@@ -213,10 +215,10 @@ def formation_metrics(
     bal_inst = np.zeros(len(t))
     per_agent = np.zeros((len(t), n))
     nb = neighbours
+    if nb is None and uses_cycle(shape) and len(t):
+        nb = cycle_of(shape, float(t[-1]), P[-1])
     for k in range(len(t)):
         x = P[k]
-        if nb is None and uses_cycle(shape):
-            nb = cycle_of(shape, float(t[k]), x)
         e = agent_errors(shape, float(t[k]), x, altitude)
         bal_inst[k] = balance(shape, float(t[k]), x, nb, spacing, spacing_s)
         shape_err[k] = e.max()

@@ -36,7 +36,7 @@ import numpy as np
 from rotorswarm.control.base import Reference, StateEstimate
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.case import onboard_model
-from rotorswarm.formation.metrics import cycle_of, formation_metrics, uses_cycle
+from rotorswarm.formation.metrics import formation_metrics
 from rotorswarm.formation.specs import shape_from_spec
 from rotorswarm.sim.clock import SimulatedClock, WallClock
 from rotorswarm.sim.formation import formation_parts
@@ -283,10 +283,9 @@ def swarm_metrics(
     out: dict[str, Any] = {"flying": ids.tolist(), "final_position": P[-1].tolist() if len(P) else []}
     if len(P) == 0 or len(ids) < 2:
         return out
-    # Balance physically: the gaps between agents in their order along the curve at the window's end (not
-    # along a ring of ids, which the order repair no longer follows and which would hide a collapse).
-    ring = cycle_of(shape, float(t[-1]), P[-1, ids]) if uses_cycle(shape) else None
-    m = formation_metrics(t, P[:, ids], shape, altitude, neighbours=ring, spacing=cfg.spacing, spacing_s=cfg.spacing_s)
+    # Balance physically (formation/metrics.py): the gaps between the agents in their order along the curve
+    # at the window's end, not along the ring of ids, which the order repair does not follow.
+    m = formation_metrics(t, P[:, ids], shape, altitude, spacing=cfg.spacing, spacing_s=cfg.spacing_s)
     out.update(
         converged=m["converged"],
         converged_at_s=m["time_s"],

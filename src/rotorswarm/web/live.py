@@ -138,8 +138,6 @@ class LiveFormation:
         self._ok_version = -1
         # The cycle order the balance is measured on: fixed at the first snapshot of a shape version, kept
         # while that version and the number of UAVs seen stay the same.
-        self._cycle: np.ndarray | None = None
-        self._cycle_of: tuple[int, int] | None = None
 
     # -- checks ------------------------------------------------------------------------------------------
     def check(self, spec: Any, altitude: Any, n: int) -> tuple[Shape, float | None]:
@@ -155,11 +153,9 @@ class LiveFormation:
         if shape is None or len(x) < 2:
             e = b = float("nan")
         else:
-            if not uses_cycle(shape):
-                self._cycle, self._cycle_of = None, None
-            elif self._cycle_of != (version, len(x)):
-                self._cycle, self._cycle_of = metrics.cycle_of(shape, t, x), (version, len(x))
-            e, b = metrics.formation_errors(shape, t, x, alt, self._cycle)
+            # Balance along the agents' order on the curve now (formation/metrics.py: physical, the ring
+            # the formation is in), as the simulation's and the world's final figures are.
+            e, b = metrics.formation_errors(shape, t, x, alt)
         ok = e < metrics.SHAPE_TOLERANCE_M and b < metrics.BALANCE_TOLERANCE
         if not ok:
             self._ok_since = None
