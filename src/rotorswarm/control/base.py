@@ -100,32 +100,70 @@ class Command:
 class VehicleModel:
     """The controller's (nominal) model: mass and inertia, possibly wrong.
 
+    One model for every vehicle (a float mass and a ``(3, 3)`` inertia), or one per vehicle (a ``(N,)``
+    mass and/or a ``(N, 3, 3)`` inertia): the independent trials of a batched sweep
+    (:mod:`rotorswarm.sweep`) each believe their own mass. Controllers that accept a per-vehicle model
+    say so with ``Controller.per_vehicle_model``.
+
     Parameters
     ----------
-    mass : float
+    mass : float or ndarray, shape (N,)
         Mass (kg).
-    inertia : ndarray, shape (3, 3)
+    inertia : ndarray, shape (3, 3) or (N, 3, 3)
         Inertia about the centre of mass (kg m²), body frame.
     gravity : float
         Gravitational acceleration (m/s²).
     """
 
-    mass: float
+    mass: float | np.ndarray
     inertia: np.ndarray
     gravity: float = 9.81
 
     @staticmethod
-    def of(airframe: Airframe, mass: float | None = None, inertia: np.ndarray | None = None) -> VehicleModel:
+    def of(
+        airframe: Airframe, mass: float | np.ndarray | None = None, inertia: np.ndarray | None = None
+    ) -> VehicleModel:
         """The model of ``airframe``, with ``mass`` and ``inertia`` in place of its own where given."""
+        m = airframe.mass if mass is None else mass
         return VehicleModel(
-            mass=float(airframe.mass if mass is None else mass),
+            mass=float(m) if np.ndim(m) == 0 else np.asarray(m, float),
             inertia=np.asarray(airframe.inertia if inertia is None else inertia, float),
         )
 
+    @property
+    def per_vehicle(self) -> bool:
+        """True if the mass or the inertia differs from vehicle to vehicle (arrays with a vehicle axis)."""
+        return np.ndim(self.mass) > 0 or np.ndim(self.inertia) == 3
 
-def positive_gain(name: str, value: np.ndarray | float, size: int = 3) -> np.ndarray:
-    """Broadcast a gain to ``size`` values and reject any that is not finite and positive."""
-    arr = np.broadcast_to(np.asarray(value, dtype=float), (size,)).copy()
+    @property
+    def mass_column(self) -> float | np.ndarray:
+        """The mass ready to scale ``(N, 3)`` rows: the float itself, or the ``(N, 1)`` column of masses."""
+        return self.mass if np.ndim(self.mass) == 0 else np.asarray(self.mass)[:, None]
+
+    def inertia_diagonal(self) -> np.ndarray:
+        """``diag(J)``: ``(3,)``, or ``(N, 3)`` for a per-vehicle inertia."""
+        J = np.asarray(self.inertia)
+        return np.diag(J) if J.ndim == 2 else np.diagonal(J, axis1=1, axis2=2).copy()
+
+    def times_inertia(self, w: np.ndarray) -> np.ndarray:
+        """``J w`` for the rows ``w`` ``(N, 3)``: :func:`inertia_times` with this model's inertia."""
+        return inertia_times(self.inertia, w)
+
+
+def inertia_times(J: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``J w_n`` for every row of ``w`` ``(N, 3)``, with one inertia ``(3, 3)`` or one per row ``(N, 3, 3)``.
+
+    One inertia is ``w @ Jᵀ``, the product every single flight has always computed.
+    """
+    if np.ndim(J) == 2:
+        return w @ J.T
+    return np.einsum("nij,nj->ni", J, w)
+
+
+def positive_gain(name: str, value: np.ndarray | float, size: int | tuple[int, ...] = 3) -> np.ndarray:
+    """Broadcast a gain to ``size`` values (or to the shape ``size``) and reject any that is not finite and positive."""
+    shape = (size,) if isinstance(size, int) else tuple(size)
+    arr = np.broadcast_to(np.asarray(value, dtype=float), shape).copy()
     if not np.isfinite(arr).all() or (arr <= 0).any():
         raise ConfigError(name, f"gains must be finite and > 0, got {arr.tolist()}")
     return arr
@@ -155,6 +193,9 @@ class Controller(ABC):
         How many non-finite commands :meth:`safe_update` replaced.
     name : str
         The name the controller is registered under (a class variable).
+    per_vehicle_model : bool
+        Whether the controller flies a per-vehicle :class:`VehicleModel` (a class variable; batched
+        sweeps put trials with different nominal models in one simulation only for such controllers).
     """
 
     model: VehicleModel
@@ -164,6 +205,8 @@ class Controller(ABC):
     nonfinite_count: int = field(default=0, init=False)
 
     name: ClassVar[str] = "controller"
+    per_vehicle_model: ClassVar[bool] = False
+    """True if the controller accepts a :class:`VehicleModel` with one mass and inertia per vehicle."""
 
     def reset(self) -> None:
         """Forget internal state (integrators, filters)."""

@@ -17,6 +17,7 @@ the reference jerk, f̈ the reference snap with the tracking error's second deri
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -37,17 +38,21 @@ class GeoTrack(Controller):
     min_thrust_fraction: float = 0.05
     _Kx: np.ndarray = field(init=False, repr=False)
 
+    per_vehicle_model: ClassVar[bool] = True
+
     def __post_init__(self) -> None:
-        m = self.model.mass
-        Jd = np.diag(self.model.inertia)
-        self._Kx = positive_gain("geotrack.kx", m * 8.0 if self.kx is None else self.kx)
-        self._Kv = positive_gain("geotrack.kv", m * 5.0 if self.kv is None else self.kv)
-        self._KR = positive_gain("geotrack.kR", Jd * 120.0 if self.kR is None else self.kR)
-        self._KW = positive_gain("geotrack.kW", Jd * 18.0 if self.kW is None else self.kW)
+        # A per-vehicle model gives per-vehicle default gains, (N, 3); one model gives (3,) as always.
+        m = self.model.mass_column
+        Jd = self.model.inertia_diagonal()
+        shape = (self.n, 3) if self.model.per_vehicle else 3
+        self._Kx = positive_gain("geotrack.kx", m * 8.0 if self.kx is None else self.kx, shape)
+        self._Kv = positive_gain("geotrack.kv", m * 5.0 if self.kv is None else self.kv, shape)
+        self._KR = positive_gain("geotrack.kR", Jd * 120.0 if self.kR is None else self.kR, shape)
+        self._KW = positive_gain("geotrack.kW", Jd * 18.0 if self.kW is None else self.kW, shape)
 
     def desired_force(self, est: StateEstimate, ref: Reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``f`` of (2.16)/(2.18) and its first two time derivatives."""
-        m, g = self.model.mass, self.model.gravity
+        m, g = self.model.mass_column, self.model.gravity
         ex = est.position - ref.position
         ev = est.velocity - ref.velocity
         acc = ref.acceleration if est.acceleration is None else est.acceleration
@@ -58,7 +63,6 @@ class GeoTrack(Controller):
         return f, df, ddf
 
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
-        J = self.model.inertia
         f, df, ddf = self.desired_force(est, ref)
         # Never ask for a thrust direction pointing down: keep a minimum upward component.
         fmin = self.min_thrust_fraction * self.model.mass * self.model.gravity
@@ -73,12 +77,12 @@ class GeoTrack(Controller):
         W = est.angular_velocity
         Wd_b = np.einsum("nij,nj->ni", RtRd, Wd)
         eW = W - Wd_b
-        JW = W @ J.T
+        JW = self.model.times_inertia(W)
         torque = (
             -self._KR * eR
             - self._KW * eW
             + cross(W, JW)
-            - (np.einsum("nij,nj->ni", hat(W), Wd_b) - np.einsum("nij,nj->ni", RtRd, dWd)) @ J.T
+            - self.model.times_inertia(np.einsum("nij,nj->ni", hat(W), Wd_b) - np.einsum("nij,nj->ni", RtRd, dWd))
         )
         self.telemetry = {"attitude_ref": Rd, "e_R": eR, "e_W": eW}
         return Command(thrust, torque)

@@ -25,7 +25,7 @@ import numpy as np
 
 from rotorswarm.control.base import StateEstimate, VehicleModel
 from rotorswarm.errors import ConfigError
-from rotorswarm.geometry import cross
+from rotorswarm.geometry import E3, cross
 
 
 @dataclass
@@ -66,9 +66,9 @@ class WrenchObserver:
 
     def update(self, t: float, est: StateEstimate) -> tuple[np.ndarray, np.ndarray]:
         """Advance to the state ``est`` at time ``t`` with the wrench recorded by :meth:`applied`."""
-        m, J, g = self.model.mass, self.model.inertia, self.model.gravity
+        m, g = self.model.mass_column, self.model.gravity
         p = m * est.velocity
-        h = est.angular_velocity @ J.T
+        h = self.model.times_inertia(est.angular_velocity)
         if self._int_p is None:
             self._int_p = np.zeros((self.n, 3))
             self._p0, self._h0 = p.copy(), h.copy()
@@ -78,9 +78,9 @@ class WrenchObserver:
             dt = t - t0
             if dt > 0:
                 thrust_world = R0[:, :, 2] * wrench[:, :1]
-                gravity = np.array([0.0, 0.0, m * g])
+                gravity = m * g * E3  # (3,), or (N, 3) for a per-vehicle model
                 self._int_p += dt * (thrust_world - gravity + self.force)
-                Jw0 = w0 @ J.T
+                Jw0 = self.model.times_inertia(w0)
                 self._int_h += dt * (wrench[:, 1:] - cross(w0, Jw0) + self.torque)
                 self.force = self._kf * (p - self._p0 - self._int_p)
                 self.torque = self._kt * (h - self._h0 - self._int_h)

@@ -35,10 +35,11 @@ RobOR+ (3.41)–(3.42): b̂_F and b̂_τ from :class:`~rotorswarm.control.observ
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
-from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
+from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, inertia_times, positive_gain
 from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.control.pid import wrap_angle
 from rotorswarm.control.registry import register_controller
@@ -124,7 +125,10 @@ def attitude_torque(
     k_w: np.ndarray,
     b_tau: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Torque of (3.21)/(3.42) in the form erratum 5 derives, and the rate error ``e_ω``."""
+    """Torque of (3.21)/(3.42) in the form erratum 5 derives, and the rate error ``e_ω``.
+
+    ``J`` is one inertia ``(3, 3)`` or one per vehicle ``(N, 3, 3)``.
+    """
     Rt_ref = np.swapaxes(R_ref, -1, -2)
     Rt = np.swapaxes(R, -1, -2)
     S = Rt_ref @ R - Rt @ R_ref
@@ -136,8 +140,8 @@ def attitude_torque(
     dS = np.swapaxes(dR_ref, -1, -2) @ R + Rt_ref @ dR - np.swapaxes(dR, -1, -2) @ R_ref - Rt @ dR_ref
     dw_d = -0.5 * k_rot * vee(dS) + dw_ref
     alpha = dw_d - k_w * e_w - s
-    Jw = omega @ J.T
-    return alpha @ J.T + cross(omega, Jw) - b_tau, e_w
+    Jw = inertia_times(J, omega)
+    return inertia_times(J, alpha) + cross(omega, Jw) - b_tau, e_w
 
 
 @register_controller(
@@ -157,6 +161,8 @@ class OutputRegulation(Controller):
     k_omega: np.ndarray | float = (14.0, 14.0, 8.0)
     thrust: str = "norm"
     _b: np.ndarray = field(init=False, repr=False)
+
+    per_vehicle_model: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         self._K0 = positive_gain(f"{self.name}.k0", self.k0)
@@ -181,11 +187,11 @@ class OutputRegulation(Controller):
         """Hook for RobOR and RobOR+: update ``_b``, ``_db`` (force) and ``_btau`` (torque)."""
 
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
-        m, g, J = self.model.mass, self.model.gravity, self.model.inertia
+        m, g, J = self.model.mass_column, self.model.gravity, self.model.inertia
         self.estimate_disturbance(t, est, ref)
         F = thrust_vector(m, g, self._K0, self._K, est, ref, self._b)
         # Keep F' pointing up (a thrust can only push along +z_B).
-        F[:, 2] = np.maximum(F[:, 2], 0.05 * m * g)
+        F[:, 2] = np.maximum(F[:, 2], 0.05 * self.model.mass * g)
         dF, ddF = thrust_vector_derivatives(m, self._K0, self._K, est, ref, self._db, np.zeros_like(self._db))
         R_ref, w_ref, dw_ref = reference_attitude(F, dF, ddF, est.attitude, est.angular_velocity, ref)
         torque, e_w = attitude_torque(
@@ -224,7 +230,7 @@ class RobOR(OutputRegulation):
 
     def estimate_disturbance(self, t: float, est: StateEstimate, ref: Reference) -> None:
         _, ev = position_errors(self._K0, est, ref)
-        self._db = self.model.mass * self._Kb * ev
+        self._db = self.model.mass_column * self._Kb * ev
         if self._last_t is not None:
             self._b = self._b + (t - self._last_t) * self._db
         self._last_t = t

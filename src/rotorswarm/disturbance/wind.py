@@ -107,6 +107,18 @@ class DrydenTurbulence:
             self.systems.append((Ad, Bd, Cd))
         self.states = [np.zeros((n, s[0].shape[0])) for s in self.systems]
 
+    def for_vehicles(self, n: int, rng: np.random.Generator) -> DrydenTurbulence:
+        """The same turbulence (filters, intensities, direction) for ``n`` vehicles, drawn from ``rng``, at rest.
+
+        ``rng`` may give each vehicle its own generator (:class:`~rotorswarm.sensing.generators.VehicleGenerators`):
+        vehicle ``i`` of the copy then sees what a one-vehicle turbulence drawn from generator ``i`` sees.
+        """
+        out = object.__new__(DrydenTurbulence)
+        out.__dict__.update(self.__dict__)
+        out.n, out.rng = n, rng
+        out.states = [np.zeros((n, s[0].shape[0])) for s in self.systems]
+        return out
+
     def step(self) -> np.ndarray:
         """Advance one ``dt`` and return the turbulence velocity ``(n, 3)`` in the world frame."""
         out = np.zeros((self.n, 3))

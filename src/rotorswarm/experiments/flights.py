@@ -9,16 +9,21 @@ a noisy drifting IMU at 120 Hz, and open-loop motors whose actual speed falls fr
 ``efficiency_empty`` of the command across the 13 trials of a battery.
 
 Every trial is built by :func:`flight_spec` into a :class:`~rotorswarm.sim.assembly.FlightSpec` and
-assembled like any ``rotorswarm fly`` scenario (:func:`rotorswarm.sim.assembly.assemble`).
+assembled like any ``rotorswarm fly`` scenario (:func:`rotorswarm.sim.assembly.assemble`), and flown
+by :func:`run_flights` on the sweep engine's worker processes (:mod:`rotorswarm.sweep.pool`); inside
+:func:`kept_trials` the finished trials are kept, so an interrupted ``rotorswarm reproduce`` resumes.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
-from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
-from contextlib import nullcontext
+import pickle
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -229,18 +234,81 @@ def fly_summary(f: Flight) -> tuple[Flight, dict[str, Any], dict[str, np.ndarray
     return f, info, {k: res.log[k] for k in KEPT_SIGNALS if k in res.log}
 
 
+_KEPT_TRIALS: ContextVar[Path | None] = ContextVar("kept_trials", default=None)
+
+
+@contextmanager
+def kept_trials(folder: str | Path) -> Iterator[Path]:
+    """Within the block, :func:`run_flights` keeps every finished trial in ``folder`` and reuses it.
+
+    ``rotorswarm reproduce`` flies its experiments inside ``kept_trials(out / "trials")``: an interrupted
+    run keeps the trials it finished, and the rerun into the same folder flies only the others. A trial
+    is recognised by a hash of its :class:`Flight` (everything it flies).
+
+    Parameters
+    ----------
+    folder : str or Path
+        Where the finished trials are kept (one pickle per trial, written atomically).
+
+    Yields
+    ------
+    Path
+        The folder.
+    """
+    token = _KEPT_TRIALS.set(Path(folder))
+    try:
+        yield Path(folder)
+    finally:
+        _KEPT_TRIALS.reset(token)
+
+
+def _trial_key(f: Flight) -> str:
+    return hashlib.sha1(pickle.dumps(f, protocol=5)).hexdigest()[:20]
+
+
+def _fly_kept(f: Flight) -> tuple[Flight, dict, dict]:
+    result = fly_summary(f)
+    if result[1].get("interrupted"):  # Ctrl-C inside a flight of this process: not a finished trial
+        raise KeyboardInterrupt
+    return result
+
+
 def run_flights(
     flights: list[Flight], jobs: int | None = None, progress: Callable[[int, int], None] | None = None
 ) -> list[tuple[Flight, dict, dict]]:
-    """Fly trials in parallel worker processes (one per core by default), in order."""
+    """Fly trials in parallel worker processes (one per core by default); the results in the trials' order.
+
+    The workers are the sweep engine's (:func:`rotorswarm.sweep.pool.run_unordered`): Ctrl-C or SIGTERM
+    stops them and raises ``KeyboardInterrupt`` here. Inside :func:`kept_trials` every finished trial is
+    written as it finishes and a trial found there is not flown again.
+    """
+    from rotorswarm.sweep.pool import run_unordered
+
     jobs = jobs or min(len(flights), os.cpu_count() or 1)
-    out: list[tuple[Flight, dict, dict]] = []
-    with ProcessPoolExecutor(max_workers=jobs) if jobs > 1 else nullcontext() as ex:
-        for r in (ex.map if ex is not None else map)(fly_summary, flights):
-            out.append(r)
-            if progress:
-                progress(len(out), len(flights))
-    return out
+    store = _KEPT_TRIALS.get()
+    out: list[tuple[Flight, dict, dict] | None] = [None] * len(flights)
+    keys = [_trial_key(f) for f in flights] if store is not None else []
+    if store is not None:
+        store.mkdir(parents=True, exist_ok=True)
+        for i, key in enumerate(keys):
+            path = store / f"{key}.pkl"
+            if path.is_file():
+                out[i] = pickle.loads(path.read_bytes())
+    todo = [i for i, r in enumerate(out) if r is None]
+    done = len(flights) - len(todo)
+    if progress and done:
+        progress(done, len(flights))
+    for j, result in run_unordered(_fly_kept, [flights[i] for i in todo], jobs):
+        i = todo[j]
+        out[i] = result
+        if store is not None:
+            tmp = store / f".{keys[i]}.{os.getpid()}.tmp"
+            tmp.write_bytes(pickle.dumps(result, protocol=5))
+            os.replace(tmp, store / f"{keys[i]}.pkl")
+        done += 1
+        if progress:
+            progress(done, len(flights))
+    return [r for r in out if r is not None]
 
 
 def waypoint_rmse_of(info: dict, log: dict, against: str = "target_position", of: str = "position") -> float:

@@ -44,7 +44,8 @@ class IMU:
         if not self.rate_hz > 0:
             raise ConfigError("sensing.imu.rate_hz", f"must be > 0, got {self.rate_hz}")
         for name in NOISE_FIELDS:
-            if getattr(self, name) < 0:
+            # A float, or one value per vehicle (an (n, 1) column) for the trials of a batched sweep.
+            if np.any(np.asarray(getattr(self, name)) < 0):
                 raise ConfigError(f"sensing.imu.{name}", "must be >= 0")
         self.gyro_bias = self.gyro_bias_init * self.rng.standard_normal((self.n, 3))
         self.accel_bias = self.accel_bias_init * self.rng.standard_normal((self.n, 3))

@@ -7,6 +7,10 @@ simulations (:mod:`rotorswarm.sim.formation`), the swarm's world process and the
 
 The random draws of a flight come from one generator seeded by ``FlightSpec.seed``, in a fixed order:
 the per-vehicle plant variation, then the disturbances (turbulence), then the sensors (noise, biases).
+A batch of independent trials flown as the vehicles of one flight (:mod:`rotorswarm.sweep`) gives
+``FlightSpec.seeds`` instead: one generator per vehicle
+(:class:`~rotorswarm.sensing.generators.VehicleGenerators`), drawn in the same order, so that each
+vehicle draws what its trial flown alone draws.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from rotorswarm.disturbance.mismatch import ModelMismatch
 from rotorswarm.errors import ConfigError
 from rotorswarm.sensing.attitude import ComplementaryFilter
 from rotorswarm.sensing.estimator import Estimator
+from rotorswarm.sensing.generators import VehicleGenerators
 from rotorswarm.sensing.imu import IMU
 from rotorswarm.sensing.mocap import MotionCapture, VelocityFilter
 from rotorswarm.sim.clock import Clock
@@ -79,8 +84,11 @@ class SensingSpec:
     attitude_k_i: float = 0.5
     accel_cutoff_hz: float = 15.0
 
-    def estimator(self, n: int, rng: np.random.Generator, gravity: float) -> Estimator | None:
-        """The estimator for ``n`` vehicles, drawing its noise from ``rng``; None for perfect state."""
+    def estimator(self, n: int, rng: np.random.Generator | VehicleGenerators, gravity: float) -> Estimator | None:
+        """The estimator for ``n`` vehicles, drawing its noise from ``rng``; None for perfect state.
+
+        The noise fields may hold one value per vehicle, an ``(n, 1)`` column (a batched sweep's trials).
+        """
         if not self.realistic:
             return None
         return Estimator(
@@ -146,6 +154,12 @@ class FlightSpec:
         The sensing chain (default: the perfect state).
     seed : int
         Seeds the flight's one random generator.
+    seeds : sequence of int, optional
+        One seed per vehicle: each vehicle draws from its own generator (independent trials batched into
+        one flight); replaces ``seed``.
+    plant_airframes : sequence of Airframe, optional
+        The true airframe of each vehicle (same rotor count), e.g. trials with different motor lags; default
+        ``airframe`` for all. The controller's model is built on ``airframe`` and ``mismatch``.
     physics_hz : float
         The plant's integration rate (Hz).
     control_hz : float
@@ -169,6 +183,8 @@ class FlightSpec:
     disturbances: Disturbances | Callable[[np.random.Generator], Disturbances] | None = None
     sensing: SensingSpec = field(default_factory=SensingSpec)
     seed: int = 0
+    seeds: tuple[int, ...] | None = None
+    plant_airframes: tuple[Airframe, ...] | None = None
     physics_hz: float = 1000.0
     control_hz: float = 100.0
     log_hz: float = 100.0
@@ -181,8 +197,14 @@ class FlightSpec:
 
 
 def nominal_model(airframe: Airframe, mismatch: ModelMismatch) -> tuple[VehicleModel, Allocator]:
-    """What the controller believes: the nominal mass and inertia, and the allocator built on them."""
+    """What the controller believes: the nominal mass and inertia, and the allocator built on them.
+
+    With one nominal mass and inertia per vehicle the allocator is built on the airframe itself: the
+    allocation (2.7)–(2.10) depends on the rotor geometry and limits only.
+    """
     model = VehicleModel.of(airframe, mismatch.nominal_mass, mismatch.nominal_inertia)
+    if model.per_vehicle:
+        return model, Allocator(airframe)
     return model, Allocator(airframe.with_mass(model.mass).with_inertia(model.inertia))
 
 
@@ -203,13 +225,21 @@ def assemble(spec: FlightSpec) -> Simulation:
     if spec.control_hz > spec.physics_hz:
         raise ConfigError("rates.control_hz", f"must not exceed physics_hz ({spec.physics_hz:g})")
     af, n, mm = spec.airframe, spec.n, spec.mismatch
-    rng = np.random.default_rng(spec.seed)
+    if spec.seeds is not None and len(spec.seeds) != n:
+        raise ConfigError("seeds", f"needs one seed per vehicle ({n}), got {len(spec.seeds)}")
+    if spec.plant_airframes is not None and len(spec.plant_airframes) != n:
+        raise ConfigError("plant_airframes", f"needs one airframe per vehicle ({n}), got {len(spec.plant_airframes)}")
+    rng = np.random.default_rng(spec.seed) if spec.seeds is None else VehicleGenerators(spec.seeds)
     com, tilt = mm.com_offset_m, mm.thrust_tilt_rad
     if spec.variation is not None:
         com, tilt = spec.variation.draw(n, rng)
     dist = spec.disturbances(rng) if callable(spec.disturbances) else spec.disturbances or Disturbances()
     params = PlantParameters.from_airframes(
-        af, n, com_offset=com, thrust_tilt=tilt, efficiency=dist.battery.efficiency(0.0)
+        af if spec.plant_airframes is None else list(spec.plant_airframes),
+        n,
+        com_offset=com,
+        thrust_tilt=tilt,
+        efficiency=dist.battery.efficiency(0.0),
     )
     state = make_state(
         n,
@@ -226,6 +256,10 @@ def assemble(spec: FlightSpec) -> Simulation:
         controller = spec.controller(model, n, spec.control_hz)
     else:
         controller = make_controller(spec.controller, model, n, spec.controller_params, spec.control_hz)
+    if model.per_vehicle and not controller.per_vehicle_model:
+        raise ConfigError(
+            "mismatch", f"controller {controller.name!r} takes one nominal mass and inertia for all vehicles"
+        )
     estimator = spec.sensing.estimator(n, rng, params.gravity)
     return Simulation(
         plant, controller, allocator, spec.reference, estimator, dist, log_rate_hz=spec.log_hz, clock=spec.clock
