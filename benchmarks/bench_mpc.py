@@ -10,6 +10,10 @@
    multipliers alone can steer IPOPT to another one, so the comparison is between the solvers from the
    same start. The gap to the closed-loop IPOPT is reported as well. Reported: p50/p99 of both, the
    speed-up, failed solves, the relative differences of the optimal costs.
+   Two configurations, measured in the same run (and their SQP problems re-solved alternately, so that
+   both see the same load on a shared machine): ``route`` (the defaults since [obstacle-flight]: the
+   global route tracked at every step, N = 12 growing steps spanning 1.2 s) and ``thesis`` (N = 12 steps
+   of 20 ms, 0.24 s, steering for the goal itself: the baseline the solve budget is compared with).
 
 Run: ``python benchmarks/bench_mpc.py`` (or ``make bench``).
 """
@@ -49,7 +53,12 @@ def cost_at(nmpc, r, xi0: np.ndarray, tgt: np.ndarray) -> float:
     return nmpc.cost(r.plan, max(r.slack, 0.0), xi0, tgt)
 
 
-def obstacle_nmpc() -> dict:
+CONFIGS = {"route": {}, "thesis": {"guide": False, "horizon_s": 0.0}}
+
+
+def obstacle_nmpc(config: dict, keep: list | None = None) -> dict:
+    """The closed-loop problems of scenarios 1 and 3 flown with ``config``, solved again by IPOPT; with
+    ``keep`` the problems and a fresh NLP are appended to it (for :func:`interleaved`)."""
     maps = obstacle_scenarios()
     problems = []
     sqp_times = []
@@ -64,7 +73,7 @@ def obstacle_nmpc() -> dict:
             start=OBSTACLE_START,
             goal=OBSTACLE_GOAL,
             obstacles=maps[name],
-            controller_params={"solver": "sqp", **OBSTACLE_WEIGHTS},
+            controller_params={"solver": "sqp", **OBSTACLE_WEIGHTS, **config},
         )
         sim = build(f)
         ctrl = sim.controller
@@ -90,11 +99,13 @@ def obstacle_nmpc() -> dict:
             start=OBSTACLE_START,
             goal=OBSTACLE_GOAL,
             obstacles=maps["1"],
-            controller_params=dict(OBSTACLE_WEIGHTS),
+            controller_params={**OBSTACLE_WEIGHTS, **config},
         )
         return build(flight).controller.nmpc
 
     nmpc, ref = fresh_nmpc(), fresh_nmpc()  # closed-loop IPOPT (carries multipliers) and the reference
+    if keep is not None:
+        keep.append((problems, fresh_nmpc()))
     ipopt_times, rel, rel_seq, fails_i, fails_s = [], [], [], 0, 0
     for xi0, tgt, sel, warm, rs in problems:
         # Timed: IPOPT as it runs in closed loop, warm-started with the previous solve's multipliers too.
@@ -131,17 +142,54 @@ def obstacle_nmpc() -> dict:
     }
 
 
+def interleaved(kept: list, repeats: int = 3) -> dict:
+    """SQP solve times of the route's and the thesis's closed-loop problems, solved alternately (problem i
+    of one, then problem i of the other, ``repeats`` times over): both measured under the same load."""
+    (pr, nr), (pt, nt) = kept
+    tr, tt = [], []
+    for _ in range(repeats):
+        for i in range(max(len(pr), len(pt))):
+            if i < len(pr):
+                xi0, tgt, sel, warm, _ = pr[i]
+                tr.append(nr.solve_sqp(xi0, tgt, sel, warm).seconds)
+            if i < len(pt):
+                xi0, tgt, sel, warm, _ = pt[i]
+                tt.append(nt.solve_sqp(xi0, tgt, sel, warm).seconds)
+    return {
+        "solves_each": len(tr),
+        "route_ms_p50": 1e3 * pct(tr, 50),
+        "route_ms_p99": 1e3 * pct(tr, 99),
+        "thesis_ms_p50": 1e3 * pct(tt, 50),
+        "thesis_ms_p99": 1e3 * pct(tt, 99),
+        "ratio_p50": pct(tr, 50) / pct(tt, 50),
+        "ratio_p99": pct(tr, 99) / pct(tt, 99),
+    }
+
+
 def main() -> dict:
-    out = {"linear": linear_mpc(), "obstacle": obstacle_nmpc()}
+    kept: list = []
+    out = {"linear": linear_mpc(), "obstacle": {k: obstacle_nmpc(v, kept) for k, v in CONFIGS.items()}}
+    out["sqp_interleaved"] = iv = interleaved(kept)
     print("## chapter 4 (bench_mpc.py)")
     for c, v in out["linear"].items():
         print(
             f"- {c}: block QP p50 {v['us_p50']:.0f} us, p99 {v['us_p99']:.0f} us over {v['solves']} solves "
             f"({v['failed']} failed)"
         )
-    o = out["obstacle"]
+    for name, o in out["obstacle"].items():
+        _print_obstacle(name, o)
     print(
-        f"- obstacle NMPC, 5 slots, {o['solves']} closed-loop problems: IPOPT p50 {o['ipopt_ms_p50']:.2f} ms, "
+        f"- SQP re-solved alternately, {iv['solves_each']} each: route p50 {iv['route_ms_p50']:.2f} ms, p99 "
+        f"{iv['route_ms_p99']:.2f} ms; thesis p50 {iv['thesis_ms_p50']:.2f} ms, p99 {iv['thesis_ms_p99']:.2f} ms; "
+        f"route / thesis p50 {iv['ratio_p50']:.2f}x, p99 {iv['ratio_p99']:.2f}x"
+    )
+    save("bench_mpc", out)
+    return out
+
+
+def _print_obstacle(name: str, o: dict) -> None:
+    print(
+        f"- obstacle NMPC ({name}), 5 slots, {o['solves']} closed-loop problems: IPOPT p50 {o['ipopt_ms_p50']:.2f} ms, "
         f"p99 {o['ipopt_ms_p99']:.2f} ms; SQP+DAQP p50 {o['sqp_ms_p50']:.2f} ms, p99 {o['sqp_ms_p99']:.2f} ms "
         f"({o['speedup_p50']:.1f}x); failed: IPOPT {o['failed_ipopt']}, SQP {o['failed_sqp']}; cost gap "
         f"(SQP − IPOPT)/max(1, |IPOPT|) in [{o['min_rel_cost_gap']:.1e}, {o['max_rel_cost_gap_sqp_minus_ipopt']:.1e}],"
@@ -152,8 +200,6 @@ def main() -> dict:
         f"  against IPOPT warm-started with the previous multipliers too: gap in [{c['min_rel_cost_gap']:.1e}, "
         f"{c['max_rel_cost_gap']:.1e}], {c['outside_1e-3']} problems outside 1e-3 (other local optima)"
     )
-    save("bench_mpc", out)
-    return out
 
 
 if __name__ == "__main__":

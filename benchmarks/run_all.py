@@ -9,7 +9,18 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-BENCHES = ["bench_sim", "bench_robor", "bench_mpc", "bench_formation", "bench_swarm", "bench_web", "bench_envs"]
+BENCHES = [
+    "bench_sim",
+    "bench_robor",
+    "bench_mpc",
+    "bench_obstacle_fields",
+    "bench_formation",
+    "bench_swarm",
+    "bench_web",
+    "bench_envs",
+    "bench_sweep",
+    "bench_bridges",
+]
 
 if __name__ == "__main__":
     print(f"# rotorswarm benchmarks, {time.strftime('%Y-%m-%d')}")

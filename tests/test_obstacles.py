@@ -149,15 +149,22 @@ def test_guide_routes_around_the_cup():
 
 @pytest.mark.slow
 def test_obstacle_scenarios_of_fig_4_5(tmp_path):
-    m = exp_obstacles.run(tmp_path, solver="sqp")
+    """By the controller and by the NMPC as a planner before RobOR+: 1 and 2 reached (staying within 10 cm)
+    and settled (overshoot ≤ 15 cm) on near-shortest paths, 3 stuck without a route and reached with one."""
+    m = exp_obstacles.run(tmp_path, quick=True, solver="sqp")
     sc = m["scenarios"]
     print({k: (v["reached"], v["stuck"], round(v["min_clearance_m"], 3), v["decision"]) for k, v in sc.items()})
-    for k in ("1", "2"):
-        assert sc[k]["reached"] and sc[k]["min_clearance_m"] >= S.r_r - 0.05
-    assert sc["1"]["decision"].startswith("around") and "over" in sc["1"]["decision"]
-    assert sc["2"]["decision"] == "over"
-    assert sc["3"]["stuck"] and not sc["3"]["reached"]
-    assert sc["3-guided"]["reached"] and sc["3-guided"]["min_clearance_m"] >= S.r_r - 0.05
+    for suffix in ("", "-planner"):
+        for k in ("1", "2", "3-guided" if suffix == "" else "3-planner-guided"):
+            name = k if suffix == "" or k.endswith("guided") else k + suffix
+            v = sc[name]
+            assert v["success"] and v["final_distance_m"] < 0.10 and v["overshoot_m"] <= 0.15, name
+            assert v["min_clearance_m"] >= S.r_r - 0.05 and v["min_tip_clearance_m"] > 0.0, name
+            assert v["path_ratio"] <= 1.2, name
+        stuck = sc["3" + suffix]
+        assert stuck["stuck"] and not stuck["reached"]
+        assert sc["1" + suffix]["decision"].startswith("around") and "over" in sc["1" + suffix]["decision"]
+        assert sc["2" + suffix]["decision"] == "over"
     assert all(v["obstacle_failed_solves"] == 0 for v in sc.values())
     assert (tmp_path / "fig4_5_top.png").stat().st_size > 0
 
@@ -170,17 +177,18 @@ def test_a_box_pushed_into_the_flight_path_is_avoided():
         "goal",
         0,
         seed=7000,
-        duration=25.0,
+        duration=16.0,
         conditions=CONDITIONS_CH4,
         start=OBSTACLE_START,
         goal=OBSTACLE_GOAL,
         obstacles=pushed,
         controller_params={"solver": "sqp", **OBSTACLE_WEIGHTS},
     )
-    ((_, _, log),) = run_flights([f], jobs=1)
+    ((_, info, log),) = run_flights([f], jobs=1)
     o = obstacle_outcome(log, pushed, np.array(OBSTACLE_GOAL))
     print("pushed box:", o)
     assert o["reached"] and o["min_clearance_m"] >= S.r_r - 0.05
+    assert o["success"] and info["obstacle_route_replans"] >= 1  # the route was re-planned around it
     # The box did arrive on the line while the vehicle was still before it.
     x_at_t3 = log["position"][np.argmin(np.abs(log["t"] - 3.0)), 0, 0]
     assert x_at_t3 < 1.0 - 0.3  # the vehicle was still before the box when it stopped on the line
@@ -195,7 +203,7 @@ def test_obstacle_nmpc_as_a_planner_in_front_of_robor_plus():
         "goal-planned",
         0,
         seed=9000,
-        duration=20.0,
+        duration=16.0,
         conditions=CONDITIONS_CH4,
         start=OBSTACLE_START,
         goal=OBSTACLE_GOAL,
@@ -204,6 +212,7 @@ def test_obstacle_nmpc_as_a_planner_in_front_of_robor_plus():
     ((_, info, log),) = run_flights([f], jobs=1)
     o = obstacle_outcome(log, maps["2"], np.array(OBSTACLE_GOAL))
     assert o["reached"] and o["min_clearance_m"] >= S.r_r - 0.05
+    assert o["settled"] and len(info["planner_route_m"]) >= 2  # along a route, by default
     assert info["planner_failed_solves"] == 0 and info["planner_solves"] > 500
 
 

@@ -395,6 +395,22 @@ SCENARIO = Schema(
         _vec("planner.weights.path_stage", "stage weights (position, velocity, acceleration)", "", [200.0, 2.0, 0.02]),
         _str("planner.solver", "NLP solver", "sqp", ("sqp", "ipopt"), variant="obstacle"),
         _pos("planner.rate_hz", "re-planning rate", "Hz", 50.0, hi=_RATE, variant="obstacle"),
+        Field(
+            "planner.guide",
+            "bool",
+            "fly along a global route, re-planned when the field changes (beyond the thesis); false: the thesis's planner",
+            "",
+            True,
+            variant="obstacle",
+        ),
+        _nonneg(
+            "planner.horizon_s",
+            "span of the NMPC's growing steps (0: N = 12 steps of 20 ms, the thesis's)",
+            "s",
+            1.2,
+            hi=10.0,
+            variant="obstacle",
+        ),
         _pos("planner.input_weight", "input weight", "", 0.5, variant="obstacle"),
         _vec(
             "planner.terminal_weight",

@@ -16,6 +16,7 @@ from rotorswarm.cli.fly import cmd_demo, cmd_fly, cmd_list
 from rotorswarm.cli.render import console
 from rotorswarm.cli.reproduce import cmd_reproduce
 from rotorswarm.cli.swarm import add_shape_args, cmd_agent, cmd_operator, cmd_swarm, cmd_world
+from rotorswarm.cli.sweep import add_sweep_parser
 from rotorswarm.cli.ui import cmd_ui
 from rotorswarm.errors import ConfigError
 
@@ -92,6 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--jobs", type=int, metavar="N", help="worker processes (default: one per core)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_reproduce)
+    add_sweep_parser(sub)
     d = sub.add_parser(
         "demo",
         help="fly the showcase and print where its plots are",

@@ -254,25 +254,35 @@ def _obstacles_of(f):
 
 
 def obstacle_figures(results, names, out: Path, formats: tuple[str, ...] = ("png",)) -> None:
-    """Like Fig. 4.5: top view and 3D path for every obstacle scenario, boxes drawn."""
+    """Like Fig. 4.5: top view and 3D path for every obstacle scenario, boxes drawn, with the global route
+    (``info["obstacle_route_m"]`` or ``info["planner_route_m"]``, where the flight had one) dashed; at most
+    four top views a row."""
     import textwrap
 
-    fig, axs = plt.subplots(1, len(results), figsize=(4.4 * len(results), 5.0))
-    for ax, name, (f, info, log) in zip(np.atleast_1d(axs), names, results, strict=True):
+    cols = min(4, len(results))
+    nrows = -(-len(results) // cols)
+    fig, axs = plt.subplots(nrows, cols, figsize=(4.4 * cols, 5.0 * nrows), squeeze=False)
+    for ax in axs.ravel()[len(results) :]:
+        ax.set_visible(False)
+    for ax, name, (f, info, log) in zip(axs.ravel(), names, results, strict=False):
         obstacles = _obstacles_of(f)
         _draw_boxes_top(ax, obstacles)
         p = log["position"][:, 0]
+        route = np.asarray(info.get("obstacle_route_m") or info.get("planner_route_m") or np.zeros((0, 3)), float)
+        if len(route):
+            ax.plot(route[:, 0], route[:, 1], "k--", lw=1.0, label="route")
         ax.plot(p[:, 0], p[:, 1], "C3", lw=1.3, label="flown")
         ax.plot(*f.start[:2], "go", label="start")
         ax.plot(*f.goal[:2], "ko", mfc="none", ms=10, label="goal")
         ax.set_aspect("equal")
-        _square_limits(ax, [p, np.asarray(f.start), np.asarray(f.goal), *obstacle_points(obstacles)])
+        pts = [p, np.asarray(f.start), np.asarray(f.goal), *obstacle_points(obstacles)]
+        _square_limits(ax, [*pts, route] if len(route) else pts)
         ax.grid(alpha=0.3)
         title = f"scenario {name}: {info.get('decision_summary', '')}".strip().rstrip(":")
         ax.set_title(textwrap.fill(title, 40), fontsize=9)
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
-    np.atleast_1d(axs)[0].legend(fontsize=7, loc="lower left")
+    axs.ravel()[0].legend(fontsize=7, loc="lower left")
     _save(fig, out / "fig4_5_top.png", formats)
     for name, (f, _info, log) in zip(names, results, strict=True):
         fig = plt.figure(figsize=(7, 6))
@@ -280,13 +290,18 @@ def obstacle_figures(results, names, out: Path, formats: tuple[str, ...] = ("png
         obstacles = _obstacles_of(f)
         draw_obstacles_3d(ax, obstacles)
         p = log["position"][:, 0]
+        route = np.asarray(_info.get("obstacle_route_m") or _info.get("planner_route_m") or np.zeros((0, 3)), float)
+        if len(route):
+            ax.plot(route[:, 0], route[:, 1], route[:, 2], "k--", lw=1.0, label="route")
         ax.plot(p[:, 0], p[:, 1], p[:, 2], "C3", lw=1.3, label="flown")
         ax.scatter(*f.start, color="g", s=25, label="start")
         ax.scatter(*f.goal, color="k", s=30, label="goal")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.set_zlabel("z [m]", labelpad=8)
-        equal_axes_3d(ax, [p, np.asarray(f.start), np.asarray(f.goal), *obstacle_points(obstacles)])
+        equal_axes_3d(
+            ax, [p, np.asarray(f.start), np.asarray(f.goal), *obstacle_points(obstacles), route.reshape(-1, 3)]
+        )
         ax.legend(fontsize=8, loc="upper left")
         ax.set_title(f"scenario {name}")
         _save(fig, out / f"fig4_5_scenario_{name}_3d.png", formats)
@@ -294,13 +309,12 @@ def obstacle_figures(results, names, out: Path, formats: tuple[str, ...] = ("png
 
 def formation_figures(runs, out: Path, formats: tuple[str, ...] = ("png",)) -> None:
     """Top views (Figs 5.8–5.16: shape, start, end, trails) and a 3D view for 3D shapes."""
-    from rotorswarm.formation.shapes import MovingShape, Sphere
+    from rotorswarm.formation.metrics import holds_altitude
 
     for case, res in runs:
         P = res.log["position"]
         t_end = float(res.log["t"][-1])
-        base = case.shape.shape if isinstance(case.shape, MovingShape) else case.shape
-        three_d = isinstance(base, Sphere)
+        three_d = not holds_altitude(case.shape)
         fig = plt.figure(figsize=(6.5, 6) if three_d else (6, 5.5))
         ax = fig.add_subplot(projection="3d") if three_d else fig.add_subplot()
         if three_d:

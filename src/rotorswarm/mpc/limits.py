@@ -71,3 +71,7 @@ OBSTACLE_LIMITS = MPCLimits(
 # Gentler than the free-space square (input 0.05, terminal (60, 12)): with bang-bang plans the vehicle's
 # attitude lag carries it 0.2–0.4 m off the plan, into the keep-out discs.
 OBSTACLE_WEIGHTS = {"input_weight": 0.5, "terminal_weight": (30.0, 12.0)}
+# Tracking a global route's references at every step (per second of horizon, Q = (q_p, q_v) of
+# :mod:`rotorswarm.mpc.obstacle_nlp`), and the span of the growing horizon (:mod:`rotorswarm.mpc.horizon`).
+ROUTE_STAGE_WEIGHT = (40.0, 10.0)
+LONG_HORIZON_S = 1.2

@@ -6,6 +6,11 @@ It solves the NLP of :mod:`rotorswarm.mpc.obstacle_nlp` at ``rate_hz`` from its 
 any time: position, velocity and acceleration of the piecewise-constant acceleration plan
 (ξ[k+1] = A ξ[k] + B a[k] of (4.3)), jerk from its steps. A failed solve keeps the last feasible plan
 and is counted.
+
+Beyond the thesis, and the default (``guide``): the planner flies along a global route with the growing
+horizon of ``horizon_s`` (:mod:`rotorswarm.mpc.follow`, as the ``obstacle-mpc`` controller does), the
+route re-planned when the field changes and blocks it; ``guide = False`` is the thesis's planner, which
+steers for the target itself.
 """
 
 from __future__ import annotations
@@ -15,6 +20,10 @@ import numpy as np
 from rotorswarm.control.base import Reference, StateEstimate
 from rotorswarm.control.obstacles import ObstacleSource
 from rotorswarm.errors import ConfigError
+from rotorswarm.mpc.follow import RouteFollower
+from rotorswarm.mpc.guide import GlobalGuide
+from rotorswarm.mpc.horizon import long_steps
+from rotorswarm.mpc.limits import LONG_HORIZON_S, ROUTE_STAGE_WEIGHT
 from rotorswarm.mpc.obstacle_nlp import SOLVERS, ObstacleNMPC
 from rotorswarm.mpc.result import solve_stats
 from rotorswarm.trajectory import Trajectory
@@ -38,6 +47,10 @@ class ObstaclePlanner:
         ``"sqp"`` (fast path) or ``"ipopt"`` (reference).
     reseed_m : float
         Distance between the vehicle and the plan beyond which the plan restarts from the estimate.
+    guide : bool
+        Fly along a global route (module docstring).
+    horizon_s : float
+        Span of the growing horizon that replaces ``nmpc``'s steps (s); 0 keeps ``nmpc``'s.
     """
 
     def __init__(
@@ -48,12 +61,22 @@ class ObstaclePlanner:
         rate_hz: float = 50.0,
         solver: str = "sqp",
         reseed_m: float = 0.75,
+        guide: bool = True,
+        horizon_s: float = LONG_HORIZON_S,
     ) -> None:
         if solver not in SOLVERS:
             raise ConfigError("planner.solver", f"must be ipopt or sqp, got {solver!r}")
+        if not (np.isfinite(horizon_s) and horizon_s >= 0):
+            raise ConfigError("planner.horizon_s", f"must be >= 0 (0: the NMPC's steps), got {horizon_s}")
         self.target_fn, self.obstacles = target, obstacles
-        self.nmpc = nmpc or ObstacleNMPC()
+        nmpc = nmpc or ObstacleNMPC()
+        if horizon_s > 0 or guide:
+            steps = long_steps(nmpc.dt, nmpc.n, horizon_s) if horizon_s > 0 else nmpc.steps
+            nmpc = nmpc.with_horizon(steps, ROUTE_STAGE_WEIGHT if guide else (0.0, 0.0))
+        self.nmpc = nmpc
+        self.follower = RouteFollower(GlobalGuide(nmpc.settings, nmpc.limits), nmpc.steps) if guide else None
         self.rate_hz, self.solver, self.reseed_m = float(rate_hz), solver, reseed_m
+        self._edges = np.concatenate([[0.0], np.cumsum(self.nmpc.steps)])
         self._t0: float | None = None
         self._xi0 = np.zeros((3, 2))
         self._a = np.zeros((self.nmpc.n, 3))
@@ -63,18 +86,24 @@ class ObstaclePlanner:
 
     def _state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position, velocity and acceleration of the current plan at time ``t`` (at rest past its horizon)."""
-        dt, n = self.nmpc.dt, self.nmpc.n
-        tau = max(t - (self._t0 or 0.0), 0.0)
-        k = min(int(tau / dt), n)
+        k, d = self._step_at(t)
         p, v = self._xi0[:, 0].copy(), self._xi0[:, 1].copy()
         for j in range(k):
-            a = self._a[j]
-            p, v = p + v * dt + 0.5 * a * dt * dt, v + a * dt
-        if k >= n:
+            a, h = self._a[j], self.nmpc.steps[j]
+            p, v = p + v * h + 0.5 * a * h * h, v + a * h
+        if k >= self.nmpc.n:
             return p, np.zeros(3), np.zeros(3)
-        d = tau - k * dt
         a = self._a[k]
         return p + v * d + 0.5 * a * d * d, v + a * d, a
+
+    def _step_at(self, t: float) -> tuple[int, float]:
+        """The plan's step at time ``t`` and the time into it (N past the horizon)."""
+        tau = max(t - (self._t0 or 0.0), 0.0)
+        edges = self._edges
+        k = int(np.searchsorted(edges, tau, side="right") - 1)
+        if k >= self.nmpc.n:
+            return self.nmpc.n, 0.0
+        return k, tau - float(edges[k])
 
     def update(self, t: float, est: StateEstimate) -> bool:
         """Re-plan at time ``t`` from the plan (or the estimate); returns False on a fallback."""
@@ -90,8 +119,14 @@ class ObstaclePlanner:
             )
         tgt_ref = self.target_fn(t)
         target = np.stack([tgt_ref.position[0], tgt_ref.velocity[0]], axis=1)
+        obstacles = self.obstacles(t)
+        if self.follower is not None:
+            refs = self.follower.references(t, xi0[:, 0], target[:, 0], obstacles)
+            if refs is not None:
+                target = refs
         previous = None if self._t0 is None else self._a
-        res, sel = self.nmpc.receding_solve(self.solver, xi0, target, self.obstacles(t), previous)
+        ahead = self.follower.lookahead() if self.follower is not None else None
+        res, sel = self.nmpc.receding_solve(self.solver, xi0, target, obstacles, previous, ahead)
         self.decisions.append(sel.decision)
         self.solve_times.append(res.seconds)
         if not res.ok:
@@ -107,9 +142,9 @@ class ObstaclePlanner:
         if self._t0 is None:
             return self.target_fn(t)
         p, v, a = self._state(t)
-        k = min(int(max(t - self._t0, 0.0) / self.nmpc.dt), self.nmpc.n - 1)
+        k = min(self._step_at(t)[0], self.nmpc.n - 1)
         nxt = self._a[k + 1] if k + 1 < self.nmpc.n else np.zeros(3)
-        jerk = (nxt - self._a[k]) / self.nmpc.dt
+        jerk = (nxt - self._a[k]) / self.nmpc.steps[k]
         z = np.zeros(1)
         return Reference(
             p[None],
@@ -129,4 +164,15 @@ class ObstaclePlanner:
         return list(getattr(self.target_fn, "switch_times", lambda: [0.0])())
 
     def stats(self) -> dict[str, float | int]:
-        return solve_stats(self.solves, self.failures, self.solve_times, "ms", (50,))
+        out: dict = dict(solve_stats(self.solves, self.failures, self.solve_times, "ms", (50, 99)))
+        f = self.follower
+        if f is not None:
+            out.update(
+                {
+                    "route_replans": f.replans,
+                    "route_failed_plans": f.failed_plans,
+                    "route_m": f.routes[0][1].tolist() if f.routes else [],
+                    "route_length_m": f.route.length if f.route is not None else float("nan"),
+                }
+            )
+        return out

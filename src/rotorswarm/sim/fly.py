@@ -1,7 +1,8 @@
 """Fly a scenario and keep its results: what ``rotorswarm fly`` and ``rotorswarm demo`` call.
 
 :func:`fly_scenario` builds the scenario (through :mod:`rotorswarm.sim.assembly`), runs it, computes its
-metrics — a single vehicle's tracking metrics (:func:`rotorswarm.sim.metrics.summarize`) or, for a
+metrics — a single vehicle's tracking metrics (:func:`rotorswarm.sim.metrics.summarize`; with obstacles also
+:func:`~rotorswarm.sim.metrics.obstacle_summary`) or, for a
 ``[formation]`` scenario, the formation's (:func:`rotorswarm.formation.metrics.formation_metrics`) — and
 writes them with the time series and plots to ``out``.
 """
@@ -56,6 +57,11 @@ def scenario_metrics(sc: Scenario, result: SimResult) -> dict[str, Any]:
         from rotorswarm.sim.metrics import summarize
 
         m = summarize(result, settle_s=sc.metrics.get("settle_s", 1.0))
+        if sc.obstacles is not None:  # path length against the shortest clear path, settling, clearance
+            from rotorswarm.sim.metrics import obstacle_summary
+
+            goal = result.log["target_position"][-1, 0]
+            m.update(obstacle_summary(result, sc.obstacles, goal, sc.airframe))
     m.update({"scenario": sc.name, "controller": sc.controller})
     return m
 

@@ -3,10 +3,10 @@
 Waypoint RMSE (3.6, Exp. 2): the position error to the commanded waypoint, from 1 s after a new
 waypoint is given until the next one is given; the RMSE of a trial pools all its windows.
 
-A vehicle is *lost* (:func:`lost_at`) from the first logged instant at which it is below the ground
-(z < 0 m), upside down (tilt > 90°) or far from its target (more than ``LOST_DISTANCE_M`` = 5 m), if
-it is still so at the end of the run: a vehicle that recovers (a flip that turns upright again) is not
-lost. ``rotorswarm fly`` has no ground in its model, so a lost vehicle keeps falling; the flag says so.
+A vehicle is *lost* (:func:`lost_at`) from the first logged instant at which it is on the ground
+(z ≤ 0 m: the plant's ground stops it there, vehicle/dynamics.py) while its target is in the air, upside
+down (tilt > 90°) or far from its target (more than ``LOST_DISTANCE_M`` = 5 m), if it is still so at the
+end of the run: a vehicle that recovers (a flip that turns upright again) is not lost.
 """
 
 from __future__ import annotations
@@ -56,13 +56,14 @@ def lost_at(
     """The time (s) from which a vehicle is lost (see the module docstring), or None if it is not.
 
     ``position`` and ``target`` are ``(T, 3)``, ``tilt_rad`` ``(T,)``. Lost at the end of the run means
-    below the ground, tilted beyond 90° or farther than ``far_m`` from the target at the last sample; the
+    on the ground with its target in the air, tilted beyond 90° or farther than ``far_m`` from the target at
+    the last sample; the
     time is the start of the last stretch of samples in that condition.
     """
     if len(t) == 0:
         return None
     bad = (
-        (position[:, 2] < 0.0)
+        ((position[:, 2] <= 0.0) & (target[:, 2] > 0.1))
         | (np.rad2deg(tilt_rad) > LOST_TILT_DEG)
         | (np.linalg.norm(position - target, axis=1) > far_m)
         | ~np.isfinite(position).all(axis=1)
@@ -123,3 +124,117 @@ def summarize(result: SimResult, settle_s: float = 1.0, vehicle: int = 0) -> dic
     }
     out["waypoint_rmse_per_window_m"] = per  # type: ignore[assignment]
     return out
+
+
+GOAL_RADIUS_M = 0.10
+"""An obstacle flight has *reached* its goal when it stays within this distance of it to the end (m)."""
+GOAL_HOLD_S = 1.0
+"""… for at least this long before the end of the run (s)."""
+OVERSHOOT_LIMIT_M = 0.15
+"""A reached flight is *settled* when it overshot the goal by no more than this (m)."""
+
+
+def rotor_tip_radius(airframe) -> float:
+    """The radius (m) of the sphere about the centre that holds every rotor tip: the longest arm plus the
+    propeller's radius, read from the propeller's name ("EPP 10x4.5": a 10-inch propeller, 0.127 m).
+
+    Raises
+    ------
+    ValueError
+        If the propeller's name does not start with its diameter in inches.
+    """
+    import re
+
+    m = re.search(r"(\d+(?:\.\d+)?)\s*[xX×]", airframe.propeller)
+    if m is None:
+        raise ValueError(f"propeller {airframe.propeller!r}: no diameter in inches (like '10x4.5') in its name")
+    arm = float(np.max(np.linalg.norm(airframe.rotor_positions[:, :2], axis=1)))
+    return arm + 0.5 * 0.0254 * float(m.group(1))
+
+
+def path_length(position: np.ndarray) -> float:
+    """Length (m) of the polyline ``position (T, 3)``."""
+    return float(np.sum(np.linalg.norm(np.diff(np.asarray(position, float), axis=0), axis=1)))
+
+
+def obstacle_metrics(
+    t: np.ndarray,
+    position: np.ndarray,
+    goal: np.ndarray,
+    obstacles,
+    tip_radius: float,
+    shortest_m: float | None = None,
+) -> dict[str, float | bool | None]:
+    """The metrics of an obstacle flight of one vehicle (``position (T, 3)`` at times ``t``) to ``goal``.
+
+    * ``reached``: the vehicle is within :data:`GOAL_RADIUS_M` of the goal from ``time_to_goal_s`` to the end,
+      at least :data:`GOAL_HOLD_S`; ``final_distance_m`` at the last sample.
+    * ``overshoot_m``: how far the vehicle went beyond the goal along its approach, the largest
+      ``(p − goal)·u`` from the first time it came within 1 m of the goal, u the unit vector from there to
+      the goal (0 if it never passed it, NaN if it never came within 1 m); ``settled``: reached, and an
+      overshoot within :data:`OVERSHOOT_LIMIT_M`.
+    * ``path_length_m``: flown from the start to ``time_to_goal_s`` (the whole flight if not reached), and
+      ``path_ratio`` to ``shortest_m``, the shortest path that keeps the same clearance
+      (:func:`rotorswarm.mpc.guide.shortest_clear_path`), if given.
+    * ``min_clearance_m``: from the vehicle's centre to the obstacle surfaces (``obstacles`` a map or
+      ``t -> map``); ``min_tip_clearance_m``: that less ``tip_radius`` (:func:`rotor_tip_radius`), so
+      ``tip_contact`` when it is ≤ 0 (the rotor tips may be anywhere on that sphere).
+    * ``success``: settled without tip contact.
+    """
+    t = np.asarray(t, float)
+    p = np.asarray(position, float)
+    goal = np.asarray(goal, float)
+    d = np.linalg.norm(p - goal, axis=1)
+    outside = np.flatnonzero(d >= GOAL_RADIUS_M)
+    k_in = 0 if len(outside) == 0 else int(outside[-1]) + 1
+    reached = k_in < len(t) and float(t[-1] - t[k_in]) >= GOAL_HOLD_S - 1e-9
+    t_goal = float(t[k_in]) if reached else None
+    near = np.flatnonzero(d < 1.0)
+    if len(near):
+        k1 = int(near[0])
+        u = (goal - p[k1]) / max(float(d[k1]), 1e-9)
+        overshoot = max(0.0, float(np.max((p[k1:] - goal) @ u)))
+    else:
+        overshoot = float("nan")
+    if callable(obstacles):
+        clear = np.array([float(obstacles(tk).clearance(pk)) for tk, pk in zip(t, p, strict=True)])
+    else:
+        clear = np.asarray(obstacles.clearance(p), float)
+    length = path_length(p[: k_in + 1] if reached else p)
+    min_clear = float(clear.min()) if len(clear) else float("inf")
+    settled = bool(reached and overshoot <= OVERSHOOT_LIMIT_M)
+    tip = min_clear - float(tip_radius)
+    return {
+        "reached": bool(reached),
+        "settled": settled,
+        "time_to_goal_s": t_goal,
+        "final_distance_m": float(d[-1]),
+        "overshoot_m": overshoot,
+        "path_length_m": length,
+        "shortest_path_m": None if shortest_m is None else float(shortest_m),
+        "path_ratio": None if not shortest_m else length / float(shortest_m),
+        "min_clearance_m": min_clear,
+        "min_tip_clearance_m": tip,
+        "tip_contact": bool(tip <= 0.0),
+        "success": bool(settled and tip > 0.0),
+    }
+
+
+def obstacle_summary(result: SimResult, obstacles, goal: np.ndarray, airframe, vehicle: int = 0) -> dict:
+    """:func:`obstacle_metrics` of a flown single-vehicle obstacle scenario, with the shortest path keeping
+    ``r_r − 5 cm`` (:func:`rotorswarm.mpc.guide.shortest_clear_path`, in the obstacle-flight box) and the
+    rotor-tip radius of ``airframe``; keys prefixed ``obstacle_`` (for ``rotorswarm fly``'s metrics)."""
+    from rotorswarm.control.obstacles import AvoidanceSettings
+    from rotorswarm.mpc.guide import shortest_clear_path
+    from rotorswarm.mpc.limits import OBSTACLE_LIMITS
+
+    p = result.log["position"][:, vehicle]
+    start = p[0]
+    field = obstacles(0.0) if callable(obstacles) else obstacles
+    path = shortest_clear_path(
+        field, start, np.asarray(goal, float), AvoidanceSettings().face_clearance, OBSTACLE_LIMITS
+    )
+    m = obstacle_metrics(
+        result.t, p, goal, obstacles, rotor_tip_radius(airframe), None if path is None else path_length(path)
+    )
+    return {f"obstacle_{k}": v for k, v in m.items()}

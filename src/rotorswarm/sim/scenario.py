@@ -460,6 +460,8 @@ def _obstacle_planner(t: Table, target, obstacle_map: ObstacleMap | None):
         nmpc,
         rate_hz=t.number("rate_hz"),
         solver=t.string("solver"),
+        guide=t.boolean("guide", True),
+        horizon_s=t.number("horizon_s"),
     )
 
 
@@ -591,6 +593,9 @@ def flight_spec(sc: Scenario, seed: int | None = None) -> FlightSpec:
         goal = ref_t.vector("position_m") if ref_t.variant == "hover" else None
         if goal is not None:
             obstacle_map.check_route(start, goal)
+            guided = planner_t.boolean("guide", True) if obstacle_planner else bool(ctrl_params.get("guide", True))
+            if guided:  # refused before flight when no corridor is wide enough, saying where
+                _check_corridor(obstacle_map, start, goal, ctrl_params.get("limits"))
         elif ref_t.variant == "waypoints":
             _check_waypoints_clear(obstacle_map, start, ref_t)
         if sc.controller == "obstacle-mpc":
@@ -631,9 +636,21 @@ def _check_rates(rates: Table, duration: float, n: int = 1) -> tuple[float, floa
     return physics_hz, control_hz, log_hz
 
 
+def _check_corridor(obstacle_map: ObstacleMap, start: np.ndarray, goal: np.ndarray, limits) -> None:
+    """Refuse a field with no corridor from ``start`` to ``goal`` wide enough for the obstacle NMPC's route
+    (:meth:`rotorswarm.mpc.guide.GlobalGuide.plan` raises, saying where it is blocked)."""
+    from rotorswarm.control.obstacles import AvoidanceSettings
+    from rotorswarm.mpc.guide import GlobalGuide
+    from rotorswarm.mpc.limits import OBSTACLE_LIMITS, MPCLimits
+
+    if isinstance(limits, dict):
+        limits = MPCLimits.from_table(limits, "controller_params.limits")
+    GlobalGuide(AvoidanceSettings(), limits or OBSTACLE_LIMITS).plan(obstacle_map, start, goal)
+
+
 def _check_waypoints_clear(obstacle_map: ObstacleMap, start: np.ndarray, ref_t: Table, r_r: float = 0.5) -> None:
     """Refuse a waypoint inside (or within the safety radius ``r_r`` of) an obstacle, naming it."""
-    obstacle_map.check_route(start, start, r_r)
+    obstacle_map.check_route(start, start, r_r, keep_out=False)
     for i, p in enumerate(ref_t.points("points_m")):
         c = float(obstacle_map.clearance(p))
         if c < r_r:
