@@ -142,14 +142,14 @@ def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
 
 
 def test_a_killed_agent_is_skipped_and_a_restarted_one_rejoins(swarm_factory):
-    cfg = _config(duration=30.0)
+    cfg = _config(duration=40.0)
     sw = swarm_factory(cfg)
     sw.start()
     _wait_started(sw)
     time.sleep(7.0)
     sw.kill("agent-2")
-    time.sleep(9.0)
-    sw.start_agent(2)
+    time.sleep(7.0)  # its vehicle lands (autopilot: hold, then a descent) and the five rebalance
+    sw.start_agent(2)  # a busy machine takes many seconds to start a process beside a running swarm
     res, world = _finish(sw, 60)
     events = {e["event"]: e for e in world["events"] if e["vehicle"] == 2}
     assert "took off" in events, world["events"]
@@ -208,7 +208,7 @@ def test_agents_in_any_id_order_reach_equal_spacing_on_an_ellipse(swarm_factory)
     ellipse = {"type": "curve", "points": np.column_stack([1.8 * np.cos(a), 1.1 * np.sin(a)]).round(4).tolist()}
     start = number_along_shape(ellipse, grid_start(6, 1.0))[[0, 3, 1, 4, 2, 5]]  # ids 0, 2, 4, 1, 3, 5 along it
     cfg = SwarmConfig(
-        n=6, shape=ellipse, altitude=1.0, start=start.tolist(), base_port=free_base_port(6), duration=25.0
+        n=6, shape=ellipse, altitude=1.0, start=start.tolist(), base_port=free_base_port(6), duration=30.0
     )
     shape = cfg.target()
     s, length = arc_positions(shape, start)

@@ -140,14 +140,19 @@ def _table_metric(out: Path) -> dict[str, float]:
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_interrupt_keeps_finished_trials_and_a_rerun_resumes(tmp_path, sig):
-    p = _spec(tmp_path, SMALL.format(extra="wind_m_s = [0.0, 1.0]").replace("batch_size = 2", "batch_size = 1"))
+    text = SMALL.format(extra="wind_m_s = [0.0, 1.0]").replace("batch_size = 2", "batch_size = 1")
+    p = _spec(tmp_path, text.replace("duration_s = 1.5", "duration_s = 4.0"))  # long enough to interrupt
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "rotorswarm.cli", "sweep", str(p), "--out", str(out), "--jobs", "1", "--quiet"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 120
-        while proc.poll() is None and time.monotonic() < deadline and not list((out / "parts").glob("part-*.parquet")):
-            time.sleep(0.05)
+
+        def some_trial_done() -> bool:  # a part written, or already merged into the table
+            return bool(list((out / "parts").glob("part-*.parquet"))) or (out / "trials.parquet").exists()
+
+        while proc.poll() is None and time.monotonic() < deadline and not some_trial_done():
+            time.sleep(0.02)
         proc.send_signal(sig)
         rc = proc.wait(timeout=60)
     finally:

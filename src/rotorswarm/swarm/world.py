@@ -50,6 +50,11 @@ from rotorswarm.swarm.process import Status
 from rotorswarm.swarm.transport import Inbox, key, open_session
 from rotorswarm.trajectory import Hover
 
+# A rotor command answering a sample up to this old is applied as it is (zero-order hold): five control
+# periods of a stale command cannot tip a vehicle over, while taking over at the first late instant made
+# the formation jitter under the ordinary deadline misses of a loaded machine.
+HOLD_AFTER_S = 0.05
+
 
 class World(Simulation):
     """The swarm's vehicles, sensing and wind (``session``: an open Zenoh session, or one is opened on
@@ -77,9 +82,7 @@ class World(Simulation):
             model,
             allocator,
             n,
-            AutopilotSettings(
-                hold_after_s=1.5 / cfg.control_hz, land_after_s=max(cfg.command_timeout, 1.5 / cfg.control_hz)
-            ),
+            AutopilotSettings(hold_after_s=HOLD_AFTER_S, land_after_s=max(cfg.command_timeout, HOLD_AFTER_S)),
         )
         self.held_instants = np.zeros(n, int)  # control instants a vehicle was flown by its autopilot
         self.agent_cmd = self.rotor_cmd.copy()  # each agent's newest rotor-speed command
