@@ -142,7 +142,7 @@ def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
 
 
 def test_a_killed_agent_is_skipped_and_a_restarted_one_rejoins(swarm_factory):
-    cfg = _config(duration=40.0)
+    cfg = _config(duration=45.0)
     sw = swarm_factory(cfg)
     sw.start()
     _wait_started(sw)
