@@ -315,6 +315,9 @@ def test_ctrl_c_while_the_data_is_written_is_held_until_it_is(tmp_path, monkeypa
         os.kill(os.getpid(), signal.SIGINT)  # held: the MCAP after it is still written
 
     monkeypatch.setattr(results, "write_csv", csv_then_ctrl_c)
+    # Python's own Ctrl-C handler, even if this process inherited SIGINT ignored (started in the background).
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    request_restore = old
     with pytest.raises(KeyboardInterrupt):
         write_results(_fake_result(2, 10), {}, {}, tmp_path / "r", plots=True, csv=True)
     m = _metrics(tmp_path / "r")
@@ -322,6 +325,7 @@ def test_ctrl_c_while_the_data_is_written_is_held_until_it_is(tmp_path, monkeypa
     assert sorted(m["files"]) == sorted(os.listdir(tmp_path / "r"))
     assert "run.mcap" in m["files"] and not any(f.endswith(".png") for f in m["files"])  # plots skipped
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    signal.signal(signal.SIGINT, request_restore)
 
 
 def test_a_run_stopped_before_its_first_sample_still_leaves_a_marked_folder(tmp_path, monkeypatch):

@@ -144,7 +144,14 @@ def test_interrupt_keeps_finished_trials_and_a_rerun_resumes(tmp_path, sig):
     p = _spec(tmp_path, text.replace("duration_s = 1.5", "duration_s = 4.0"))  # long enough to interrupt
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "rotorswarm.cli", "sweep", str(p), "--out", str(out), "--jobs", "1", "--quiet"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # SIGINT at its default in the child even if this process inherited it ignored (started in the background).
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         deadline = time.monotonic() + 120
 
