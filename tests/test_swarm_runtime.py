@@ -21,6 +21,10 @@ from rotorswarm.swarm.transport import key
 from rotorswarm.swarm.world import swarm_metrics
 
 CIRCLE = {"type": "circle", "center": [0, 0], "radius": 1.2}
+# The fault tests in real time run the agents at 50 Hz (the law's own rate): seven processes at 100 Hz need
+# more than a slow 2-core machine has (measured: 30-40 % missed deadlines, at the session start's code too),
+# and these tests are about faults, not the rate; the lock-step test keeps 100 Hz.
+RT_HZ = 50.0
 
 
 def _config(n: int = 6, **kw) -> SwarmConfig:
@@ -142,7 +146,7 @@ def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
 
 
 def test_a_killed_agent_is_skipped_and_a_restarted_one_rejoins(swarm_factory):
-    cfg = _config(duration=45.0)
+    cfg = _config(duration=55.0, control_hz=RT_HZ)
     sw = swarm_factory(cfg)
     sw.start()
     _wait_started(sw)
@@ -172,7 +176,7 @@ def test_a_killed_agent_is_skipped_and_a_restarted_one_rejoins(swarm_factory):
 
 def test_the_formation_converges_with_20_percent_loss_and_50_to_150_ms_delay(swarm_factory):
     """...and the operator switches it to a triangle in flight."""
-    cfg = _config(duration=26.0, loss=0.2, delay=(0.05, 0.15))
+    cfg = _config(duration=26.0, loss=0.2, delay=(0.05, 0.15), control_hz=RT_HZ)
     sw = swarm_factory(cfg)
     sw.start()
     _wait_started(sw)
@@ -208,7 +212,13 @@ def test_agents_in_any_id_order_reach_equal_spacing_on_an_ellipse(swarm_factory)
     ellipse = {"type": "curve", "points": np.column_stack([1.8 * np.cos(a), 1.1 * np.sin(a)]).round(4).tolist()}
     start = number_along_shape(ellipse, grid_start(6, 1.0))[[0, 3, 1, 4, 2, 5]]  # ids 0, 2, 4, 1, 3, 5 along it
     cfg = SwarmConfig(
-        n=6, shape=ellipse, altitude=1.0, start=start.tolist(), base_port=free_base_port(6), duration=30.0
+        n=6,
+        shape=ellipse,
+        altitude=1.0,
+        start=start.tolist(),
+        base_port=free_base_port(6),
+        duration=30.0,
+        control_hz=RT_HZ,
     )
     shape = cfg.target()
     s, length = arc_positions(shape, start)

@@ -235,7 +235,8 @@ class OnboardNode:
     def _listen(self, t: float, arcs: Mapping[int, float], length: float, nb: tuple[int, int] | None) -> None:
         """Whom to hear under the order repair: every linked agent for ``LISTEN_WIDE_S`` after the start, a
         shape switch or a change of ring (when any agent may become a neighbour), else the two agents
-        nearest on each side along the curve (the neighbours and the next ones, which a change needs)."""
+        nearest on each side along the curve (the neighbours and the next ones, which a change needs) and
+        the agents not live (so that one coming back is heard)."""
         if self._listen_wide_until < 0 or self.new_changes or nb is None:
             self._listen_wide_until = t + LISTEN_WIDE_S
         if t < self._listen_wide_until:
@@ -243,7 +244,9 @@ class OnboardNode:
             return
         others = [j for j in arcs if j != self.i]
         ahead = sorted(others, key=lambda j: (arcs[j] - arcs[self.i]) % length)
-        self.wanted = set(ahead[:2]) | set(ahead[-2:]) | set(nb)
+        # ... and every linked agent that is not live now: silent ones cost nothing, and one coming back
+        # (a restarted agent) is heard at once.
+        self.wanted = set(ahead[:2]) | set(ahead[-2:]) | set(nb) | (set(self.links) - set(arcs))
 
     @property
     def repairs(self) -> bool:
