@@ -113,14 +113,6 @@ class ObstacleMPC(MPCPosition):
 
     def stats(self) -> dict[str, float | int]:
         out: dict = dict(solve_stats(self.solves, self.failures, self.solve_times))
-        f = self.follower
-        if f is not None:
-            out.update(
-                {
-                    "route_replans": f.replans,
-                    "route_failed_plans": f.failed_plans,
-                    "route_m": f.routes[0][1].tolist() if f.routes else [],
-                    "route_length_m": f.route.length if f.route is not None else float("nan"),
-                }
-            )
+        if self.follower is not None:
+            out.update(self.follower.stats())
         return out

@@ -75,6 +75,15 @@ class RouteFollower:
             return None
         return self.route.references(pos, self.steps)
 
+    def stats(self) -> dict[str, object]:
+        """Re-plans, failed plans, the first route's points (m) and the current route's length (m)."""
+        return {
+            "route_replans": self.replans,
+            "route_failed_plans": self.failed_plans,
+            "route_m": self.routes[0][1].tolist() if self.routes else [],
+            "route_length_m": self.route.length if self.route is not None else float("nan"),
+        }
+
     def lookahead(self) -> np.ndarray | None:
         """The route's next metre beyond the last references, every 25 cm ``(4, 3)`` (None without a route):
         what the obstacle selection needs to tell an obstacle to be flown over from one to fly around."""
