@@ -48,6 +48,55 @@ def test_quadp_motor_order_of_the_quadroxl():
         bf.motor_to_rotor_order(load_airframe("hexarotor"))
 
 
+class _SlowedSitl:
+    """sitl.c's clock-rate rule (updateState): two packets < 20 ms apart in their stamps set the rate to
+    their stamps' gap over the real gap (here the bridge's 2 ms pacing); the PID loop answers only while
+    the rate is near 1. It starts slowed, as a starved moment on a loaded machine leaves it."""
+
+    host = "127.0.0.1"
+
+    def __init__(self) -> None:
+        self.rate, self.last, self.answered = 0.01, None, 0
+        self.tx = self
+
+    def sendto(self, data: bytes, addr: object) -> None:
+        pass
+
+    def drain(self) -> None:
+        pass
+
+    def send_rc(self, t: float, channels: list[int]) -> None:
+        pass
+
+    def exchange(self, fdm: bytes, timeout_s: float) -> np.ndarray | None:
+        ts = bf.FDM.unpack(fdm)[0]
+        if self.last is not None and 0.0 < ts - self.last < 0.02:
+            self.rate = (ts - self.last) / 0.002
+        self.last = ts
+        if self.rate < 0.5:
+            return None
+        self.answered += 1
+        return np.zeros(4)
+
+
+def test_a_slowed_sitl_is_brought_back_to_its_clock_rate():
+    """Skipping stamps on every missed reply would keep a slowed SITL slowed for ever (CI: CALIB in 3 starts)."""
+    from rotorswarm.control.registry import make_controller
+    from rotorswarm.sensing.imu import IMU
+    from rotorswarm.disturbance.mismatch import ModelMismatch
+    from rotorswarm.sim.assembly import nominal_model
+
+    af = load_airframe("quadroxl")
+    law = make_controller("geotrack", nominal_model(af, ModelMismatch())[0], 1, {}, 100.0)
+    sitl = _SlowedSitl()
+    loop = bf.BetaflightLoop(law, af, IMU(1, 500.0), bf.BetaflightConfig(), sitl)
+    still = (np.eye(3), np.zeros(3), np.zeros(3))
+    replies = loop._still(still, 0.2, [1500] * bf.RC_CHANNELS)
+    assert sitl.rate == pytest.approx(1.0, rel=0.3)
+    assert len(replies) > 0.5 * 0.2 * 500  # most of the 0.2 s answered once resynchronised
+    assert loop._misses_in_row == 0
+
+
 def test_msp_frames_round_trip_and_bad_checksum():
     f = encode_v1(150, b"\x01\x02")
     assert f[:3] == b"$M<" and f[3] == 2 and f[4] == 150

@@ -76,6 +76,12 @@ SERVO_INDEX_OF_MOTOR = (3, 0, 1, 2)
 QUADP_DIRECTIONS = np.array([[-1.0, 0.0], [0.0, -1.0], [0.0, 1.0], [1.0, 0.0]])
 ORIGIN_LAT_LON = (47.397742, 8.545594)  # where the virtual GPS puts the world origin
 SKIP_S = 0.021  # > the 20 ms beyond which sitl.c does not update its clock rate from two packets
+# After this many unanswered exchanges in a row the bridge stops skipping, so that sitl.c measures its clock
+# rate again from packets 2 ms apart. Skipping on every miss could lock a slowed SITL: a starved moment
+# leaves sitl.c with a clock rate ≪ 1, its PID loop then answers too late, every exchange misses, every
+# packet is stamped 23 ms after the last, and sitl.c never updates the rate again (seen on a loaded CI
+# machine as "arming disabled by CALIB": the gyro calibration never finished in 3 starts).
+RESYNC_AFTER_MISSES = 10
 
 
 @dataclass(frozen=True)
@@ -526,10 +532,26 @@ class BetaflightLoop:
         self._next_outer = 0.0
         self._next_status = 0.0
         self._skip = 0.0
+        self._misses_in_row = 0
         self.k_R = np.asarray(self.config.k_R, float)
         self.msp: MspClient | None = None
         self.disarmed_at: float | None = None
         self.disarm_reasons: tuple[str, ...] = ()
+
+    def _stamp_skip(self, replied: bool) -> float:
+        """Seconds to add to the next packets' timestamps after an exchange that was (not) answered.
+
+        An unanswered packet may still sit in the SITL's queue: if the next one reached it right behind,
+        sitl.c would take their 2 ms over a few µs for its clock rate (simRate ≫ 1, its clock racing past
+        the RC failsafe). Stamping the next packets :data:`SKIP_S` later makes it skip that update. After
+        :data:`RESYNC_AFTER_MISSES` misses in a row the SITL is slowed, not bursting: no skip then, so its
+        rate is measured again from packets 2 ms apart.
+        """
+        if replied:
+            self._misses_in_row = 0
+            return 0.0
+        self._misses_in_row += 1
+        return SKIP_S if self._misses_in_row <= RESYNC_AFTER_MISSES else 0.0
 
     # -- before the flight: arm and measure the throttle map on the frozen vehicle ----------------
     def _still(
@@ -549,8 +571,7 @@ class BetaflightLoop:
             m = self.link.exchange(fdm_bytes(t + self._skip, np.zeros(3), f, R, pos, vel), self.config.reply_timeout_s)
             if m is not None:
                 out.append(m)
-            else:
-                self._skip += SKIP_S  # as in __call__
+            self._skip += self._stamp_skip(m is not None)
             k += 1
             time.sleep(max(0.0, period - (time.monotonic() - self.t0 - t)))
         return out
@@ -648,12 +669,9 @@ class BetaflightLoop:
         pkt = fdm_bytes(ts, gyro[0], accel[0], p.attitude[0], p.position[0], p.velocity[0])
         t_send = time.perf_counter()
         m = self.link.exchange(pkt, self.config.reply_timeout_s)
+        self.t_offset += self._stamp_skip(m is not None)
         if m is None:
-            # The unanswered packet may still sit in the SITL's queue: if the next one reached it right
-            # behind, sitl.c would take their 2 ms over a few µs for its clock rate (simRate ≫ 1, its clock
-            # racing past the RC failsafe). Stamping the next packets 21 ms later makes it skip that update.
             self.missed += 1
-            self.t_offset += SKIP_S
         else:
             self.latency_s.append(time.perf_counter() - t_send)
             self.motors = m
