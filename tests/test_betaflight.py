@@ -82,8 +82,8 @@ class _SlowedSitl:
 def test_a_slowed_sitl_is_brought_back_to_its_clock_rate():
     """Skipping stamps on every missed reply would keep a slowed SITL slowed for ever (CI: CALIB in 3 starts)."""
     from rotorswarm.control.registry import make_controller
-    from rotorswarm.sensing.imu import IMU
     from rotorswarm.disturbance.mismatch import ModelMismatch
+    from rotorswarm.sensing.imu import IMU
     from rotorswarm.sim.assembly import nominal_model
 
     af = load_airframe("quadroxl")
