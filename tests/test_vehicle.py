@@ -123,6 +123,38 @@ def test_threaded_and_serial_kernels_agree_bit_for_bit(hexa):
     np.testing.assert_array_equal(plants[0].acceleration, plants[1].acceleration)
 
 
+def test_a_vehicle_integrated_in_a_block_equals_it_integrated_alone(hexa):
+    """The kernel integrates vehicles in SIMD blocks: no vehicle's numbers depend on its block-mates or on
+    where the blocks split (70 vehicles: two full blocks and a partial one, some on the ground)."""
+    rng = np.random.default_rng(8)
+    n = 70
+    com = rng.normal(0, 0.01, (n, 3))
+    params = PlantParameters.from_airframes(hexa, n, com_offset=com)
+    pos = rng.normal(size=(n, 3))
+    pos[::9, 2] = 0.0  # resting on the ground
+    state = make_state(
+        n,
+        6,
+        position=pos,
+        attitude=expm_so3(rng.normal(0, 0.3, size=(n, 3))),
+        angular_velocity=rng.normal(size=(n, 3)),
+        rotor_speed=rng.uniform(300, 600, (n, 6)),
+    )
+    cmd = rng.uniform(200, 700, (n, 6))
+    wind = rng.normal(size=(n, 3))
+    together = Multirotors(params, state.copy())
+    together.wind[:] = wind
+    together.step(cmd, 9)
+    for i in (0, 31, 32, 45, 64, 69):
+        one = PlantParameters.from_airframes(hexa, 1, com_offset=com[i : i + 1])
+        alone = Multirotors(one, state[i : i + 1].copy())
+        alone.wind[:] = wind[i]
+        alone.step(cmd[i : i + 1], 9)
+        np.testing.assert_array_equal(alone.state[0], together.state[i])
+        np.testing.assert_array_equal(alone.acceleration[0], together.acceleration[i])
+        assert alone.on_ground[0] == together.on_ground[i]
+
+
 def test_motor_lag_and_efficiency(quad):
     """First-order lag to η·command: after one time constant the speed is 63 % of the way."""
     params = PlantParameters.from_airframes(quad, 1, efficiency=0.9, gravity=0.0)

@@ -157,183 +157,213 @@ def _require_finite(name: str, arr: np.ndarray) -> None:
         raise ConfigError(name, f"must be finite, got {arr[idx]} at index {idx}")
 
 
+# The kernel integrates the vehicles in blocks of BLOCK, each block as a structure of arrays (one row per
+# state component, one column per vehicle), so that every line of the right-hand side is a loop over the
+# block's vehicles that the compiler turns into SIMD instructions (AVX2: four vehicles per instruction).
+# Every vehicle sees exactly the operations of a one-vehicle-at-a-time loop, in the same order (no
+# fast-math), so the results are the same bits; 1,000 hexarotors took 0.12–0.24 µs of CPU per vehicle and
+# step instead of 0.39–0.57 (same run, loaded machine; benchmarks/bench_formation.py).
+#
 # error_model="numpy": divisions follow IEEE (the divisors here, masses and motor time constants, are
 # validated positive) instead of testing for zero to raise ZeroDivisionError; the same results, and
-# the kernel took 0.41 instead of 0.98 µs of CPU per vehicle and step (1,000 hexarotors).
-@nb.njit(cache=True, fastmath=False, inline="always", error_model="numpy")
-def _deriv(s, ds, i, P):
-    # P holds the inputs and parameters of all vehicles (a tuple, so numba compiles one specialisation).
-    omega_cmd, f_ext, tau_ext, wind, mass, J, Jinv, arms, axes, cT, cQs, mtau, wmax, eff, dlin, dquad, g, M, acc_out = P
-    # Rotation matrix, row-major.
-    r00, r01, r02 = s[6], s[7], s[8]
-    r10, r11, r12 = s[9], s[10], s[11]
-    r20, r21, r22 = s[12], s[13], s[14]
-    wx, wy, wz = s[15], s[16], s[17]
-    fbx = 0.0
-    fby = 0.0
-    fbz = 0.0
-    tbx = 0.0
-    tby = 0.0
-    tbz = 0.0
+# faster (0.41 instead of 0.98 µs per vehicle and step with the one-vehicle loop).
+# The block's arrays have BLOCK columns whatever the number of vehicles in it: with a width known when
+# compiling, the loops vectorise (with the width a run-time number they did not: no speed-up at all).
+BLOCK = 32  # vehicles per block: its arrays (about 60 rows of 32 float64) stay in the L1 cache
+
+
+@nb.njit(cache=True, inline="always", error_model="numpy")
+def _deriv(s, ds, n, M, P):
+    # ds[:, :n] = f(s[:, :n]), (3.1) for the n vehicles of a block; P: the block's inputs and parameters.
+    target, mtau, cT, cQs, axes, arms, wind, dlin, dquad, mass, f_ext, tau_ext, g, J, Jinv, fb = P
+    for b in range(n):
+        for r in range(6):
+            fb[r, b] = 0.0
+    # Rotor thrusts and torques, body frame (3.1b, 3.1d), and the motor lag.
     for k in range(M):
-        om = s[IM + k]
-        om2 = om * om
-        F = cT[i, k] * om2
-        Q = cQs[i, k] * om2
-        ax, ay, az = axes[i, k, 0], axes[i, k, 1], axes[i, k, 2]
-        px, py, pz = arms[i, k, 0], arms[i, k, 1], arms[i, k, 2]
-        fx, fy, fz = F * ax, F * ay, F * az
-        fbx += fx
-        fby += fy
-        fbz += fz
-        tbx += py * fz - pz * fy + Q * ax
-        tby += pz * fx - px * fz + Q * ay
-        tbz += px * fy - py * fx + Q * az
-        target = eff[i, k] * omega_cmd[i, k]
-        if target < 0.0:
-            target = 0.0
-        elif target > wmax[i, k]:
-            target = wmax[i, k]
-        ds[IM + k] = (target - om) / mtau[i, k]
-    # Drag from the air-relative velocity, expressed in the body frame.
-    vrx = s[3] - wind[i, 0]
-    vry = s[4] - wind[i, 1]
-    vrz = s[5] - wind[i, 2]
-    vbx = r00 * vrx + r10 * vry + r20 * vrz
-    vby = r01 * vrx + r11 * vry + r21 * vrz
-    vbz = r02 * vrx + r12 * vry + r22 * vrz
-    sp = np.sqrt(vbx * vbx + vby * vby + vbz * vbz)
-    fbx -= (dlin[i, 0] + dquad[i] * sp) * vbx
-    fby -= (dlin[i, 1] + dquad[i] * sp) * vby
-    fbz -= (dlin[i, 2] + dquad[i] * sp) * vbz
-    m = mass[i]
-    ds[0] = s[3]
-    ds[1] = s[4]
-    ds[2] = s[5]
-    ax_ = (r00 * fbx + r01 * fby + r02 * fbz + f_ext[i, 0]) / m
-    ay_ = (r10 * fbx + r11 * fby + r12 * fbz + f_ext[i, 1]) / m
-    az_ = (r20 * fbx + r21 * fby + r22 * fbz + f_ext[i, 2]) / m - g
-    ds[3] = ax_
-    ds[4] = ay_
-    ds[5] = az_
-    acc_out[0] = ax_
-    acc_out[1] = ay_
-    acc_out[2] = az_
-    # Rdot = R hat(w): column j of R hat(w) is R times column j of hat(w).
-    ds[6] = r01 * wz - r02 * wy
-    ds[7] = r02 * wx - r00 * wz
-    ds[8] = r00 * wy - r01 * wx
-    ds[9] = r11 * wz - r12 * wy
-    ds[10] = r12 * wx - r10 * wz
-    ds[11] = r10 * wy - r11 * wx
-    ds[12] = r21 * wz - r22 * wy
-    ds[13] = r22 * wx - r20 * wz
-    ds[14] = r20 * wy - r21 * wx
-    # J wdot = tau - w x Jw + tau_ext
-    Jwx = J[i, 0, 0] * wx + J[i, 0, 1] * wy + J[i, 0, 2] * wz
-    Jwy = J[i, 1, 0] * wx + J[i, 1, 1] * wy + J[i, 1, 2] * wz
-    Jwz = J[i, 2, 0] * wx + J[i, 2, 1] * wy + J[i, 2, 2] * wz
-    nx = tbx + tau_ext[i, 0] - (wy * Jwz - wz * Jwy)
-    ny = tby + tau_ext[i, 1] - (wz * Jwx - wx * Jwz)
-    nz = tbz + tau_ext[i, 2] - (wx * Jwy - wy * Jwx)
-    ds[15] = Jinv[i, 0, 0] * nx + Jinv[i, 0, 1] * ny + Jinv[i, 0, 2] * nz
-    ds[16] = Jinv[i, 1, 0] * nx + Jinv[i, 1, 1] * ny + Jinv[i, 1, 2] * nz
-    ds[17] = Jinv[i, 2, 0] * nx + Jinv[i, 2, 1] * ny + Jinv[i, 2, 2] * nz
+        for b in range(n):
+            om = s[IM + k, b]
+            om2 = om * om
+            F = cT[k, b] * om2
+            Q = cQs[k, b] * om2
+            ax, ay, az = axes[k, 0, b], axes[k, 1, b], axes[k, 2, b]
+            px, py, pz = arms[k, 0, b], arms[k, 1, b], arms[k, 2, b]
+            fx, fy, fz = F * ax, F * ay, F * az
+            fb[0, b] += fx
+            fb[1, b] += fy
+            fb[2, b] += fz
+            fb[3, b] += py * fz - pz * fy + Q * ax
+            fb[4, b] += pz * fx - px * fz + Q * ay
+            fb[5, b] += px * fy - py * fx + Q * az
+            ds[IM + k, b] = (target[k, b] - om) / mtau[k, b]
+    for b in range(n):
+        # Rotation matrix, row-major.
+        r00, r01, r02 = s[6, b], s[7, b], s[8, b]
+        r10, r11, r12 = s[9, b], s[10, b], s[11, b]
+        r20, r21, r22 = s[12, b], s[13, b], s[14, b]
+        wx, wy, wz = s[15, b], s[16, b], s[17, b]
+        fbx, fby, fbz = fb[0, b], fb[1, b], fb[2, b]
+        # Drag from the air-relative velocity, expressed in the body frame.
+        vrx = s[3, b] - wind[0, b]
+        vry = s[4, b] - wind[1, b]
+        vrz = s[5, b] - wind[2, b]
+        vbx = r00 * vrx + r10 * vry + r20 * vrz
+        vby = r01 * vrx + r11 * vry + r21 * vrz
+        vbz = r02 * vrx + r12 * vry + r22 * vrz
+        sp = np.sqrt(vbx * vbx + vby * vby + vbz * vbz)
+        fbx -= (dlin[0, b] + dquad[b] * sp) * vbx
+        fby -= (dlin[1, b] + dquad[b] * sp) * vby
+        fbz -= (dlin[2, b] + dquad[b] * sp) * vbz
+        m = mass[b]
+        ds[0, b] = s[3, b]
+        ds[1, b] = s[4, b]
+        ds[2, b] = s[5, b]
+        ds[3, b] = (r00 * fbx + r01 * fby + r02 * fbz + f_ext[0, b]) / m
+        ds[4, b] = (r10 * fbx + r11 * fby + r12 * fbz + f_ext[1, b]) / m
+        ds[5, b] = (r20 * fbx + r21 * fby + r22 * fbz + f_ext[2, b]) / m - g
+        # Rdot = R hat(w): column j of R hat(w) is R times column j of hat(w).
+        ds[6, b] = r01 * wz - r02 * wy
+        ds[7, b] = r02 * wx - r00 * wz
+        ds[8, b] = r00 * wy - r01 * wx
+        ds[9, b] = r11 * wz - r12 * wy
+        ds[10, b] = r12 * wx - r10 * wz
+        ds[11, b] = r10 * wy - r11 * wx
+        ds[12, b] = r21 * wz - r22 * wy
+        ds[13, b] = r22 * wx - r20 * wz
+        ds[14, b] = r20 * wy - r21 * wx
+        # J wdot = tau - w x Jw + tau_ext (J, J⁻¹ row-major in rows 0..8)
+        Jwx = J[0, b] * wx + J[1, b] * wy + J[2, b] * wz
+        Jwy = J[3, b] * wx + J[4, b] * wy + J[5, b] * wz
+        Jwz = J[6, b] * wx + J[7, b] * wy + J[8, b] * wz
+        nx = fb[3, b] + tau_ext[0, b] - (wy * Jwz - wz * Jwy)
+        ny = fb[4, b] + tau_ext[1, b] - (wz * Jwx - wx * Jwz)
+        nz = fb[5, b] + tau_ext[2, b] - (wx * Jwy - wy * Jwx)
+        ds[15, b] = Jinv[0, b] * nx + Jinv[1, b] * ny + Jinv[2, b] * nz
+        ds[16, b] = Jinv[3, b] * nx + Jinv[4, b] * ny + Jinv[5, b] * nz
+        ds[17, b] = Jinv[6, b] * nx + Jinv[7, b] * ny + Jinv[8, b] * nz
 
 
 @nb.njit(cache=True, inline="always")
-def _orthonormalize(s):
+def _orthonormalize(s, n):
     # One Newton step of the polar decomposition, R <- R (3I - RᵀR)/2 (quadratically convergent).
-    a0, a1, a2 = s[6], s[7], s[8]
-    b0, b1, b2 = s[9], s[10], s[11]
-    c0, c1, c2 = s[12], s[13], s[14]
-    # A = 1.5 I - 0.5 RᵀR (symmetric)
-    m00 = 1.5 - 0.5 * (a0 * a0 + b0 * b0 + c0 * c0)
-    m11 = 1.5 - 0.5 * (a1 * a1 + b1 * b1 + c1 * c1)
-    m22 = 1.5 - 0.5 * (a2 * a2 + b2 * b2 + c2 * c2)
-    m01 = -0.5 * (a0 * a1 + b0 * b1 + c0 * c1)
-    m02 = -0.5 * (a0 * a2 + b0 * b2 + c0 * c2)
-    m12 = -0.5 * (a1 * a2 + b1 * b2 + c1 * c2)
-    s[6] = a0 * m00 + a1 * m01 + a2 * m02
-    s[7] = a0 * m01 + a1 * m11 + a2 * m12
-    s[8] = a0 * m02 + a1 * m12 + a2 * m22
-    s[9] = b0 * m00 + b1 * m01 + b2 * m02
-    s[10] = b0 * m01 + b1 * m11 + b2 * m12
-    s[11] = b0 * m02 + b1 * m12 + b2 * m22
-    s[12] = c0 * m00 + c1 * m01 + c2 * m02
-    s[13] = c0 * m01 + c1 * m11 + c2 * m12
-    s[14] = c0 * m02 + c1 * m12 + c2 * m22
+    for b in range(n):
+        a0, a1, a2 = s[6, b], s[7, b], s[8, b]
+        b0, b1, b2 = s[9, b], s[10, b], s[11, b]
+        c0, c1, c2 = s[12, b], s[13, b], s[14, b]
+        # A = 1.5 I - 0.5 RᵀR (symmetric)
+        m00 = 1.5 - 0.5 * (a0 * a0 + b0 * b0 + c0 * c0)
+        m11 = 1.5 - 0.5 * (a1 * a1 + b1 * b1 + c1 * c1)
+        m22 = 1.5 - 0.5 * (a2 * a2 + b2 * b2 + c2 * c2)
+        m01 = -0.5 * (a0 * a1 + b0 * b1 + c0 * c1)
+        m02 = -0.5 * (a0 * a2 + b0 * b2 + c0 * c2)
+        m12 = -0.5 * (a1 * a2 + b1 * b2 + c1 * c2)
+        s[6, b] = a0 * m00 + a1 * m01 + a2 * m02
+        s[7, b] = a0 * m01 + a1 * m11 + a2 * m12
+        s[8, b] = a0 * m02 + a1 * m12 + a2 * m22
+        s[9, b] = b0 * m00 + b1 * m01 + b2 * m02
+        s[10, b] = b0 * m01 + b1 * m11 + b2 * m12
+        s[11, b] = b0 * m02 + b1 * m12 + b2 * m22
+        s[12, b] = c0 * m00 + c1 * m01 + c2 * m02
+        s[13, b] = c0 * m01 + c1 * m11 + c2 * m12
+        s[14, b] = c0 * m02 + c1 * m12 + c2 * m22
+
+
+@nb.njit(cache=True, inline="always")
+def _axpy(out, s, h, k, D, n):
+    # out = s + h k over the block (one RK4 stage's argument)
+    for d in range(D):
+        for b in range(n):
+            out[d, b] = s[d, b] + h * k[d, b]
+
+
+@nb.njit(cache=True, inline="always", error_model="numpy")
+def _integrate_block(
+    i0, n, state, omega_cmd, f_ext, tau_ext, wind, dt, n_steps, mass, J, Jinv, arms, axes, cT, cQs, mtau, wmax,
+    eff, dlin, dquad, g, acc, ground_z, contact, impact,
+):  # fmt: skip
+    # Vehicles i0 … i0 + n − 1: gather them as columns, integrate n_steps, scatter back.
+    D = state.shape[1]
+    M = D - IM
+    s, tmp = np.empty((D, BLOCK)), np.empty((D, BLOCK))
+    K = np.empty((4, D, BLOCK))
+    k1 = K[0]
+    target, mt, cTb, cQb = np.empty((M, BLOCK)), np.empty((M, BLOCK)), np.empty((M, BLOCK)), np.empty((M, BLOCK))
+    axb, arb = np.empty((M, 3, BLOCK)), np.empty((M, 3, BLOCK))
+    wb, dl, fe, te = np.empty((3, BLOCK)), np.empty((3, BLOCK)), np.empty((3, BLOCK)), np.empty((3, BLOCK))
+    Jb, Jib = np.empty((9, BLOCK)), np.empty((9, BLOCK))
+    dq, mb, fb = np.empty(BLOCK), np.empty(BLOCK), np.empty((6, BLOCK))
+    for b in range(n):
+        i = i0 + b
+        for d in range(D):
+            s[d, b] = state[i, d]
+        for k in range(M):
+            t = eff[i, k] * omega_cmd[i, k]  # the motors' target speed, held over the call
+            if t < 0.0:
+                t = 0.0
+            elif t > wmax[i, k]:
+                t = wmax[i, k]
+            target[k, b] = t
+            mt[k, b] = mtau[i, k]
+            cTb[k, b] = cT[i, k]
+            cQb[k, b] = cQs[i, k]
+            for j in range(3):
+                axb[k, j, b] = axes[i, k, j]
+                arb[k, j, b] = arms[i, k, j]
+        for j in range(3):
+            wb[j, b] = wind[i, j]
+            dl[j, b] = dlin[i, j]
+            fe[j, b] = f_ext[i, j]
+            te[j, b] = tau_ext[i, j]
+            for c in range(3):
+                Jb[3 * j + c, b] = J[i, j, c]
+                Jib[3 * j + c, b] = Jinv[i, j, c]
+        dq[b] = dquad[i]
+        mb[b] = mass[i]
+    P = (target, mt, cTb, cQb, axb, arb, wb, dl, dq, mb, fe, te, g, Jb, Jib, fb)
+    for _ in range(n_steps):
+        for st in range(4):  # the four stages of RK4: k_st = f(s + c_st dt k_(st-1))
+            _deriv(s if st == 0 else tmp, K[st], n, M, P)
+            if st < 3:
+                _axpy(tmp, s, (0.5 if st < 2 else 1.0) * dt, K[st], D, n)
+        for d in range(D):
+            for b in range(n):
+                s[d, b] += dt / 6.0 * (K[0, d, b] + 2.0 * K[1, d, b] + 2.0 * K[2, d, b] + K[3, d, b])
+        _orthonormalize(s, n)
+        for b in range(n):
+            i = i0 + b
+            if s[2, b] < ground_z:  # on the ground: at rest on it (inelastic contact, static friction)
+                if contact[i] == 0:
+                    contact[i] = 1
+                    if -s[5, b] > impact[i]:
+                        impact[i] = -s[5, b]
+                s[2, b] = ground_z
+                for d in (3, 4, 5, 15, 16, 17):
+                    s[d, b] = 0.0
+            elif s[2, b] > ground_z:
+                contact[i] = 0
+    # Acceleration at the end state (what an accelerometer would see, plus gravity).
+    _deriv(s, k1, n, M, P)
+    for b in range(n):
+        i = i0 + b
+        resting = contact[i] == 1 and k1[5, b] <= 0.0  # the ground holds it: no acceleration
+        for d in range(3):
+            acc[i, d] = 0.0 if resting else k1[3 + d, b]  # linear acceleration, world frame
+            acc[i, 3 + d] = 0.0 if resting else k1[15 + d, b]  # angular acceleration, body frame
+        for d in range(D):
+            state[i, d] = s[d, b]
 
 
 def _integrate_py(
-    state,
-    omega_cmd,
-    f_ext,
-    tau_ext,
-    wind,
-    dt,
-    n_steps,
-    mass,
-    J,
-    Jinv,
-    arms,
-    axes,
-    cT,
-    cQs,
-    mtau,
-    wmax,
-    eff,
-    dlin,
-    dquad,
-    g,
-    acc,
-    ground_z,
-    contact,
-    impact,
-):
-    N, D = state.shape
-    M = D - IM
-    for i in nb.prange(N):  # a plain range when compiled without parallel=True
-        s = state[i].copy()
-        k1 = np.empty(D)
-        k2 = np.empty(D)
-        k3 = np.empty(D)
-        k4 = np.empty(D)
-        tmp = np.empty(D)
-        a = np.empty(3)
-        P = (omega_cmd, f_ext, tau_ext, wind, mass, J, Jinv, arms, axes, cT, cQs, mtau, wmax, eff, dlin, dquad, g, M, a)
-        for _ in range(n_steps):
-            _deriv(s, k1, i, P)
-            for d in range(D):
-                tmp[d] = s[d] + 0.5 * dt * k1[d]
-            _deriv(tmp, k2, i, P)
-            for d in range(D):
-                tmp[d] = s[d] + 0.5 * dt * k2[d]
-            _deriv(tmp, k3, i, P)
-            for d in range(D):
-                tmp[d] = s[d] + dt * k3[d]
-            _deriv(tmp, k4, i, P)
-            for d in range(D):
-                s[d] += dt / 6.0 * (k1[d] + 2.0 * k2[d] + 2.0 * k3[d] + k4[d])
-            _orthonormalize(s)
-            if s[2] < ground_z:  # on the ground: at rest on it (inelastic contact, static friction)
-                if contact[i] == 0:
-                    contact[i] = 1
-                    if -s[5] > impact[i]:
-                        impact[i] = -s[5]
-                s[2] = ground_z
-                for d in (3, 4, 5, 15, 16, 17):
-                    s[d] = 0.0
-            elif s[2] > ground_z:
-                contact[i] = 0
-        # Acceleration at the end state (what an accelerometer would see, plus gravity).
-        _deriv(s, k1, i, P)
-        resting = contact[i] == 1 and k1[5] <= 0.0  # the ground holds it: no acceleration
-        for d in range(3):
-            acc[i, d] = 0.0 if resting else k1[3 + d]  # linear acceleration, world frame
-            acc[i, 3 + d] = 0.0 if resting else k1[15 + d]  # angular acceleration, body frame
-        for d in range(D):
-            state[i, d] = s[d]
+    state, omega_cmd, f_ext, tau_ext, wind, dt, n_steps, mass, J, Jinv, arms, axes, cT, cQs, mtau, wmax, eff,
+    dlin, dquad, g, acc, ground_z, contact, impact,
+):  # fmt: skip
+    N = state.shape[0]
+    for blk in nb.prange((N + BLOCK - 1) // BLOCK):  # a plain range when compiled without parallel=True
+        i0 = blk * BLOCK
+        _integrate_block(
+            i0, min(BLOCK, N - i0), state, omega_cmd, f_ext, tau_ext, wind, dt, n_steps, mass, J, Jinv, arms,
+            axes, cT, cQs, mtau, wmax, eff, dlin, dquad, g, acc, ground_z, contact, impact,
+        )  # fmt: skip
 
 
 def _compile(parallel: bool):
@@ -349,7 +379,7 @@ def _compile(parallel: bool):
 
 _integrate_serial = _compile(False)
 _integrate_parallel = _compile(True)
-# The threaded kernel (one vehicle per iteration, split statically over the cores) is used only when a
+# The threaded kernel (one block of vehicles per iteration, split statically over the cores) is used only when a
 # plant asks for it (``Multirotors.parallel``). On the shared 2-core machine the serial kernel was faster
 # at every swarm size: a static split waits for the slowest core, and the idle OpenMP workers spin
 # against the main thread's controllers (whole-swarm simulation of 1,000 UAVs, alternating runs: 0.49x and
