@@ -110,6 +110,7 @@ def _fly(ctrl, pos: np.ndarray, vel: np.ndarray, steps: int = 6) -> list[np.ndar
     out = []
     for k in range(steps):
         cmd = ctrl.safe_update(0.01 * k, _est(pos, vel), ref)
+        ctrl.applied(0.01 * k, np.column_stack([cmd.thrust, cmd.torque]))  # the wrench sent (an observer needs it)
         assert np.isfinite(cmd.thrust).all() and np.isfinite(cmd.torque).all()
         out.append(ctrl.telemetry["mpc_accel"].copy())
     return out

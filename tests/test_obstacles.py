@@ -111,6 +111,7 @@ def test_a_failed_solve_never_gives_a_nan_command():
     est = StateEstimate(np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]), np.eye(3)[None], np.zeros((1, 3)))
     for k in range(10):
         cmd = ctrl.safe_update(0.01 * k, est, Reference.hold(np.array([[2.0, 0.0, 1.0]])))
+        ctrl.applied(0.01 * k, np.column_stack([cmd.thrust, cmd.torque]))  # the wrench sent (the observer needs it)
         assert np.isfinite(cmd.thrust).all() and np.isfinite(cmd.torque).all()
     assert ctrl.failures == 5  # 50 Hz MPC inside the 100 Hz loop
     assert ctrl.stats()["failed_solves"] == 5 and ctrl.stats()["solves"] == 0

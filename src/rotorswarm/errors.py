@@ -24,3 +24,22 @@ class ConfigError(ValueError):
         self.source = source
         where = f"{source}: " if source else ""
         super().__init__(f"{where}{field}: {message}")
+
+
+class ControllerError(RuntimeError):
+    """A controller was used in a way that would fly it wrongly (not a bad value: a missing call).
+
+    Like :class:`ConfigError`, the message names the offending part of the interface
+    (``field``), e.g. ``"applied"`` for a wrench observer that was never told the applied wrench.
+
+    Parameters
+    ----------
+    field : str
+        The call or argument that is missing or wrong.
+    message : str
+        What is wrong, and how to fix it.
+    """
+
+    def __init__(self, field: str, message: str) -> None:
+        self.field = field
+        super().__init__(f"{field}: {message}")

@@ -5,6 +5,12 @@ and a body torque ``τ`` (N m); an :class:`~rotorswarm.vehicle.allocation.Alloca
 rotor speeds. Everything is batched over N vehicles: vectors are ``(N, 3)``, matrices ``(N, 3, 3)``.
 Controllers hold their own *model* of the vehicle (nominal mass and inertia), which may differ from
 the plant.
+
+Bringing a plant of one's own: :meth:`Reference.from_flat_outputs` builds a reference from a trajectory's
+flat outputs, :meth:`StateEstimate.from_state` an estimate from (position, velocity, quaternion, body
+rates), both validated; a controller with a wrench observer must be told the wrench actually applied at
+every step (:meth:`Controller.applied`, or ``safe_update(..., applied=wrench)``) and refuses, with a
+:class:`ControllerError`, to run a step without it.
 """
 
 from __future__ import annotations
@@ -15,8 +21,46 @@ from typing import ClassVar
 
 import numpy as np
 
-from rotorswarm.errors import ConfigError
+from rotorswarm.errors import ConfigError, ControllerError
 from rotorswarm.vehicle.airframe import Airframe
+
+QUATERNION_TOLERANCE = 1e-3
+"""How far ``‖q‖`` may be from 1 in :meth:`StateEstimate.from_state` (within it, q is normalised)."""
+
+
+def _rows(field_name: str, value: object, width: int, n: int | None = None) -> np.ndarray:
+    """``value`` as finite ``(N, width)`` rows: one row ``(width,)`` or a batch ``(N, width)``, else a named error."""
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(field_name, f"must be numbers, got {value!r}") from e
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != width:
+        raise ConfigError(field_name, f"must have shape ({width},) or (N, {width}), got {np.shape(value)}")
+    if n is not None and arr.shape[0] != n:
+        if arr.shape[0] != 1:
+            raise ConfigError(field_name, f"has {arr.shape[0]} rows, but position has {n}")
+        arr = np.repeat(arr, n, axis=0)
+    if not np.isfinite(arr).all():
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise ConfigError(field_name, f"must be finite, got {arr[tuple(bad)]} at {tuple(int(i) for i in bad)}")
+    return arr
+
+
+def _per_vehicle(field_name: str, value: object, n: int) -> np.ndarray:
+    """A scalar or ``(N,)`` value (a yaw and its rates) as finite ``(N,)``, else a named error."""
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(field_name, f"must be numbers, got {value!r}") from e
+    if arr.ndim == 0 or arr.shape == (1,):
+        arr = np.full(n, float(arr.reshape(-1)[0]))
+    if arr.shape != (n,):
+        raise ConfigError(field_name, f"must be a number or have shape ({n},), got {np.shape(value)}")
+    if not np.isfinite(arr).all():
+        raise ConfigError(field_name, f"must be finite, got {arr.tolist()}")
+    return arr
 
 
 @dataclass
@@ -48,6 +92,71 @@ class StateEstimate:
         """The number of vehicles N."""
         return self.position.shape[0]
 
+    @classmethod
+    def from_state(
+        cls,
+        position: np.ndarray,
+        velocity: np.ndarray,
+        quaternion: np.ndarray,
+        body_rates: np.ndarray,
+        acceleration: np.ndarray | None = None,
+        *,
+        quaternion_order: str,
+        tolerance: float = QUATERNION_TOLERANCE,
+    ) -> StateEstimate:
+        """An estimate from a plant's state, validated before any controller sees it.
+
+        One vehicle (``(3,)`` vectors and a ``(4,)`` quaternion) or a batch of N (``(N, 3)`` and ``(N, 4)``).
+
+        Parameters
+        ----------
+        position, velocity : array_like, shape (3,) or (N, 3)
+            Position (m) and velocity (m/s), world frame (z up).
+        quaternion : array_like, shape (4,) or (N, 4)
+            The attitude, body to world, as a unit quaternion in ``quaternion_order``.
+        body_rates : array_like, shape (3,) or (N, 3)
+            Angular velocity (rad/s), body frame.
+        acceleration : array_like, shape (3,) or (N, 3), optional
+            Acceleration (m/s²), world frame, gravity removed; None if the plant does not give it
+            (controllers then take the reference's).
+        quaternion_order : {"wxyz", "xyzw"}
+            Where the scalar part sits: first (``"wxyz"``, Hamilton, e.g. MuJoCo and Eigen's
+            constructor) or last (``"xyzw"``, e.g. ROS and SciPy). Required: the two are easily confused.
+        tolerance : float
+            How far ``‖q‖`` may be from 1 (the quaternion is then normalised).
+
+        Returns
+        -------
+        StateEstimate
+
+        Raises
+        ------
+        ConfigError
+            Naming the field: a wrong shape, a non-finite value, a quaternion that is not unit (beyond
+            ``tolerance``) or an unknown ``quaternion_order``.
+        """
+        if quaternion_order not in ("wxyz", "xyzw"):
+            raise ConfigError("quaternion_order", f"must be 'wxyz' or 'xyzw', got {quaternion_order!r}")
+        p = _rows("position", position, 3)
+        n = p.shape[0]
+        v = _rows("velocity", velocity, 3, n)
+        q = _rows("quaternion", quaternion, 4, n)
+        w = _rows("body_rates", body_rates, 3, n)
+        a = None if acceleration is None else _rows("acceleration", acceleration, 3, n)
+        norm = np.linalg.norm(q, axis=1)
+        off = np.abs(norm - 1.0)
+        if (off > tolerance).any():
+            i = int(np.argmax(off))
+            raise ConfigError(
+                "quaternion",
+                f"must be a unit quaternion (|‖q‖ − 1| ≤ {tolerance:g}), got ‖q‖ = {norm[i]:.6g} for vehicle {i}",
+            )
+        from scipy.spatial.transform import Rotation  # loaded on first use: keeps the package import cheap
+
+        xyzw = q if quaternion_order == "xyzw" else q[:, [1, 2, 3, 0]]
+        R = Rotation.from_quat(xyzw / norm[:, None]).as_matrix().reshape(n, 3, 3)
+        return cls(p, v, R, w, a)
+
 
 @dataclass
 class Reference:
@@ -69,6 +178,56 @@ class Reference:
     yaw: np.ndarray
     yaw_rate: np.ndarray
     yaw_acceleration: np.ndarray
+
+    @classmethod
+    def from_flat_outputs(
+        cls,
+        position: np.ndarray,
+        velocity: np.ndarray | None = None,
+        acceleration: np.ndarray | None = None,
+        jerk: np.ndarray | None = None,
+        snap: np.ndarray | None = None,
+        yaw: np.ndarray | float = 0.0,
+        yaw_rate: np.ndarray | float = 0.0,
+        yaw_acceleration: np.ndarray | float = 0.0,
+    ) -> Reference:
+        """A reference from a trajectory's flat outputs: position and its derivatives, yaw and its rates.
+
+        The flat outputs of a multirotor are its position and heading (Mellinger and Kumar 2011); a
+        controller needs them and their derivatives up to snap (thesis 2.2.3, 3.3). Missing derivatives
+        are zero. One vehicle (``(3,)`` vectors, scalar yaw) or a batch of N (``(N, 3)`` and ``(N,)``);
+        a single row or scalar is broadcast to the batch.
+
+        Parameters
+        ----------
+        position : array_like, shape (3,) or (N, 3)
+            Position (m), world frame (z up).
+        velocity, acceleration, jerk, snap : array_like, shape (3,) or (N, 3), optional
+            Its first four time derivatives (m/s, m/s², m/s³, m/s⁴); zero where not given.
+        yaw, yaw_rate, yaw_acceleration : float or array_like, shape (N,)
+            Heading (rad) and its first two time derivatives.
+
+        Returns
+        -------
+        Reference
+
+        Raises
+        ------
+        ConfigError
+            Naming the field with a wrong shape or a non-finite value.
+        """
+        p = _rows("position", position, 3)
+        n = p.shape[0]
+        zero = np.zeros((n, 3))
+        derivs = [
+            zero.copy() if value is None else _rows(name, value, 3, n)
+            for name, value in (("velocity", velocity), ("acceleration", acceleration), ("jerk", jerk), ("snap", snap))
+        ]
+        yaws = [
+            _per_vehicle(name, value, n)
+            for name, value in (("yaw", yaw), ("yaw_rate", yaw_rate), ("yaw_acceleration", yaw_acceleration))
+        ]
+        return cls(p, *derivs, *yaws)
 
     @staticmethod
     def hold(position: np.ndarray, yaw: np.ndarray | float = 0.0) -> Reference:
@@ -196,6 +355,15 @@ class Controller(ABC):
     per_vehicle_model : bool
         Whether the controller flies a per-vehicle :class:`VehicleModel` (a class variable; batched
         sweeps put trials with different nominal models in one simulation only for such controllers).
+
+    Notes
+    -----
+    A controller with a wrench observer (RobOR+, the robust MPC) learns the external wrench from the
+    momentum the *applied* wrench does not explain (3.37), so it must be told, after every step, the
+    thrust and torque of the rotor commands actually sent (:meth:`applied`). Such a controller says so
+    with :attr:`observes_wrench`, calls :meth:`expect_applied` at the start of its step, and refuses a
+    step whose predecessor's wrench was never given with a :class:`ControllerError` naming ``applied``:
+    flying on without it would be backstepping without an estimate, silently.
     """
 
     model: VehicleModel
@@ -203,30 +371,72 @@ class Controller(ABC):
     rate_hz: float = 100.0
     telemetry: dict[str, np.ndarray] = field(default_factory=dict, init=False)
     nonfinite_count: int = field(default=0, init=False)
+    _pending_step: float | None = field(default=None, init=False, repr=False)
 
     name: ClassVar[str] = "controller"
     per_vehicle_model: ClassVar[bool] = False
     """True if the controller accepts a :class:`VehicleModel` with one mass and inertia per vehicle."""
 
+    @property
+    def observes_wrench(self) -> bool:
+        """True if the controller needs :meth:`applied` after every step (it has a wrench observer)."""
+        return False
+
     def reset(self) -> None:
         """Forget internal state (integrators, filters)."""
         self.telemetry = {}
+        self._pending_step = None
 
     @abstractmethod
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
         """Compute the command for the estimate ``est`` and reference ``ref`` at time ``t``."""
 
-    def applied(self, t: float, wrench: np.ndarray) -> None:  # noqa: B027 (optional hook)
-        """Told the ``(N, 4)`` thrust and torque of the rotor commands actually sent (after saturation).
+    def applied(self, t: float, wrench: np.ndarray) -> None:
+        """Told the ``(N, 4)`` thrust and torque of the rotor commands actually sent at ``t`` (after saturation).
 
-        Controllers with an observer use it; the default does nothing.
+        Controllers with an observer (:attr:`observes_wrench`) need it after every step; others ignore it.
+        A subclass records the wrench in :meth:`_record_applied`.
         """
+        self._pending_step = None
+        if self.observes_wrench:
+            w = np.asarray(wrench, dtype=float)
+            if w.shape != (self.n, 4):
+                raise ConfigError("applied.wrench", f"must have shape ({self.n}, 4) (thrust, torque), got {w.shape}")
+            if not np.isfinite(w).all():
+                raise ConfigError("applied.wrench", "must be finite (the thrust and torque actually applied)")
+            self._record_applied(t, w)
 
-    def safe_update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
+    def _record_applied(self, t: float, wrench: np.ndarray) -> None:  # noqa: B027 (optional hook)
+        """Hook: keep the applied ``(N, 4)`` wrench of the step at ``t`` (for the observer)."""
+
+    def expect_applied(self, t: float, applied: np.ndarray | None = None) -> None:
+        """Start a step at ``t`` of a controller with a wrench observer.
+
+        ``applied``, if given, is the wrench applied since the previous step (as if :meth:`applied` had
+        been called with it). Then, if the previous step's wrench is still missing, raise a
+        :class:`ControllerError` naming ``applied``; otherwise mark this step as waiting for its own.
+        """
+        if applied is not None and self._pending_step is not None:
+            self.applied(self._pending_step, applied)
+        if self._pending_step is not None:
+            raise ControllerError(
+                "applied",
+                f"{type(self).__name__} has a wrench observer, but the wrench applied after its step at "
+                f"t = {self._pending_step:g} s was never given: call controller.applied(t, wrench) with the "
+                "(N, 4) thrust and torque actually sent after every update, or pass "
+                f"safe_update(..., applied=wrench) (this step is at t = {t:g} s)",
+            )
+        self._pending_step = t
+
+    def safe_update(self, t: float, est: StateEstimate, ref: Reference, applied: np.ndarray | None = None) -> Command:
         """:meth:`update`, but a non-finite output becomes a hover-thrust, zero-torque command.
 
-        A controller never emits a NaN; the number of replaced commands is counted.
+        A controller never emits a NaN; the number of replaced commands is counted. ``applied``, if
+        given, is the ``(N, 4)`` wrench actually applied since the previous step, given to :meth:`applied`
+        first (the one-call step for a plant of one's own); on the first step it is ignored.
         """
+        if applied is not None and self._pending_step is not None:
+            self.applied(self._pending_step, applied)
         cmd = self.update(t, est, ref)
         bad = ~(np.isfinite(cmd.thrust) & np.isfinite(cmd.torque).all(axis=1))
         if bad.any():

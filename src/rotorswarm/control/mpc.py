@@ -24,7 +24,8 @@ and is counted.
   W is the disturbance box (±3, ±3, ±4) N divided by the nominal mass, entering through B; for the
   inclusion test we use its bounding box in the state space (conservative, and full-dimensional).
 * **Robust MPC** (4.18)–(4.25): the nominal MPC with the wrench observer, ``F' = m ū[0] − b̂_F`` and
-  ``τ = … − b̂_τ``.
+  ``τ = … − b̂_τ``. Like RobOR+, it must be told the applied wrench after every step
+  (:meth:`~rotorswarm.control.base.Controller.applied`); a step without it raises.
 """
 
 from __future__ import annotations
@@ -262,7 +263,10 @@ class MPCPosition(Controller):
         self._nominal[i] = nominal @ A.T + np.outer(a_bar, B)
         return u
 
-    def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
+    def update(self, t: float, est: StateEstimate, ref: Reference, applied: np.ndarray | None = None) -> Command:
+        """The command at ``t``; ``applied``, in robust mode, is the wrench applied since the previous step."""
+        if self.observes_wrench:
+            self.expect_applied(t, applied)
         self._est = est
         bF = np.zeros((self.n, 3))
         bT = np.zeros((self.n, 3))
@@ -280,7 +284,12 @@ class MPCPosition(Controller):
         }
         return cmd
 
-    def applied(self, t: float, wrench: np.ndarray) -> None:
+    @property
+    def observes_wrench(self) -> bool:
+        """True in robust mode: the observer needs :meth:`applied` after every step."""
+        return getattr(self, "observer", None) is not None
+
+    def _record_applied(self, t: float, wrench: np.ndarray) -> None:
         if self.observer is not None and self._est is not None:
             self.observer.applied(t, self._est, wrench)
 

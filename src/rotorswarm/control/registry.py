@@ -10,11 +10,17 @@ and is then available to scenarios (``controller = "geotrack"``), ``rotorswarm f
 ``rotorswarm list``, the experiments and the conformance test (``tests/test_controller_conformance.py``).
 A controller from outside the package registers the same way; ``rotorswarm --plugin MODULE`` imports
 such a module before the command runs.
+
+The built-in controllers are known by name from the start (:data:`BUILTIN`) but their modules are
+imported only when a controller's class is first asked for (``CONTROLLERS[name]``,
+:func:`make_controller`): ``import rotorswarm.control`` and ``rotorswarm list`` load neither numba nor
+the QP and NLP solvers.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -33,18 +39,88 @@ class ControllerEntry:
     description: str
 
 
+@dataclass(frozen=True)
+class DeferredEntry:
+    """A built-in controller known by name before its module is imported: where its class is defined."""
+
+    name: str
+    module: str
+    qualname: str
+    description: str
+
+
+#: The built-in controllers, in registration order: name, module, class and description (the same
+#: description as the module's ``@register_controller``; ``tests/test_own_plant.py`` checks they agree).
+BUILTIN: tuple[DeferredEntry, ...] = (
+    DeferredEntry(
+        "geotrack",
+        "rotorswarm.control.geotrack",
+        "GeoTrack",
+        "geometric tracking on SE(3), thesis 2.2.3 (Lee et al. 2010)",
+    ),
+    DeferredEntry(
+        "pid", "rotorswarm.control.pid", "CascadedPID", "cascaded small-angle PID, thesis 2.2.2 (Michael et al. 2010)"
+    ),
+    DeferredEntry(
+        "backstepping",
+        "rotorswarm.control.robor",
+        "OutputRegulation",
+        "backstepping position + SO(3) output-regulation attitude, thesis 3.2, no estimate",
+    ),
+    DeferredEntry(
+        "robor",
+        "rotorswarm.control.robor",
+        "RobOR",
+        "RobOR: 3.2 plus the integral force-disturbance estimate, thesis 3.3",
+    ),
+    DeferredEntry(
+        "robor+",
+        "rotorswarm.control.robor",
+        "RobORPlus",
+        "RobOR+: 3.2 plus the 6D momentum-residual wrench observer in both loops, thesis 3.4",
+    ),
+    DeferredEntry(
+        "mpc",
+        "rotorswarm.control.mpc",
+        "NominalMPC",
+        "MPC position control at 50 Hz, N = 12, SO(3) attitude control, thesis 4.2-4.3",
+    ),
+    DeferredEntry(
+        "tube-mpc",
+        "rotorswarm.control.mpc",
+        "TubeMPC",
+        "tube MPC: LQR feedback, mRPI-tightened constraints, thesis 4.4",
+    ),
+    DeferredEntry(
+        "robust-mpc",
+        "rotorswarm.control.mpc",
+        "RobustMPC",
+        "MPC with the 6D wrench observer in both loops, thesis 4.5",
+    ),
+    DeferredEntry(
+        "obstacle-mpc",
+        "rotorswarm.control.obstacle_mpc",
+        "ObstacleMPC",
+        "robust MPC with obstacle avoidance (IPOPT or SQP/DAQP), thesis 4.6",
+    ),
+)
+
+
 class _Registry(Mapping[str, type]):
     """Name → controller class, read-only except through :func:`register_controller`.
 
     ``CONTROLLERS`` is the one instance: ``CONTROLLERS["geotrack"]`` is the class, ``list(CONTROLLERS)``
-    the names in registration order.
+    the names in registration order. A built-in controller's module is imported when its class is
+    first asked for.
     """
 
-    def __init__(self) -> None:
-        self._entries: dict[str, ControllerEntry] = {}
+    def __init__(self, deferred: tuple[DeferredEntry, ...] = ()) -> None:
+        self._entries: dict[str, ControllerEntry | DeferredEntry] = {d.name: d for d in deferred}
 
     def __getitem__(self, name: str) -> type:
-        return self._entries[name].cls
+        if name not in self._entries:
+            raise KeyError(name)
+        return self.entry(name).cls
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._entries)
@@ -53,17 +129,43 @@ class _Registry(Mapping[str, type]):
         return len(self._entries)
 
     def entry(self, name: str) -> ControllerEntry:
-        """The registered entry (name, class, description) of ``name``; unknown names are refused."""
+        """The registered entry (name, class, description) of ``name``; unknown names are refused.
+
+        A built-in controller's module is imported here, on first use.
+        """
         if name not in self._entries:
             raise ConfigError("controller", f"unknown controller {name!r}; available: {', '.join(sorted(self))}")
-        return self._entries[name]
+        found = self._entries[name]
+        if isinstance(found, DeferredEntry):
+            importlib.import_module(found.module)  # its @register_controller replaces the deferred entry
+            found = self._entries[name]
+            if isinstance(found, DeferredEntry):
+                raise ConfigError("controller", f"{found.module} did not register a controller named {name!r}")
+        return found
+
+    def description(self, name: str) -> str:
+        """The one-line description of ``name``, without importing its module."""
+        if name not in self._entries:
+            raise ConfigError("controller", f"unknown controller {name!r}; available: {', '.join(sorted(self))}")
+        return self._entries[name].description
 
     def add(self, entry: ControllerEntry) -> None:
-        """Register ``entry``; a name that is taken is refused (use :func:`register_controller`)."""
-        if entry.name in self._entries:
+        """Register ``entry``; a name that is taken is refused (use :func:`register_controller`).
+
+        The class a built-in name was deferred to takes its place (same module and class name).
+        """
+        old = self._entries.get(entry.name)
+        if isinstance(old, DeferredEntry):
+            if (old.module, old.qualname) == (entry.cls.__module__, entry.cls.__qualname__):
+                self._entries[entry.name] = entry
+                return
+            raise ConfigError(
+                "controller", f"a controller named {entry.name!r} is built in already ({old.module}.{old.qualname})"
+            )
+        if old is not None:
             raise ConfigError(
                 "controller",
-                f"a controller named {entry.name!r} is registered already ({self._entries[entry.name].cls.__qualname__})",
+                f"a controller named {entry.name!r} is registered already ({old.cls.__qualname__})",
             )
         self._entries[entry.name] = entry
 
@@ -72,7 +174,7 @@ class _Registry(Mapping[str, type]):
         self._entries.pop(name, None)
 
 
-CONTROLLERS = _Registry()
+CONTROLLERS = _Registry(BUILTIN)
 
 
 def register_controller(name: str, description: str) -> Callable[[C], C]:
@@ -109,7 +211,7 @@ def register_controller(name: str, description: str) -> Callable[[C], C]:
 
 def controller_descriptions() -> dict[str, str]:
     """Name → description of every registered controller, in registration order."""
-    return {name: CONTROLLERS.entry(name).description for name in CONTROLLERS}
+    return {name: CONTROLLERS.description(name) for name in CONTROLLERS}
 
 
 def controller_parameters(name: str) -> set[str]:

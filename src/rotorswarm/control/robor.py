@@ -186,8 +186,11 @@ class OutputRegulation(Controller):
     def estimate_disturbance(self, t: float, est: StateEstimate, ref: Reference) -> None:
         """Hook for RobOR and RobOR+: update ``_b``, ``_db`` (force) and ``_btau`` (torque)."""
 
-    def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
+    def update(self, t: float, est: StateEstimate, ref: Reference, applied: np.ndarray | None = None) -> Command:
+        """The command at ``t``; ``applied``, for RobOR+, is the wrench applied since the previous step."""
         m, g, J = self.model.mass_column, self.model.gravity, self.model.inertia
+        if self.observes_wrench:
+            self.expect_applied(t, applied)
         self.estimate_disturbance(t, est, ref)
         F = thrust_vector(m, g, self._K0, self._K, est, ref, self._b)
         # Keep F' pointing up (a thrust can only push along +z_B).
@@ -239,7 +242,12 @@ class RobOR(OutputRegulation):
 @register_controller("robor+", "RobOR+: 3.2 plus the 6D momentum-residual wrench observer in both loops, thesis 3.4")
 @dataclass
 class RobORPlus(OutputRegulation):
-    """RobOR+: the 6D momentum-residual wrench observer compensating both loops, (3.41)–(3.42)."""
+    """RobOR+: the 6D momentum-residual wrench observer compensating both loops, (3.41)–(3.42).
+
+    The observer needs the wrench actually applied after every step (:meth:`applied`, or
+    ``safe_update(..., applied=wrench)``); a step without the previous one's raises
+    :class:`~rotorswarm.control.base.ControllerError`.
+    """
 
     k_force: np.ndarray | float = 5.0  # 1/s: 0.2 s time constant; larger gains pass more sensor noise
     k_torque: np.ndarray | float = 10.0
@@ -259,6 +267,10 @@ class RobORPlus(OutputRegulation):
         self._b, self._btau = f, tau
         self._db = np.zeros_like(f)  # ḃ_F taken as zero: the disturbance is assumed slowly varying
 
-    def applied(self, t: float, wrench: np.ndarray) -> None:
+    @property
+    def observes_wrench(self) -> bool:
+        return True
+
+    def _record_applied(self, t: float, wrench: np.ndarray) -> None:
         if self._est is not None:
             self.observer.applied(t, self._est, wrench)

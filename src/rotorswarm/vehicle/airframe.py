@@ -1,19 +1,23 @@
 """Airframes: mass, inertia, rotor geometry, propellers and motors (thesis 2.1.2, Tables 2.1–2.3).
 
-Airframes live in TOML files (``vehicle/airframes/*.toml``) that a user can copy and edit. They are
-validated on load: every error names the field and the file.
+Airframes live in TOML files (``vehicle/airframes/*.toml``) that a user can copy and edit, or are built
+in code from rotor positions, spins and coefficients (:meth:`Airframe.from_rotors`). Either way they are
+validated on construction (``Airframe.__post_init__``), with the same errors: every error names the
+field (as spelled in the TOML file) and, when loaded, the file.
 """
 
 from __future__ import annotations
 
+import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from rotorswarm.config import Table, load_toml, toml_file
+from rotorswarm.errors import ConfigError
 from rotorswarm.schema import AIRFRAME, check_tree
 
 
@@ -43,11 +47,18 @@ class Rotor:
 
 @dataclass(frozen=True)
 class Motor:
-    """Motor speed limits (rad/s) and first-order lag time constant (s)."""
+    """Motor speed limits (rad/s) and first-order lag time constant (s).
+
+    :data:`UNLIMITED_MOTOR` (no limits, no lag) is the default of an airframe built for allocation only.
+    """
 
     omega_min: float
     omega_max: float
     time_constant: float
+
+
+UNLIMITED_MOTOR = Motor(omega_min=0.0, omega_max=math.inf, time_constant=0.0)
+"""No speed limit and no lag: enough for allocation, not for rotorswarm's own plant (which needs a lag)."""
 
 
 @dataclass(frozen=True)
@@ -66,12 +77,13 @@ class Airframe:
         Inertia about the centre of mass (kg m²), body frame.
     rotors : tuple of Rotor
         The rotors (at least 4): position, spin and propeller coefficients.
-    motor : Motor
-        Motor speed limits and time constant.
-    drag_linear : ndarray, shape (3,)
-        Linear drag coefficients (N s/m), body axes.
-    drag_quadratic : float
-        Quadratic drag coefficient (N s²/m²).
+    motor : Motor, optional
+        Motor speed limits and time constant; :data:`UNLIMITED_MOTOR` if not given (enough for
+        allocation and control; rotorswarm's simulator needs a real motor).
+    drag_linear : ndarray, shape (3,), optional
+        Linear drag coefficients (N s/m), body axes; zero if not given.
+    drag_quadratic : float, optional
+        Quadratic drag coefficient (N s²/m²); zero if not given.
     propeller : str
         The propeller's name.
     description : str
@@ -82,11 +94,139 @@ class Airframe:
     mass: float
     inertia: np.ndarray
     rotors: tuple[Rotor, ...]
-    motor: Motor
-    drag_linear: np.ndarray
-    drag_quadratic: float
+    motor: Motor = UNLIMITED_MOTOR
+    drag_linear: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    drag_quadratic: float = 0.0
     propeller: str = ""
     description: str = ""
+
+    def __post_init__(self) -> None:
+        """Validate on construction, with the TOML loader's field names: mass, inertia, rotors, coefficients.
+
+        Raises
+        ------
+        ConfigError
+            ``mass_kg`` not finite and positive, ``inertia_kg_m2`` not a symmetric positive definite
+            ``(3, 3)`` (or 3 diagonal values), ``rotors`` fewer than 4 or unable to produce independent
+            thrust, roll, pitch and yaw (the allocation matrix's rank, e.g. collinear rotors),
+            ``rotors[i].c_T`` / ``c_Q`` / ``spin`` / position not finite or out of range, ``motor.*``
+            or ``drag.*`` not finite.
+        """
+        try:
+            mass = float(self.mass)
+        except (TypeError, ValueError):
+            raise ConfigError("mass_kg", f"must be a number (kg), got {self.mass!r}") from None
+        if isinstance(self.mass, bool) or not (math.isfinite(mass) and mass > 0):
+            raise ConfigError("mass_kg", f"must be > 0 kg, got {mass:g}")
+        object.__setattr__(self, "mass", mass)
+        object.__setattr__(self, "inertia", _checked_inertia(self.inertia))
+        object.__setattr__(self, "rotors", tuple(self.rotors))
+        for i, r in enumerate(self.rotors):
+            _check_rotor(i, r)
+        if len(self.rotors) < 4:
+            raise ConfigError("rotors", f"a multirotor needs at least 4 rotors, got {len(self.rotors)}")
+        _check_motor(self.motor)
+        drag = np.array(self.drag_linear, dtype=float)
+        if drag.shape != (3,) or not np.isfinite(drag).all() or (drag < 0).any():
+            raise ConfigError("drag.linear_N_s_per_m", f"must be 3 finite values >= 0, got {self.drag_linear!r}")
+        object.__setattr__(self, "drag_linear", drag)
+        if not (math.isfinite(self.drag_quadratic) and self.drag_quadratic >= 0):
+            raise ConfigError("drag.quadratic_N_s2_per_m2", f"must be finite and >= 0, got {self.drag_quadratic!r}")
+        from rotorswarm.vehicle.allocation import allocation_matrix
+
+        if np.linalg.matrix_rank(allocation_matrix(self)) < 4:
+            raise ConfigError("rotors", "rotor layout cannot produce independent thrust, roll, pitch and yaw")
+
+    @classmethod
+    def from_rotors(
+        cls,
+        name: str,
+        mass: float,
+        inertia: np.ndarray,
+        positions: np.ndarray,
+        spins: np.ndarray,
+        c_T: float | np.ndarray,
+        c_Q: float | np.ndarray,
+        motor: Motor | None = None,
+        drag_linear: np.ndarray | None = None,
+        drag_quadratic: float = 0.0,
+        description: str = "",
+    ) -> Airframe:
+        """An airframe from rotor hub positions, spin directions and propeller coefficients (no TOML).
+
+        Validated like a loaded one (:meth:`__post_init__`): the same :class:`~rotorswarm.errors.ConfigError`
+        for a non-positive mass, a non-positive-definite inertia, collinear rotors or a NaN coefficient.
+
+        Parameters
+        ----------
+        name : str
+            The airframe's name.
+        mass : float
+            Mass (kg).
+        inertia : array_like, shape (3,) or (3, 3)
+            Inertia about the centre of mass (kg m²), body frame: 3 diagonal values or the matrix.
+        positions : array_like, shape (M, 3)
+            Rotor hub positions (m), body frame (x forward, z up), from the centre of mass.
+        spins : array_like, shape (M,)
+            +1 or −1: the sign of each rotor's reaction torque about body z (``spin c_Q ω²``, (2.7)).
+        c_T, c_Q : float or array_like, shape (M,)
+            Thrust (N s²) and drag-torque (N m s²) coefficients, ``F = c_T ω²``, ``τ = c_Q ω²``.
+        motor : Motor, optional
+            Speed limits and lag; unlimited (:data:`UNLIMITED_MOTOR`) if not given.
+        drag_linear : array_like, shape (3,), optional
+            Linear drag (N s/m), body axes; zero if not given.
+        drag_quadratic : float
+            Quadratic drag (N s²/m²).
+        description : str
+            One line for listings.
+
+        Returns
+        -------
+        Airframe
+        """
+        try:
+            pos = np.array(positions, dtype=float)
+        except (TypeError, ValueError) as e:
+            raise ConfigError("rotors", f"positions must be numbers, got {positions!r}") from e
+        if pos.ndim != 2 or pos.shape[1] != 3:
+            raise ConfigError("rotors", f"positions must have shape (M, 3), got {pos.shape}")
+        m = pos.shape[0]
+        per_rotor = {}
+        for key, value in (("spin", spins), ("c_T", c_T), ("c_Q", c_Q)):
+            arr = np.array(value, dtype=float)
+            if arr.ndim == 0:
+                arr = np.full(m, float(arr))
+            if arr.shape != (m,):
+                raise ConfigError(f"rotors.{key}", f"must be one value or {m} (one per rotor), got shape {arr.shape}")
+            per_rotor[key] = arr
+        rotors = []
+        for i in range(m):
+            x, y, z = pos[i]
+            if not np.isfinite(pos[i]).all():
+                raise ConfigError(f"rotors[{i}].position", f"must be finite, got {pos[i].tolist()}")
+            spin = per_rotor["spin"][i]
+            if spin not in (1.0, -1.0):
+                raise ConfigError(f"rotors[{i}].spin", f"must be +1 or -1, got {spin:g}")
+            rotors.append(
+                Rotor(
+                    angle_deg=math.degrees(math.atan2(y, x)),
+                    arm_m=math.hypot(x, y),
+                    spin=int(spin),
+                    c_T=float(per_rotor["c_T"][i]),
+                    c_Q=float(per_rotor["c_Q"][i]),
+                    height_m=float(z),
+                )
+            )
+        return cls(
+            name=name,
+            mass=mass,
+            inertia=inertia,
+            rotors=tuple(rotors),
+            motor=UNLIMITED_MOTOR if motor is None else motor,
+            drag_linear=np.zeros(3) if drag_linear is None else drag_linear,
+            drag_quadratic=drag_quadratic,
+            description=description,
+        )
 
     @property
     def n_rotors(self) -> int:
@@ -128,6 +268,53 @@ class Airframe:
     def with_inertia(self, inertia: np.ndarray) -> Airframe:
         """A copy with another inertia (for controller-model mismatch)."""
         return _replace(self, inertia=np.asarray(inertia, dtype=float))
+
+
+def _checked_inertia(value: object) -> np.ndarray:
+    """``value`` as a symmetric positive definite ``(3, 3)`` inertia (3 values are its diagonal), else ``inertia_kg_m2``."""
+    try:
+        J = np.array(value, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise ConfigError("inertia_kg_m2", f"must be 3 diagonal values or a 3x3 matrix, got {value!r}") from e
+    if J.shape == (3,):
+        J = np.diag(J)
+    if J.shape != (3, 3):
+        raise ConfigError("inertia_kg_m2", f"must be 3 diagonal values or a 3x3 matrix, got shape {J.shape}")
+    if not np.isfinite(J).all():
+        raise ConfigError("inertia_kg_m2", f"must be finite, got {J.tolist()}")
+    if not np.allclose(J, J.T, atol=1e-12):
+        raise ConfigError("inertia_kg_m2", "must be symmetric")
+    eig = np.linalg.eigvalsh(J)
+    if eig.min() <= 0:
+        raise ConfigError("inertia_kg_m2", f"must be positive definite (eigenvalues {np.round(eig, 6).tolist()})")
+    return J
+
+
+def _check_rotor(i: int, r: Rotor) -> None:
+    """Rotor ``i``'s coefficients finite and positive, its spin ±1 and its position finite (``rotors[i].*``)."""
+    for key in ("c_T", "c_Q"):
+        value = getattr(r, key)
+        if not math.isfinite(value):
+            raise ConfigError(f"rotors[{i}].{key}", f"must be finite, got {value}")
+        if value <= 0:
+            raise ConfigError(f"rotors[{i}].{key}", f"must be > 0, got {value:g}")
+    for key in ("angle_deg", "arm_m", "height_m"):
+        if not math.isfinite(getattr(r, key)):
+            raise ConfigError(f"rotors[{i}].{key}", f"must be finite, got {getattr(r, key)}")
+    if r.arm_m < 0:
+        raise ConfigError(f"rotors[{i}].arm_m", f"must be >= 0, got {r.arm_m:g}")
+    if r.spin not in (1, -1) or isinstance(r.spin, bool):
+        raise ConfigError(f"rotors[{i}].spin", f"must be +1 or -1, got {r.spin!r}")
+
+
+def _check_motor(motor: Motor) -> None:
+    """Speed limits ``0 <= omega_min < omega_max`` and a lag ``>= 0`` (``motor.*``)."""
+    if not (math.isfinite(motor.omega_min) and motor.omega_min >= 0):
+        raise ConfigError("motor.omega_min_rad_s", f"must be finite and >= 0, got {motor.omega_min!r}")
+    if math.isnan(motor.omega_max) or motor.omega_max <= motor.omega_min:
+        raise ConfigError("motor.omega_min_rad_s", f"must be below omega_max_rad_s ({motor.omega_max:g})")
+    if not (math.isfinite(motor.time_constant) and motor.time_constant >= 0):
+        raise ConfigError("motor.time_constant_s", f"must be finite and >= 0, got {motor.time_constant!r}")
 
 
 def _replace(af: Airframe, **changes: object) -> Airframe:
@@ -211,21 +398,22 @@ def airframe_from_table(data: dict, source: str | None = None) -> Airframe:
         )
     if len(rotors) < 4:
         raise t.error("rotors", f"a multirotor needs at least 4 rotors, got {len(rotors)}")
-    af = Airframe(
-        name=name,
-        mass=mass,
-        inertia=J,
-        rotors=tuple(rotors),
-        motor=motor,
-        drag_linear=drag_lin,
-        drag_quadratic=drag_quad,
-        propeller=prop.string("name", ""),
-        description=t.string("description", ""),
-    )
-    from rotorswarm.vehicle.allocation import allocation_matrix
-
-    if np.linalg.matrix_rank(allocation_matrix(af)) < 4:
-        raise t.error("rotors", "rotor layout cannot produce independent thrust, roll, pitch and yaw")
+    try:  # the dataclass validates the rest (the allocation's rank among it), with the same field names
+        af = Airframe(
+            name=name,
+            mass=mass,
+            inertia=J,
+            rotors=tuple(rotors),
+            motor=motor,
+            drag_linear=drag_lin,
+            drag_quadratic=drag_quad,
+            propeller=prop.string("name", ""),
+            description=t.string("description", ""),
+        )
+    except ConfigError as e:
+        if e.source is not None:
+            raise
+        raise ConfigError(e.field, str(e).removeprefix(f"{e.field}: "), source) from None
     if af.max_thrust() <= af.mass * 9.81:
         raise mot.error(
             "omega_max_rad_s",
