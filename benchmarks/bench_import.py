@@ -56,11 +56,12 @@ def committed_src(tmp: Path) -> Path:
     return tmp / "src"
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    """Run the benchmark (``argv``: its options; none under ``run_all``)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5, help="fresh interpreters per measurement (default 5)")
     ap.add_argument("--before", action="store_true", help="also measure the committed tree (git archive HEAD)")
-    args = ap.parse_args()
+    args = ap.parse_args([] if argv is None else argv)
     result = {"repeat": args.repeat}
     if args.before:
         with tempfile.TemporaryDirectory() as tmp:
@@ -81,4 +82,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])

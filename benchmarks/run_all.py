@@ -20,6 +20,8 @@ BENCHES = [
     "bench_envs",
     "bench_sweep",
     "bench_bridges",
+    "bench_swarm_tls",
+    "bench_import",
 ]
 
 if __name__ == "__main__":
