@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -17,7 +18,7 @@ from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.failsafe import LANDING_TIME_S, Action, Failsafe
 from rotorswarm.swarm.launch import number_along_shape
 from rotorswarm.swarm.messages import Kind, Message, Mode, sensor_body, state_body
-from rotorswarm.swarm.node import STALE_COMMAND, OnboardNode
+from rotorswarm.swarm.node import OLD_COMMAND, STALE_COMMAND, UNSTAMPED_COMMAND, OnboardNode
 from rotorswarm.swarm.operator import OperatorCommand, shape_command
 from rotorswarm.swarm.ring import RingRecord, live_states, ring_neighbours, state_mode, wanted
 
@@ -93,21 +94,29 @@ def test_a_stale_command_sequence_is_counted_with_the_reason(node):
 
 
 def test_the_agent_reports_a_refused_stale_command(cfg):
+    import zenoh
+
     events = []
     agent = Agent.__new__(Agent)  # its command handler only, without a network
     agent.cfg, agent.node = cfg, OnboardNode(cfg, 0)
     agent.status = SimpleNamespace(event=lambda event, reason, **kw: events.append((event, reason)))
+    agent._refusal_window = [0.0, 0]
 
     def send(cmd: dict) -> None:
-        agent._on_command(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: json.dumps(cmd).encode())))
+        agent._on_command(SimpleNamespace(payload=zenoh.ZBytes(json.dumps(cmd).encode())))
 
-    send(shape_command(10, CIRCLE, 1.0))
-    send(shape_command(9, CIRCLE, 1.0))
+    now = time.time()
+    send(shape_command(10, CIRCLE, 1.0, stamp=now))
+    send(shape_command(9, CIRCLE, 1.0, stamp=now))
+    send(shape_command(11, CIRCLE, 1.0))  # no time stamp
+    send(shape_command(12, CIRCLE, 1.0, stamp=now - 60.0))  # recorded a minute ago, replayed
     assert events == [
         ("accepted", "command 10 (shape)"),
         ("refused", "command seq 9 is not above the last accepted 10"),
+        ("refused", "command seq 11 carries no time stamp"),
+        ("refused", "command seq 12 was sent 60.0 s ago (at most 10 s)"),
     ]
-    assert agent.node.commands.rejected == {STALE_COMMAND: 1}
+    assert agent.node.commands.rejected == {STALE_COMMAND: 1, UNSTAMPED_COMMAND: 1, OLD_COMMAND: 1}
 
 
 def test_ring_healing_skips_a_dead_agent_within_reach():

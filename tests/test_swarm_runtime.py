@@ -16,7 +16,7 @@ from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.launch import SwarmProcesses, free_base_port, number_along_shape
 from rotorswarm.swarm.messages import SCHEMA_VERSION, Kind, encode
 from rotorswarm.swarm.node import case_of
-from rotorswarm.swarm.operator import Operator, shape_command
+from rotorswarm.swarm.operator import Operator, next_command_seq, shape_command
 from rotorswarm.swarm.transport import key
 from rotorswarm.swarm.world import swarm_metrics
 
@@ -81,6 +81,38 @@ def _world_log(sw: SwarmProcesses) -> dict[str, np.ndarray]:
     n = sw.cfg.n
     pos = np.stack([np.column_stack([data[f"position_{a}_{i}"].to_numpy() for a in "xyz"]) for i in range(n)], axis=1)
     return {"t": data["t"].to_numpy(), "position": pos}
+
+
+def test_a_secure_swarm_flies_over_mutual_tls_with_access_control(swarm_factory, tmp_path):
+    """Security on (swarm/security.py): the world, 3 agents and the operator talk only over mutual-TLS links
+    with Zenoh's access control; the formation forms in lock-step as without it, and the operator's
+    command (put on its own key with its own certificate) reaches every agent."""
+    from rotorswarm.swarm.security import make_swarm_keys
+
+    keys = tmp_path / "keys"
+    cfg = _config(3, lockstep=True, duration=8.0, security=True, keys=str(keys))
+    make_swarm_keys(cfg, keys)
+    assert cfg.endpoint("world").startswith("tls/")
+    sw = swarm_factory(cfg)
+    for i in range(cfg.n):
+        sw.start_agent(i)
+    for i in range(cfg.n):
+        _wait_logged(sw, f"agent-{i}", f"agent {i} up")
+    sw._spawn("world", ["world"])
+    _wait_started(sw)
+    op = Operator(cfg)
+    try:
+        accepted = lambda o: sum(e.get("event") == "accepted" for e in o.events) >= cfg.n  # noqa: E731
+        for _ in range(10):  # the operator's links may come up a little after it starts: resend
+            op.send(shape_command(next_command_seq(), CIRCLE, 1.0))
+            if op.wait_for(accepted, 3.0):
+                break
+        assert accepted(op), op.events
+    finally:
+        op.close()
+    res, world = _finish(sw, 180)
+    assert world["shape_error_m"] < 0.05 and world["balance_error"] < 0.03, world
+    assert all(res[f"agent-{i}"]["reason"] == "the world ended the run" for i in range(cfg.n))
 
 
 def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
@@ -176,7 +208,7 @@ def test_a_killed_agent_is_skipped_and_a_restarted_one_rejoins(swarm_factory):
 
 def test_the_formation_converges_with_20_percent_loss_and_50_to_150_ms_delay(swarm_factory):
     """...and the operator switches it to a triangle in flight."""
-    cfg = _config(duration=26.0, loss=0.2, delay=(0.05, 0.15), control_hz=RT_HZ)
+    cfg = _config(duration=32.0, loss=0.2, delay=(0.05, 0.15), control_hz=RT_HZ)  # ~20 s for the triangle
     sw = swarm_factory(cfg)
     sw.start()
     _wait_started(sw)

@@ -15,7 +15,7 @@ from rich.markup import escape
 from rotorswarm.cli.fly import cmd_demo, cmd_fly, cmd_list
 from rotorswarm.cli.render import console
 from rotorswarm.cli.reproduce import cmd_reproduce
-from rotorswarm.cli.swarm import add_shape_args, cmd_agent, cmd_operator, cmd_swarm, cmd_world
+from rotorswarm.cli.swarm import add_security_args, add_shape_args, cmd_agent, cmd_operator, cmd_swarm, cmd_world
 from rotorswarm.cli.sweep import add_sweep_parser
 from rotorswarm.cli.ui import cmd_ui
 from rotorswarm.errors import ConfigError
@@ -105,14 +105,16 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
     sw = sub.add_parser(
         "swarm",
-        help="start (up) or stop (down) a world and N agent processes over Zenoh",
+        help="start (up) or stop (down) a world and N agent processes over Zenoh; make its keys (keys)",
         description="swarm up: write the swarm's config, start the world and one process per agent, fly, "
-        "print a summary; Ctrl-C stops every process. swarm down: stop the processes of a run.",
+        "print a summary; Ctrl-C stops every process. swarm down: stop the processes of a run. "
+        "swarm keys: make a swarm CA and one certificate per process (docs/swarm-security.md).",
     )
-    sw.add_argument("action", choices=["up", "down"])
+    sw.add_argument("action", choices=["up", "down", "keys"])
     sw.add_argument("--run", default="runs/swarm", metavar="DIR", help="run folder: config, logs, results")
     sw.add_argument("--agents", type=int, default=6, help="number of UAVs (default 6)")
     add_shape_args(sw)
+    add_security_args(sw)
     sw.add_argument("--duration", type=float, default=30.0, help="flight time (s)")
     sw.add_argument("--lockstep", action="store_true", help="world waits for every agent each step (repeatable)")
     sw.add_argument("--loss", type=float, default=0.0, help="injected loss between agents (0..1)")

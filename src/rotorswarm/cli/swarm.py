@@ -1,4 +1,4 @@
-"""``rotorswarm swarm up|down``, ``world``, ``agent`` and ``operator``: the swarm runtime (:mod:`rotorswarm.swarm`)."""
+"""``rotorswarm swarm up|down|keys``, ``world``, ``agent`` and ``operator``: the swarm runtime (:mod:`rotorswarm.swarm`)."""
 
 from __future__ import annotations
 
@@ -49,6 +49,14 @@ def cmd_agent(args: argparse.Namespace) -> int:
     return run_agent(_config(args.config), args.id, args.run)
 
 
+def add_security_args(p: argparse.ArgumentParser) -> None:
+    """The options of ``swarm keys`` and ``swarm up --security`` (:mod:`rotorswarm.swarm.security`)."""
+    p.add_argument("--security", action="store_true", help="up: mutual-TLS links and Zenoh access control")
+    p.add_argument("--config", metavar="CFG", help="keys: the swarm's config.json")
+    p.add_argument("--out", metavar="DIR", help="keys: the key folder (default: the config's keys, or keys/ beside it)")
+    p.add_argument("--days", type=int, default=365, help="keys: days the certificates are valid (default 365)")
+
+
 def cmd_swarm(args: argparse.Namespace) -> int:
     from rotorswarm.swarm.launch import swarm_down
 
@@ -56,7 +64,30 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         pids = swarm_down(args.run)
         console.print(f"stopped {len(pids)} processes of {args.run}")
         return 0
+    if args.action == "keys":
+        return _swarm_keys(args)
     return _swarm_up(args)
+
+
+def _swarm_keys(args: argparse.Namespace) -> int:
+    """``swarm keys --config CFG [--out DIR]``: a CA and one certificate and key per process of the swarm."""
+    from rotorswarm.errors import ConfigError
+    from rotorswarm.swarm.security import config_hosts, make_swarm_keys
+
+    if not getattr(args, "config", None):
+        raise ConfigError("config", "swarm keys needs --config CFG (the swarm's config.json)")
+    cfg = _config(args.config)
+    out = Path(args.out) if getattr(args, "out", None) else Path(cfg.keys or Path(args.config).parent / "keys")
+    files = make_swarm_keys(cfg, out, days=getattr(args, "days", 365))
+    rows = [(name, str(path), str(path.with_suffix(".key"))) for name, path in files.items()]
+    console.print(table(f"swarm {cfg.name}: keys in {out}", ("process", "certificate", "private key (0600)"), rows))
+    hint = "" if cfg.security else f' Set "security": true and "keys": "{out}" in the config to use them.'
+    console.print(
+        f"hosts in the certificates: {', '.join(config_hosts(cfg))}. Each machine needs ca.pem and its own "
+        f"<process>.pem and .key; ca.key stays here (docs/swarm-security.md).{hint}",
+        markup=False,
+    )
+    return 0
 
 
 def _swarm_up(args: argparse.Namespace) -> int:
@@ -69,6 +100,8 @@ def _swarm_up(args: argparse.Namespace) -> int:
     spec = shape_spec(args)
     start = grid_start(args.agents, args.altitude, seed=args.seed)
     base = args.base_port or free_base_port(args.agents)
+    run = Path(args.run)
+    security = bool(getattr(args, "security", False))
     cfg = SwarmConfig(
         n=args.agents,
         shape=spec,
@@ -82,12 +115,18 @@ def _swarm_up(args: argparse.Namespace) -> int:
         delay=tuple(args.delay),
         seed=args.seed,
         airframe=args.airframe,
+        security=security,
+        keys=str((run / "keys").resolve()) if security else "",
     )
-    run = Path(args.run)
+    if security:  # a fresh CA and certificates for this run (swarm/security.py)
+        from rotorswarm.swarm.security import make_swarm_keys
+
+        make_swarm_keys(cfg, cfg.keys)
     swarm = SwarmProcesses(cfg, run)
     swarm.start()
     console.print(
-        f"swarm [bold]{cfg.name}[/bold]: world + {cfg.n} agents on {cfg.host} ports {base}–{base + cfg.n}; "
+        f"swarm [bold]{cfg.name}[/bold]: world + {cfg.n} agents on {cfg.host} ports {base}–{base + cfg.n}"
+        f"{' (mutual TLS, access control; keys in ' + escape(cfg.keys) + ')' if cfg.security else ''}; "
         f"logs in {run / 'logs'}; stop with Ctrl-C or `rotorswarm swarm down --run {run}`"
     )
     t0 = time.monotonic()

@@ -19,9 +19,12 @@ Faults handled on board:
 * a neighbour's data missing or stale, with no live replacement → the law's velocity is zero: hold;
 * own sensor data stop for ``sensor_timeout`` → HOLDING (open-loop hover) for ``hold_time``, then
   LANDING (thrust below hover, motors off after 2 s) and the process ends;
-* bad messages (schema version, truncation, checksum, unknown or unlinked sender, a second process with
-  this agent's id) are dropped and logged with the reason; refused operator commands (malformed, or with
-  a sequence number not above the last accepted one) are counted and reported with the reason.
+* bad messages (oversized — refused from their length —, schema version, truncation, checksum,
+  non-finite numbers, an unknown mode, a replayed or far-future sequence number, unknown or unlinked
+  sender, a second process with this agent's id, a CONTROL stop not from the world's process) are dropped,
+  logged once and counted per reason; refused operator commands (oversized, malformed, unstamped or too
+  old, or a sequence number outside the operator's window: :class:`~.node.CommandGate`) are counted and
+  reported with the reason. No message can raise in a Zenoh callback (:func:`~.transport.guarded`).
 """
 
 from __future__ import annotations
@@ -38,15 +41,32 @@ import numpy as np
 from rotorswarm.errors import ConfigError
 from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.failsafe import Action, Failsafe
-from rotorswarm.swarm.messages import Kind, Message, MessageError, Mode, decode, encode, state_body
+from rotorswarm.swarm.messages import (
+    CONTROL_START,
+    CONTROL_STOP,
+    MAX_MESSAGE_BYTES,
+    Kind,
+    Message,
+    MessageError,
+    Mode,
+    ReplayWindow,
+    decode,
+    encode,
+    state_body,
+)
 from rotorswarm.swarm.node import OnboardNode
-from rotorswarm.swarm.operator import parse_command
+from rotorswarm.swarm.operator import MAX_COMMAND_BYTES, parse_command
 from rotorswarm.swarm.process import Status, quiet_gc
-from rotorswarm.swarm.transport import Inbox, key, open_session
+from rotorswarm.swarm.security import session_security
+from rotorswarm.swarm.transport import Inbox, count, guarded, key, open_session, payload_bytes
 
 # The stamp of the "I am here" states before the start: before any instant of the world's clock, so that
 # in lock-step a neighbour's hello is never taken for its state of the first instant.
 HELLO_STAMP = -1.0
+# A new process of a neighbour (a new nonce) whose states are this much older than the last ones heard from
+# its id is a replay, not a restart (a restarted agent's states carry the world's current time).
+RESTART_REGRESS_S = 1.0
+REFUSALS_PER_S = 20  # refused commands reported on the status channel per second, at most (all are counted)
 
 
 class Agent:
@@ -62,6 +82,7 @@ class Agent:
         self.reason = ""  # why the run ended
         self.seq = 0
         self.last_sensor_seq = -1
+        self._taken: Message | None = None  # the sensor sample last taken
         self.last_t = 0.0
         self.stop = threading.Event()
         # Written by Zenoh's callbacks:
@@ -69,6 +90,8 @@ class Agent:
         self.world_nonce: int | None = None
         self.peer_nonce: dict[int, int] = {}
         self.suspect: set[int] = set()  # lock-step: neighbours that did not answer in time
+        self.control_rejected: dict[str, int] = {}  # CONTROL and operator messages refused, and handler errors
+        self._refusal_window = [0.0, 0]  # (start, refusals reported) of the current second
         self.stats: dict[str, Any] = {
             "steps": 0,
             "missed_deadlines": 0,
@@ -78,8 +101,9 @@ class Agent:
         }
         # -- network --
         ends = [cfg.endpoint("world")] + [cfg.endpoint(j) for j in self.links]
+        tls = session_security(cfg, agent_id)  # a missing key is reported as `keys`, not as a taken port
         try:
-            self.session = session or open_session(cfg.endpoint(agent_id), ends)
+            self.session = session or open_session(cfg.endpoint(agent_id), ends, tls)
         except Exception as e:
             raise ConfigError(
                 "id",
@@ -89,13 +113,18 @@ class Agent:
         self.state_pub = self.session.declare_publisher(key(name, "state", agent_id), express=True)
         self.motor_pub = self.session.declare_publisher(key(name, "motor", agent_id), express=True)
         self.status = Status(self.session, key(name, "status", f"agent-{agent_id}"), f"agent/{agent_id}", log)
-        self.sensor = Inbox(self._accept_sensor, on_reject=lambda w: log.warning("sensor message rejected: %s", w))
+        self.sensor = Inbox(
+            self._accept_sensor,
+            on_reject=lambda w: log.warning("sensor message rejected: %s", w),
+            window=ReplayWindow(),  # a restarted world starts its clock again: no stamp check across nonces
+        )
         self.peers = Inbox(
             self._accept_peer,
             loss=cfg.loss,
             delay=cfg.delay,
             seed=cfg.seed * 1000 + agent_id,
             on_reject=lambda w: log.warning("neighbour message rejected: %s", w),
+            window=ReplayWindow(max_regress=RESTART_REGRESS_S),
         )
         self._subs = [self.session.declare_subscriber(key(name, "sensor", agent_id), self.sensor)]
         import zenoh
@@ -108,8 +137,14 @@ class Agent:
                 key(name, "state", agent_id), self.peers, allowed_origin=zenoh.Locality.REMOTE
             )
         )
-        self._subs.append(self.session.declare_subscriber(key(name, "control"), self._on_control))
-        self._subs.append(self.session.declare_subscriber(key(name, "operator", "command"), self._on_command))
+        self._subs.append(
+            self.session.declare_subscriber(key(name, "control"), guarded(self._on_control, self.control_rejected, log))
+        )
+        self._subs.append(
+            self.session.declare_subscriber(
+                key(name, "operator", "command"), guarded(self._on_command, self.control_rejected, log)
+            )
+        )
 
     # -- message checks (Zenoh's thread) -----------------------------------------------------------
     def _accept_sensor(self, msg: Message) -> str | None:
@@ -119,13 +154,13 @@ class Agent:
             return f"sensor data for vehicle {msg.sender} on agent {self.i}'s key"
         return None
 
-    def _accept_peer(self, msg: Message) -> str | None:
+    def _accept_peer(self, msg: Message) -> str | tuple[str, str] | None:
         if msg.kind != Kind.STATE:
             return f"{msg.kind.name} on a state key"
         j = msg.sender
         if j == self.i:
             self.duplicate = True
-            return f"another process is publishing as agent {self.i}"
+            return "second process", f"another process is publishing as agent {self.i}"
         if j not in self.links:
             return f"unknown agent id {j} (agent {self.i} links to {self.links})"
         old = self.peer_nonce.get(j)
@@ -134,28 +169,59 @@ class Agent:
         self.peer_nonce[j] = msg.nonce
         return None
 
+    def _refuse_control(self, why: str) -> None:
+        if count(self.control_rejected, why, category="control message"):
+            self.log.warning("control message rejected: %s", why)
+
     def _on_control(self, sample) -> None:
+        """The world's start and stop. A stop is obeyed only from the world's process: sender 0 with the
+        nonce of the world whose sensor samples (or start) this agent took."""
         try:
-            msg = decode(sample.payload.to_bytes())
+            msg = decode(payload_bytes(sample, MAX_MESSAGE_BYTES))
         except MessageError as e:
-            self.log.warning("control message rejected: %s", e)
+            self._refuse_control(str(e))
             return
-        if msg.kind == Kind.CONTROL and int(msg.body[0]) == 2:
-            self.reason = "the world ended the run"
-            self.stop.set()
-            with self.sensor.changed:  # wake the loop
-                self.sensor.changed.notify_all()
+        if msg.kind != Kind.CONTROL:
+            self._refuse_control(f"{msg.kind.name} on the control key")
+            return
+        code = int(msg.body[0])
+        if code == CONTROL_START and msg.sender == 0 and self.world_nonce is None:
+            self.world_nonce = msg.nonce  # the world as learned at the start
+            return
+        if code != CONTROL_STOP:
+            return
+        if msg.sender != 0 or self.world_nonce is None or msg.nonce != self.world_nonce:
+            self._refuse_control("CONTROL stop not from the world's process")
+            return
+        self.reason = "the world ended the run"
+        self.stop.set()
+        with self.sensor.changed:  # wake the loop
+            self.sensor.changed.notify_all()
+
+    def _refused(self, why: str, **fields: Any) -> None:
+        """Report a refused command on the status channel — at most :data:`REFUSALS_PER_S` a second (a
+        flood of bad commands is counted, not echoed)."""
+        now = time.monotonic()
+        if now - self._refusal_window[0] >= 1.0:
+            self._refusal_window = [now, 0]
+        self._refusal_window[1] += 1
+        if self._refusal_window[1] <= REFUSALS_PER_S:
+            self.status.event("refused", why, **fields)
 
     def _on_command(self, sample) -> None:
         try:
-            cmd = parse_command(sample.payload.to_bytes(), self.cfg)
+            cmd = parse_command(payload_bytes(sample, MAX_COMMAND_BYTES), self.cfg)
+        except MessageError as e:  # refused from its length, unread
+            self.node.commands.refuse("oversized command")
+            self._refused(f"command: {e}")
+            return
         except ConfigError as e:
             self.node.commands.refuse(str(e))
-            self.status.event("refused", str(e))
+            self._refused(str(e))
             return
-        why = self.node.offer(cmd)
+        why = self.node.offer(cmd, time.time())
         if why is not None:
-            self.status.event("refused", why, seq=cmd.seq)
+            self._refused(why, seq=cmd.seq)
             return
         self.status.event("accepted", f"command {cmd.seq} ({cmd.type})", seq=cmd.seq)
 
@@ -214,8 +280,10 @@ class Agent:
 
     # -- the loop ------------------------------------------------------------------------------------------
     def _new_sample(self) -> bool:
+        """Whether the inbox holds a sample not taken yet (by identity, not by its number: a sequence jump
+        cannot starve the loop; the inbox's replay window has checked the numbers)."""
         got = self.sensor.latest.get(self.i)
-        return got is not None and (got[0].seq > self.last_sensor_seq or got[0].nonce != self.world_nonce)
+        return got is not None and got[0] is not self._taken
 
     def _take_sample(self) -> Message:
         msg, _ = self.sensor.latest[self.i]
@@ -224,6 +292,7 @@ class Agent:
         elif self.last_sensor_seq >= 0 and msg.seq > self.last_sensor_seq + 1:
             self.stats["skipped_samples"] += msg.seq - self.last_sensor_seq - 1
         self.world_nonce = msg.nonce
+        self._taken = msg
         self.last_sensor_seq = msg.seq
         self.last_t = msg.stamp
         return msg
@@ -305,7 +374,25 @@ class Agent:
 
     # -- reports -------------------------------------------------------------------------------------------
     def _rejected(self) -> dict[str, int]:
-        return dict(Counter(self.peers.rejected) + Counter(self.sensor.rejected) + Counter(self.node.commands.rejected))
+        """Every refused message and command, per reason text."""
+        return dict(
+            Counter(self.peers.rejected)
+            + Counter(self.sensor.rejected)
+            + Counter(self.node.commands.rejected)
+            + Counter(self.control_rejected)
+        )
+
+    def _rejected_by_reason(self) -> dict[str, int]:
+        """The rejections per category: the control path's (oversized, replayed/old, far-future, …), and
+        the operator commands and CONTROL messages refused, in total."""
+        out = Counter(self.peers.reasons) + Counter(self.sensor.reasons)
+        out.update(
+            {
+                "operator command": sum(self.node.commands.rejected.values()),
+                "control message": sum(self.control_rejected.values()),
+            }
+        )
+        return {k: v for k, v in out.items() if v}
 
     def _report(self) -> None:
         nb = self.node.ring_now if self.node.planar else None
@@ -313,7 +400,7 @@ class Agent:
             mode=self.failsafe.mode.name.lower(),
             t=self.last_t,
             neighbours=list(nb) if nb else None,
-            rejected=self._rejected(),
+            rejected=self._rejected_by_reason(),  # per category: a few keys, whatever is sent
             command=self.node.commands.last_seq,
         )
 
@@ -336,6 +423,7 @@ class Agent:
             "neighbour_age_ms": _percentiles(ages),
             "step_ms": _percentiles(steps),
             "rejected": self._rejected(),
+            "rejected_by_reason": self._rejected_by_reason(),
             "mpc_failures": self.node.stack.failures,
             "ring_changes": self.node.ring.changes,
             "cpu": self.stats.get("cpu"),

@@ -76,6 +76,11 @@ class SwarmConfig:
     min_separation: float = 0.6
     spacing: str = "thesis"  # a sphere's spacing term: "thesis" (5.4) or "riesz" (formation/spread.py)
     spacing_s: float = DEFAULT_SPACING_S  # the Riesz exponent of spacing="riesz"
+    # Authenticated links (swarm/security.py): mutual-TLS ``tls/`` endpoints and Zenoh access control by
+    # certificate name. ``keys``: the folder of ca.pem and <role>.pem/.key (``rotorswarm swarm keys``);
+    # a relative path in a config file is relative to that file's folder.
+    security: bool = False
+    keys: str = ""
 
     def __post_init__(self) -> None:
         self.spacing, self.spacing_s = check_spacing(self.spacing, self.spacing_s)
@@ -109,6 +114,25 @@ class SwarmConfig:
                 raise ConfigError(key, f"must be > 0, got {val!r}")
         if not 1024 <= self.base_port <= 65535 - self.n - 1:
             raise ConfigError("base_port", f"must leave room for {self.n + 1} ports, got {self.base_port}")
+        self._check_security()
+
+    def _check_security(self) -> None:
+        if not isinstance(self.security, bool):
+            raise ConfigError("security", f"must be true or false, got {self.security!r}")
+        if not isinstance(self.keys, str):
+            raise ConfigError("keys", f"must be the path of a key folder, got {self.keys!r}")
+        if not isinstance(self.endpoints, dict):
+            raise ConfigError("endpoints", f"must map a process to its endpoint, got {self.endpoints!r}")
+        scheme = "tls/" if self.security else "tcp/"
+        for who, end in self.endpoints.items():
+            if not isinstance(end, str) or "/" not in end:
+                raise ConfigError(f"endpoints.{who}", f"must be an endpoint like {scheme}HOST:PORT, got {end!r}")
+            if self.security and not end.startswith("tls/"):
+                raise ConfigError(
+                    f"endpoints.{who}", f"with security on every endpoint must be tls/HOST:PORT, got {end!r}"
+                )
+        if self.security and not self.keys:
+            raise ConfigError("keys", "security is on: give the folder of the swarm's keys (`rotorswarm swarm keys`)")
 
     # -- derived ---------------------------------------------------------------------------------
     def target(self) -> Shape:
@@ -119,7 +143,7 @@ class SwarmConfig:
         if key in self.endpoints:
             return self.endpoints[key]
         port = self.base_port if key == "world" else self.base_port + 1 + int(key)
-        return f"tcp/{self.host}:{port}"
+        return f"{'tls' if self.security else 'tcp'}/{self.host}:{port}"
 
     def links(self, i: int) -> list[int]:
         """The agents agent ``i`` talks to: every other agent for 3D shapes, and for closed curves in a swarm
@@ -163,6 +187,8 @@ class SwarmConfig:
         extra = set(data) - known
         if extra:
             raise ConfigError(sorted(extra)[0], f"unknown field in {path}")
+        if isinstance(data.get("keys"), str) and data["keys"] and not Path(data["keys"]).is_absolute():
+            data["keys"] = str((path.parent / data["keys"]).resolve())
         try:
             return SwarmConfig(**data)
         except TypeError as e:

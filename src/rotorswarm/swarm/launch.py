@@ -2,6 +2,8 @@
 
 Each process gets its own log (``<run>/logs/<name>.log``, and ``<name>.out`` for anything it prints);
 their pids are in ``<run>/pids.json`` so that ``swarm down --run <run>`` can stop them from another shell.
+With the config's ``security`` on, every process's certificate and key (:mod:`.security`) are checked before
+any process starts (``swarm up --security`` makes them in ``<run>/keys``).
 """
 
 from __future__ import annotations
@@ -57,6 +59,11 @@ class SwarmProcesses:
     def __init__(self, cfg: SwarmConfig, run_dir: str | Path) -> None:
         self.cfg = cfg
         self.run = Path(run_dir)
+        if cfg.security:  # every process's certificate and key must be there before anything starts
+            from rotorswarm.swarm.security import roles, session_security
+
+            for role in roles(cfg.n):
+                session_security(cfg, role)
         (self.run / "logs").mkdir(parents=True, exist_ok=True)
         self.config_path = self.run / "config.json"
         cfg.save(self.config_path)

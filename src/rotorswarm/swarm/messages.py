@@ -20,14 +20,26 @@ MOTOR      agent i → world      rotor speed commands (rad/s) × M             
 CONTROL    world → all          code 1 (1 start, 2 stop)                                  = 1
 =========  ==================  ========================================================================
 
-:func:`decode` rejects a wrong magic, an unknown schema version or kind, a truncated or over-long
-payload, a bad checksum and non-finite numbers, each with a :class:`MessageError` that says which.
+:func:`decode` checks the size first (more than :data:`MAX_MESSAGE_BYTES` is refused unread), then
+rejects a wrong magic, an unknown schema version or kind, a truncated or over-long payload, a bad
+checksum, non-finite or implausibly large numbers, a STATE whose mode is not a :class:`Mode`, a CONTROL
+code that is not start or stop, and negative rotor speeds: each with a :class:`MessageError` whose
+``reason`` is one short category (what receivers count) and whose text says the details.
+
+:class:`ReplayWindow` is the receivers' per-sender sequence check ([swarm-safety] 3): from one process
+(one nonce) the sequence number must rise, by at most ``window`` at a time; an older or repeated number is
+"replayed/old", a far-future one is dropped *without* moving the window, so a forged 2³²−1 locks nobody
+out; a new nonce (a restarted process) starts a new window once the old process has gone silent.
+Authentication is Zenoh's (TLS and access
+control), not this module's.
+
 Operator commands and status reports are not on the control path; they are JSON (see
 :mod:`rotorswarm.swarm.operator`).
 """
 
 from __future__ import annotations
 
+import math
 import struct
 import zlib
 from dataclasses import dataclass
@@ -61,10 +73,27 @@ class Mode(IntEnum):
 # Fixed body lengths (None: variable, e.g. MOTOR has one value per rotor).
 _BODY = {Kind.SENSOR: 21, Kind.STATE: 7, Kind.MOTOR: None, Kind.CONTROL: 1}
 MAX_ROTORS = 12
+MAX_MESSAGE_BYTES = _HEADER.size + 8 * max(21, MAX_ROTORS) + _CRC.size  # the largest message (a SENSOR)
+MAX_ABS = 1e6  # no number on the control path is this large (m, m/s, rad/s, s of world time)
+STATE_MODE = 6  # index of the mode in a STATE body
+CONTROL_START, CONTROL_STOP = 1, 2
+REPLAY_WINDOW = 1 << 16  # the largest sequence step a receiver follows (10 min of one agent's traffic)
+# A new process under a sender's id is taken only after the one heard so far has been silent this long (s,
+# wall time): a restart takes seconds (a process starts, loads and warms up), while a stall of the running
+# process under load must not let a made-up nonce take over its vehicle.
+RESTART_AFTER_S = 2.0
+
+
+_MODE_VALUES = frozenset(float(m) for m in Mode)
 
 
 class MessageError(ValueError):
-    """A message that cannot be trusted; the text says why (it is logged, the message dropped)."""
+    """A message that cannot be trusted; the text says why (it is logged, the message dropped), and
+    ``reason`` is its category (``"oversized"``, ``"truncated"``, ``"checksum"``, …: what is counted)."""
+
+    def __init__(self, text: str, reason: str) -> None:
+        super().__init__(text)
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -82,40 +111,134 @@ def encode(kind: Kind, sender: int, seq: int, stamp: float, sent: float, nonce: 
     body = np.ascontiguousarray(body, dtype="<f8").ravel()
     n = _BODY[kind]
     if n is not None and len(body) != n:
-        raise MessageError(f"{kind.name} carries {n} numbers, got {len(body)}")
+        raise MessageError(f"{kind.name} carries {n} numbers, got {len(body)}", "bad length")
     head = _HEADER.pack(MAGIC, SCHEMA_VERSION, int(kind), sender, seq & 0xFFFFFFFF, stamp, sent, nonce & 0xFFFFFFFF)
     data = head + body.tobytes()
     return data + _CRC.pack(zlib.crc32(data))
 
 
 def decode(data: bytes) -> Message:
-    """Parse and check one message; raise :class:`MessageError` with the reason if it is bad."""
+    """Parse and check one message; raise :class:`MessageError` with the reason if it is bad. The size is
+    checked before anything is read or copied."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise MessageError(f"oversized: {len(data)} bytes, no message is above {MAX_MESSAGE_BYTES}", "oversized")
     data = bytes(data)
     if len(data) < _HEADER.size + _CRC.size:
-        raise MessageError(f"truncated: {len(data)} bytes, a header and checksum need {_HEADER.size + _CRC.size}")
+        raise MessageError(
+            f"truncated: {len(data)} bytes, a header and checksum need {_HEADER.size + _CRC.size}", "truncated"
+        )
     magic, version, kind, sender, seq, stamp, sent, nonce = _HEADER.unpack_from(data)
     if magic != MAGIC:
-        raise MessageError(f"not a rotorswarm message (magic {magic!r})")
+        raise MessageError("not a rotorswarm message (wrong magic)", "bad magic")  # no bytes of it: one text
     if version != SCHEMA_VERSION:
-        raise MessageError(f"schema version {version}, this build speaks version {SCHEMA_VERSION}")
+        raise MessageError(
+            f"schema version {version}, this build speaks version {SCHEMA_VERSION}", "unknown schema version"
+        )
     try:
         kind = Kind(kind)
     except ValueError:
-        raise MessageError(f"unknown message kind {kind}") from None
+        raise MessageError(f"unknown message kind {kind}", "unknown kind") from None
     payload = len(data) - _HEADER.size - _CRC.size
     if payload % 8:
-        raise MessageError(f"{kind.name}: body of {payload} bytes is not a whole number of float64")
+        raise MessageError(f"{kind.name}: body of {payload} bytes is not a whole number of float64", "bad length")
     n = payload // 8
     want = _BODY[kind]
     if (want is not None and n != want) or (want is None and not 1 <= n <= MAX_ROTORS):
-        raise MessageError(f"{kind.name}: {n} numbers, expected {want if want is not None else f'1..{MAX_ROTORS}'}")
+        raise MessageError(
+            f"{kind.name}: {n} numbers, expected {want if want is not None else f'1..{MAX_ROTORS}'}", "bad length"
+        )
     (crc,) = _CRC.unpack_from(data, len(data) - _CRC.size)
     if crc != zlib.crc32(data[: -_CRC.size]):
-        raise MessageError(f"{kind.name} from {sender}: checksum mismatch (corrupted payload)")
+        raise MessageError(f"{kind.name} from {sender}: checksum mismatch (corrupted payload)", "checksum")
     body = np.frombuffer(data, dtype="<f8", count=n, offset=_HEADER.size).astype(float)
-    if not (np.isfinite(body).all() and np.isfinite(stamp)):
-        raise MessageError(f"{kind.name} from {sender}: non-finite numbers")
+    # One vector test for the common case (NaN fails every comparison); the reason only when it fails.
+    if not ((np.abs(body) <= MAX_ABS).all() and abs(stamp) <= MAX_ABS and math.isfinite(sent)):
+        if not (np.isfinite(body).all() and math.isfinite(stamp) and math.isfinite(sent)):
+            raise MessageError(f"{kind.name} from {sender}: non-finite numbers", "non-finite")
+        raise MessageError(f"{kind.name} from {sender}: a number beyond {MAX_ABS:g}", "out of range")
+    if kind == Kind.STATE and float(body[STATE_MODE]) not in _MODE_VALUES:
+        raise MessageError(f"STATE from {sender}: mode {float(body[STATE_MODE])!r} is not a known mode", "unknown mode")
+    if kind == Kind.CONTROL and body[0] not in (CONTROL_START, CONTROL_STOP):
+        raise MessageError(f"CONTROL from {sender}: code {float(body[0])!r} is neither start nor stop", "unknown code")
+    if kind == Kind.MOTOR and body.min() < 0:
+        raise MessageError(f"MOTOR from {sender}: negative rotor speed", "out of range")
     return Message(kind, sender, seq, stamp, sent, nonce, body)
+
+
+def mode_of(body: np.ndarray) -> Mode | None:
+    """The :class:`Mode` a STATE body reports, or None if its value is not one (never raises)."""
+    value = float(body[STATE_MODE])
+    if not value.is_integer():
+        return None
+    try:
+        return Mode(int(value))
+    except ValueError:
+        return None
+
+
+def _who(msg: Message) -> str:
+    return f"{msg.kind.name} from {msg.sender}"
+
+
+class ReplayWindow:
+    """Per-sender sequence numbers with a replay window ([swarm-safety] 3).
+
+    For each sender id it keeps the nonce of the process last heard, the highest sequence number and stamp
+    accepted from it, and the wall time it was accepted. A message from the same process is refused as
+    ``"replayed/old"`` if its number is not above that one, ``"far-future"`` if it is more than ``window``
+    above (and the window does not move: a forged 2³²−1 is dropped and the sender's next genuine message
+    is still accepted), and ``"stamp goes back"`` if its stamp is older than the last one accepted.
+
+    A new nonce is a restarted process and starts a new window, once the process heard so far has been
+    silent for ``restart_after_s`` (wall time; a process that is still talking is not replaced:
+    ``"second process"``), and — if ``max_regress`` is set — unless its stamp is more than that much older
+    than the last one accepted from the id (``"old stamp"``: a replayed old message under a made-up nonce;
+    a restarted agent's messages carry the world's current time).
+
+    :meth:`check` looks without changing anything, :meth:`commit` records an accepted message, so that a
+    message refused by a later check does not move the window. Not thread-safe: the owner serialises.
+    """
+
+    def __init__(
+        self, window: int = REPLAY_WINDOW, max_regress: float | None = None, restart_after_s: float = RESTART_AFTER_S
+    ) -> None:
+        if window < 1:
+            raise ValueError("window must be at least 1")
+        self.window = window
+        self.max_regress = max_regress
+        self.restart_after_s = restart_after_s
+        self._last: dict[int, tuple[int, int, float, float]] = {}  # sender → (nonce, seq, stamp, wall time)
+
+    def check(self, msg: Message, now: float) -> tuple[str, str] | None:
+        """None if ``msg`` may be taken at wall time ``now``, else (category, text)."""
+        last = self._last.get(msg.sender)
+        if last is None:
+            return None
+        nonce, seq, stamp, heard = last
+        if msg.nonce != nonce:
+            if now - heard < self.restart_after_s:
+                return "second process", f"{_who(msg)}: another process (nonce {msg.nonce:08x}) while {nonce:08x} talks"
+            if self.max_regress is not None and msg.stamp < stamp - self.max_regress:
+                return (
+                    "old stamp",
+                    f"{_who(msg)}: new process with a stamp {stamp - msg.stamp:.2f} s older than the last",
+                )
+            return None
+        if msg.seq <= seq:
+            return "replayed/old", f"{_who(msg)}: sequence {msg.seq} not above {seq}"
+        if msg.seq > seq + self.window:
+            return "far-future", f"{_who(msg)}: sequence {msg.seq} beyond the window ({seq} + {self.window})"
+        if msg.stamp < stamp - 1e-9:
+            return "stamp goes back", f"{_who(msg)}: stamp {msg.stamp:.3f} s before the last {stamp:.3f} s"
+        return None
+
+    def commit(self, msg: Message, now: float) -> None:
+        """Record ``msg`` as accepted at wall time ``now``."""
+        self._last[msg.sender] = (msg.nonce, msg.seq, msg.stamp, now)
+
+    def last_seq(self, sender: int) -> int | None:
+        got = self._last.get(sender)
+        return None if got is None else got[1]
 
 
 def sensor_body(position, velocity, attitude, angular_velocity, acceleration) -> np.ndarray:

@@ -10,8 +10,8 @@ and the newest states of its neighbours to a rotor-speed command and a mode:
   its ring neighbours among the live agents (healing, erratum 14, and the order repair: :mod:`.ring`) —
   for a 3D shape every live agent — and holds (the law's velocity is zero: HOLDING) when a side of the
   ring is missing;
-* operator commands are admitted by the one command-sequence rule (:class:`CommandGate`) and applied at
-  the next step: a new shape, or landing.
+* operator commands are admitted by the command gate (:class:`CommandGate`: a window per operator, a
+  time stamp no older than 10 s) and applied at the next step: a new shape, or landing.
 
 The UAV's software imports nothing from :mod:`rotorswarm.sim`; its failsafe timers are in
 :mod:`.failsafe`, its network I/O in :mod:`.agent`.
@@ -33,10 +33,16 @@ from rotorswarm.formation.metrics import holds_altitude, shape_at, uses_cycle
 from rotorswarm.formation.stack import FormationController, formation_limits
 from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.messages import Message, Mode, split_sensor
-from rotorswarm.swarm.operator import OperatorCommand
+from rotorswarm.swarm.operator import DEFAULT_OPERATOR, OperatorCommand
 from rotorswarm.swarm.ring import FULL_LINKS_MAX, RingRecord, arc_neighbours, live_states, ring_neighbours, wanted
 
 STALE_COMMAND = "stale command sequence"
+FAR_FUTURE_COMMAND = "far-future command sequence"
+OLD_COMMAND = "old command stamp"
+FUTURE_COMMAND = "command stamp in the future"
+UNSTAMPED_COMMAND = "command without a time stamp"
+COMMAND_WINDOW = 600_000  # ms: an operator's number may run ahead of its last (and of the clock) by 10 min
+COMMAND_MAX_AGE_S = 10.0  # s: a command older than this (or stamped this far ahead) is refused
 LISTEN_WIDE_S = 2.0  # s: the order repair listens to every agent this long after anything changes
 
 
@@ -94,23 +100,65 @@ class OnboardFormation(FormationController):
 
 
 class CommandGate:
-    """The receiving side of the one command-sequence rule of every operator
-    (:func:`~rotorswarm.swarm.operator.next_command_seq`): a command is accepted only if its sequence number
-    is above the last accepted one. Refusals are counted per reason in :attr:`rejected`."""
+    """The receiving side of the operators' command-sequence rule
+    (:func:`~rotorswarm.swarm.operator.next_command_seq`), with a window per operator ([swarm-safety] 3).
 
-    def __init__(self) -> None:
+    A command of operator ``op`` is accepted only if
+
+    * it carries a time stamp no more than ``max_age_s`` older, nor ``max_age_s`` newer, than the
+      receiver's wall clock ``now`` (a command recorded and replayed later is refused);
+    * its sequence number is above the last one accepted from ``op`` (:data:`STALE_COMMAND`);
+    * and at most ``window`` above both that one and the receiver's clock in milliseconds — the numbers are
+      milliseconds since the epoch — so that a forged far-future number (2⁵³) is refused and locks nobody
+      out: the operator's next genuine command is still above its last accepted one.
+
+    At most ``max_operators`` operators are remembered (the one accepted from least recently is forgotten
+    first). Refusals are counted per reason in :attr:`rejected`; :attr:`last_seq` is the newest accepted
+    command's number (of any operator). ``now=None`` (no clock: unit tests of the sequence rule alone)
+    skips the checks that need one.
+    """
+
+    def __init__(
+        self, window: int = COMMAND_WINDOW, max_age_s: float = COMMAND_MAX_AGE_S, max_operators: int = 64
+    ) -> None:
+        self.window, self.max_age_s, self.max_operators = window, max_age_s, max_operators
+        self.last: dict[str, int] = {}  # operator → its last accepted sequence number (oldest accepted first)
         self.last_seq = -1
         self.rejected: dict[str, int] = {}
 
     def refuse(self, reason: str) -> None:
         """Count a refused command under ``reason``."""
+        if reason not in self.rejected and len(self.rejected) >= 64:
+            reason = "other"
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
-    def admit(self, seq: int) -> str | None:
-        """Accept sequence number ``seq`` (None), or count the refusal and say why it is refused."""
-        if seq <= self.last_seq:
+    def admit(
+        self, seq: int, op: str = DEFAULT_OPERATOR, stamp: float | None = None, now: float | None = None
+    ) -> str | None:
+        """Accept operator ``op``'s command ``seq`` stamped ``stamp`` at wall time ``now`` (None), or count the
+        refusal and say why it is refused."""
+        if now is not None:
+            if stamp is None:
+                self.refuse(UNSTAMPED_COMMAND)
+                return f"command seq {seq} carries no time stamp"
+            if stamp < now - self.max_age_s:
+                self.refuse(OLD_COMMAND)
+                return f"command seq {seq} was sent {now - stamp:.1f} s ago (at most {self.max_age_s:g} s)"
+            if stamp > now + self.max_age_s:
+                self.refuse(FUTURE_COMMAND)
+                return f"command seq {seq} is stamped {stamp - now:.1f} s in the future"
+        last = self.last.get(op)
+        if last is not None and seq <= last:
             self.refuse(STALE_COMMAND)
-            return f"command seq {seq} is not above the last accepted {self.last_seq}"
+            return f"command seq {seq} is not above the last accepted {last}"
+        bound = max(-1 if last is None else last, -1 if now is None else int(now * 1000))
+        if (last is not None or now is not None) and seq > bound + self.window:
+            self.refuse(FAR_FUTURE_COMMAND)
+            return f"command seq {seq} is beyond the window ({bound} + {self.window})"
+        self.last.pop(op, None)
+        self.last[op] = seq
+        while len(self.last) > self.max_operators:
+            self.last.pop(next(iter(self.last)))
         self.last_seq = seq
         return None
 
@@ -180,9 +228,10 @@ class OnboardNode:
         self._pending: deque[OperatorCommand] = deque(maxlen=1)  # written by the agent's network thread
 
     # -- operator commands ------------------------------------------------------------------------------
-    def offer(self, cmd: OperatorCommand) -> str | None:
-        """Queue an operator command for the next step if the sequence rule admits it; else the reason."""
-        why = self.commands.admit(cmd.seq)
+    def offer(self, cmd: OperatorCommand, now: float | None = None) -> str | None:
+        """Queue an operator command for the next step if the command gate admits it at wall time ``now``
+        (:class:`CommandGate`); else the reason."""
+        why = self.commands.admit(cmd.seq, cmd.op, cmd.stamp, now)
         if why is None:
             self._pending.append(cmd)
         return why

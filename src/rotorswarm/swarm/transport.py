@@ -26,21 +26,32 @@ from __future__ import annotations
 
 import heapq
 import json
+import logging
 import threading
 import time
 from collections.abc import Callable, Iterable
+from typing import Any
 
 import numpy as np
 
-from rotorswarm.swarm.messages import Message, MessageError, decode
+from rotorswarm.swarm.messages import MAX_MESSAGE_BYTES, Message, MessageError, ReplayWindow, decode
+from rotorswarm.swarm.security import TlsIdentity
+
+MAX_REASONS = 64  # distinct rejection texts kept per inbox; beyond, a text is counted under its category
+INTERNAL_ERROR = "internal error in a message handler"
 
 
 def key(swarm: str, *parts: object) -> str:
     return "/".join(["rs", swarm, *map(str, parts)])
 
 
-def open_session(listen: str | None, connect: Iterable[str]):
-    """A Zenoh peer on explicit endpoints: no multicast scouting, no gossip."""
+def open_session(listen: str | None, connect: Iterable[str], tls: TlsIdentity | None = None):
+    """A Zenoh peer on explicit endpoints: no multicast scouting, no gossip.
+
+    With ``tls`` (:func:`rotorswarm.swarm.security.session_security`), its links are Zenoh's mutual-TLS
+    links (the endpoints must be ``tls/...``) and Zenoh's access control decides, by the peers' certificate
+    names, what each peer may put and subscribe to (:mod:`rotorswarm.swarm.security`).
+    """
     import zenoh
 
     conf = zenoh.Config()
@@ -51,31 +62,73 @@ def open_session(listen: str | None, connect: Iterable[str]):
     conf.insert_json5("scouting/gossip/enabled", "false")
     # Fail at once if our own port is taken (e.g. a second agent with the same id).
     conf.insert_json5("listen/exit_on_failure", "true")
+    for item, value in tls.zenoh_items() if tls is not None else ():
+        conf.insert_json5(item, value)
     return zenoh.open(conf)
 
 
-def payload_bytes(sample) -> bytes:
+def payload_bytes(sample, limit: int | None = None) -> bytes:
+    """A sample's payload; with ``limit``, a :class:`MessageError` (``"oversized"``) instead if it is longer,
+    found from its length before it is copied or read."""
+    if limit is not None:
+        size = len(sample.payload)
+        if size > limit:
+            raise MessageError(f"oversized: {size} bytes, no message is above {limit}", "oversized")
     return sample.payload.to_bytes()
+
+
+def count(counts: dict[str, int], why: str, cap: int = MAX_REASONS, category: str | None = None) -> bool:
+    """Count ``why`` in ``counts`` (a text per reason; beyond ``cap`` distinct texts, under ``category``,
+    so that forged senders cannot grow it without bound). True if it was the first of its kind."""
+    if why not in counts and len(counts) >= cap:
+        why = f"{category or 'other'} (more reasons)"
+    counts[why] = counts.get(why, 0) + 1
+    return counts[why] == 1
+
+
+def guarded(handler: Callable[[Any], None], counts: dict[str, int], log: logging.Logger | None = None):
+    """``handler`` as a Zenoh callback that never raises: an unexpected exception is counted in ``counts``
+    under :data:`INTERNAL_ERROR` (and its type) and logged once per type; the process flies on."""
+    lock = threading.Lock()
+
+    def callback(sample) -> None:
+        try:
+            handler(sample)
+        except Exception as e:  # a message must never take a process down
+            why = f"{INTERNAL_ERROR}: {type(e).__name__}"
+            with lock:
+                first = count(counts, why, category=INTERNAL_ERROR)
+            if first and log is not None:
+                log.error("%s: %s", why, e, exc_info=True)
+
+    return callback
 
 
 class Inbox:
     """The newest message from each sender, filled by Zenoh's callback thread, read without blocking.
 
     ``loss`` drops each arriving message with that probability; ``delay = (lo, hi)`` holds it back for a
-    uniform random time before it becomes visible: the fault injection of [swarm] 5. Rejected messages
-    (bad schema, unknown sender) are counted per reason and passed to ``on_reject``.
+    uniform random time before it becomes visible: the fault injection of [swarm] 5. ``accept`` returns None
+    for a message it takes, else the reason: a text, or (category, text). With ``window`` (a
+    :class:`~rotorswarm.swarm.messages.ReplayWindow`) each sender's sequence numbers are checked before
+    ``accept`` is asked. Rejected messages (oversized — refused from their length, unread —, bad schema,
+    replayed, far-future, unknown sender, …) are counted per reason text in :attr:`rejected` and per
+    category in :attr:`reasons`, and the first of each text is passed to ``on_reject``. The callback never
+    raises (an unexpected exception is counted as :data:`INTERNAL_ERROR`).
     """
 
     def __init__(
         self,
-        accept: Callable[[Message], str | None] | None = None,
+        accept: Callable[[Message], str | tuple[str, str] | None] | None = None,
         loss: float = 0.0,
         delay: tuple[float, float] = (0.0, 0.0),
         seed: int = 0,
         on_reject: Callable[[str], None] | None = None,
         clock: Callable[[], float] = time.time,
+        window: ReplayWindow | None = None,
     ) -> None:
         self.accept = accept
+        self.window = window
         self.loss = loss
         self.delay = delay
         self.rng = np.random.default_rng(seed)
@@ -83,6 +136,7 @@ class Inbox:
         self.clock = clock
         self.latest: dict[int, tuple[Message, float]] = {}  # sender → (message, wall time it became visible)
         self.rejected: dict[str, int] = {}
+        self.reasons: dict[str, int] = {}  # per category ("oversized", "replayed/old", …)
         self.received = 0
         self.dropped = 0
         self.ages: list[float] = []  # wall-clock age (s) of each message when it became visible
@@ -92,21 +146,34 @@ class Inbox:
         self.changed = threading.Condition(self._lock)
 
     def __call__(self, sample) -> None:
-        self.push(payload_bytes(sample))
+        try:
+            self.push(payload_bytes(sample, MAX_MESSAGE_BYTES))
+        except MessageError as e:
+            self._reject(str(e), e.reason)
+        except Exception as e:  # never raise in Zenoh's thread
+            self._reject(f"{INTERNAL_ERROR}: {type(e).__name__}", INTERNAL_ERROR)
 
     def push(self, data: bytes) -> None:
         try:
             msg = decode(data)
         except MessageError as e:
-            self._reject(str(e))
+            self._reject(str(e), e.reason)
             return
-        if self.accept is not None:
-            why = self.accept(msg)
-            if why:
-                self._reject(why)
-                return
-        now = self.clock()
-        with self._lock:
+        with self._lock:  # several subscriptions may share the inbox: one message at a time
+            now = self.clock()
+            if self.window is not None:
+                bad = self.window.check(msg, now)
+                if bad is not None:
+                    self._reject(bad[1], bad[0])
+                    return
+            if self.accept is not None:
+                why = self.accept(msg)
+                if why:
+                    category, text = why if isinstance(why, tuple) else ("refused by the receiver", why)
+                    self._reject(text, category)
+                    return
+            if self.window is not None:
+                self.window.commit(msg, now)
             self.received += 1
             if self.loss > 0 and self.rng.random() < self.loss:
                 self.dropped += 1
@@ -126,10 +193,10 @@ class Inbox:
         self.ages.append(now - msg.sent)
         self.changed.notify_all()
 
-    def _reject(self, why: str) -> None:
+    def _reject(self, why: str, reason: str = "other") -> None:
         with self._lock:
-            first = why not in self.rejected
-            self.rejected[why] = self.rejected.get(why, 0) + 1
+            first = count(self.rejected, why, category=reason)
+            self.reasons[reason] = self.reasons.get(reason, 0) + 1
         if first and self.on_reject is not None:
             self.on_reject(why)
 

@@ -17,6 +17,12 @@ physical landing on the plant's ground (z = 0, vehicle/dynamics.py; its touchdow
 stops its motors; a fresh command (a restarted agent) takes it back, from the air or the ground. The world
 keeps publishing every vehicle's sensor data throughout.
 
+Every message is checked before use (:mod:`.messages`, :class:`~.transport.Inbox`): a rotor command must
+come from the agent's process (its nonce; another is taken only once the first is silent), within its
+replay window, with finite speeds no more than twice the rotor's largest, and answer an instant the world
+has reached; operator commands pass the same gate as on board (:class:`~.node.CommandGate`). A refused
+message is counted per reason (``rejected``, ``rejected_by_reason`` in ``world.json``) and dropped.
+
 The world is a :class:`~rotorswarm.sim.runner.Simulation` whose rotor-speed commands come from the
 agents (its ``command_source``) and whose clock is a :class:`~rotorswarm.sim.clock.WallClock` in real
 time. The formation is judged by the one definition of its errors, :mod:`rotorswarm.formation.metrics`.
@@ -43,17 +49,20 @@ from rotorswarm.sim.formation import formation_parts
 from rotorswarm.sim.runner import Simulation
 from rotorswarm.swarm.autopilot import Autopilot, AutopilotSettings, Flight
 from rotorswarm.swarm.config import SwarmConfig
-from rotorswarm.swarm.messages import Kind, Message, encode, sensor_body
+from rotorswarm.swarm.messages import CONTROL_STOP, Kind, Message, MessageError, ReplayWindow, encode, sensor_body
 from rotorswarm.swarm.node import CommandGate, case_of
-from rotorswarm.swarm.operator import parse_command
+from rotorswarm.swarm.operator import MAX_COMMAND_BYTES, parse_command
 from rotorswarm.swarm.process import Status
-from rotorswarm.swarm.transport import Inbox, key, open_session
+from rotorswarm.swarm.security import session_security
+from rotorswarm.swarm.transport import Inbox, guarded, key, open_session, payload_bytes
 from rotorswarm.trajectory import Hover
 
 # A rotor command answering a sample up to this old is applied as it is (zero-order hold): five control
 # periods of a stale command cannot tip a vehicle over, while taking over at the first late instant made
 # the formation jitter under the ordinary deadline misses of a loaded machine.
 HOLD_AFTER_S = 0.05
+# An agent's rotor speeds above this multiple of the plant's largest are not a command but a forgery.
+MAX_SPEED_FACTOR = 2.0
 
 
 class World(Simulation):
@@ -74,6 +83,7 @@ class World(Simulation):
         n = cfg.n
         self.nonce = int.from_bytes(os.urandom(4), "little")
         self.n_rotors = plant.params.n_rotors
+        self.omega_max = np.asarray(plant.params.omega_max, float)  # (N, M)
         self.seq = 0
         self.landed = np.zeros(n, bool)
         self.ever_commanded = np.zeros(n, bool)
@@ -90,9 +100,19 @@ class World(Simulation):
         self.last_cmd_wall = np.full(n, -np.inf)
         self.agent_nonce: dict[int, int] = {}
         self.events: list[dict[str, Any]] = []
-        self.session = session or open_session(cfg.endpoint("world"), [])
-        self.motors = Inbox(self._accept_motor, on_reject=lambda w: log.warning("motor message rejected: %s", w))
-        self.states = Inbox(self._accept_state, on_reject=lambda w: log.warning("state message rejected: %s", w))
+        self.session = session or open_session(cfg.endpoint("world"), [], session_security(cfg, "world"))
+        # A second process under an agent's id is taken once the first has been silent (RESTART_AFTER_S).
+        self.motors = Inbox(
+            self._accept_motor,
+            on_reject=lambda w: log.warning("motor message rejected: %s", w),
+            window=ReplayWindow(max_regress=1.0),
+        )
+        self.states = Inbox(
+            self._accept_state,
+            on_reject=lambda w: log.warning("state message rejected: %s", w),
+            window=ReplayWindow(),
+        )
+        self.handler_errors: dict[str, int] = {}  # unexpected exceptions in the command handler, counted
         self._subs = [self.session.declare_subscriber(key(cfg.name, "motor", "*"), self.motors)]
         self.states_sub = self.session.declare_subscriber(key(cfg.name, "state", "*"), self.states)
         self.shapes: list[dict[str, Any]] = [{"t": 0.0, "shape": cfg.shape, "altitude": cfg.altitude}]
@@ -102,7 +122,11 @@ class World(Simulation):
         self.sensor_pubs = [self.session.declare_publisher(key(cfg.name, "sensor", i), express=True) for i in range(n)]
         self.control_pub = self.session.declare_publisher(key(cfg.name, "control"))
         self.status = Status(self.session, key(cfg.name, "status", "world"), "world", log)
-        self._subs.append(self.session.declare_subscriber(key(cfg.name, "operator", "command"), self._on_command))
+        self._subs.append(
+            self.session.declare_subscriber(
+                key(cfg.name, "operator", "command"), guarded(self._on_command, self.handler_errors, log)
+            )
+        )
         # Ground stations: ROTORSWARM_MAVLINK=host:port[,host:port] shows every vehicle as a MAVLink system
         # (rotorswarm.bridges.mavlink.MavlinkTelemetry, watch only); unset, nothing is imported or sent.
         self.mavlink = None
@@ -117,7 +141,7 @@ class World(Simulation):
         return self.clock.slips
 
     # -- message checks ------------------------------------------------------------------------------
-    def _accept_motor(self, msg: Message) -> str | None:
+    def _accept_motor(self, msg: Message) -> str | tuple[str, str] | None:
         if msg.kind != Kind.MOTOR:
             return f"{msg.kind.name} on a motor key"
         i = msg.sender
@@ -125,10 +149,16 @@ class World(Simulation):
             return f"unknown agent id {i} (the swarm has {self.cfg.n})"
         if len(msg.body) != self.n_rotors:
             return f"agent {i}: {len(msg.body)} rotor speeds for a {self.n_rotors}-rotor vehicle"
+        if (msg.body > MAX_SPEED_FACTOR * self.omega_max[i]).any():
+            return "out of range", f"agent {i}: rotor speeds beyond {MAX_SPEED_FACTOR:g} × the largest"
+        # A command answers a sample the world has sent: a stamp ahead of the world's clock is forged (it
+        # would count as an answer to every instant until then).
+        if msg.stamp > self._t + 2.0 / self.cfg.control_hz:
+            return "stamp ahead", f"agent {i}: command stamped ahead of the world's clock"
         owner = self.agent_nonce.get(i)
         silent = time.monotonic() - self.last_cmd_wall[i] > self.cfg.command_timeout
         if owner is not None and owner != msg.nonce and not silent:
-            return f"a second process sends commands as agent {i}; keeping the first"
+            return "second process", f"a second process sends commands as agent {i}; keeping the first"
         if owner is not None and owner != msg.nonce:
             self.log.info("agent %d restarted: taking commands from its new process", i)
         self.agent_nonce[i] = msg.nonce
@@ -145,21 +175,31 @@ class World(Simulation):
         return None
 
     def _on_command(self, sample) -> None:
-        """The world follows the operator's accepted shapes too (by the agents' rules: a well-formed
-        command with a sequence number above the last accepted), to report the formation against them."""
+        """The world follows the operator's accepted shapes too (by the agents' rules: a well-formed,
+        fresh command within its operator's window), to report the formation against them. Each kind of
+        refusal is logged once and counted."""
         try:
-            cmd = parse_command(sample.payload.to_bytes(), self.cfg)
-        except ConfigError as e:
-            self.commands.refuse(str(e))
-            self.log.info("operator command refused: %s", e)
+            cmd = parse_command(payload_bytes(sample, MAX_COMMAND_BYTES), self.cfg)
+        except MessageError as e:  # refused from its length, unread
+            self._refuse_command("oversized command", str(e))
             return
-        why = self.commands.admit(cmd.seq)
+        except ConfigError as e:
+            self._refuse_command(str(e), str(e))
+            return
+        n_before = sum(self.commands.rejected.values())
+        why = self.commands.admit(cmd.seq, cmd.op, cmd.stamp, time.time())
         if why is not None:
-            self.log.info("operator command refused: %s", why)
+            if n_before < 20:
+                self.log.info("operator command refused: %s", why)
             return
         if cmd.type == "shape":
             self.shapes.append({"t": self._t, "shape": cmd.spec, "altitude": cmd.altitude})
             self.log.info("t = %.2f s: operator command %d, new shape %s", self._t, cmd.seq, cmd.spec)
+
+    def _refuse_command(self, reason: str, text: str) -> None:
+        self.commands.refuse(reason)
+        if self.commands.rejected.get(reason) == 1:
+            self.log.info("operator command refused: %s", text)
 
     # -- start and stop --------------------------------------------------------------------------------
     def warm_up(self) -> None:
@@ -254,7 +294,7 @@ class World(Simulation):
         if self.mavlink is not None:
             self.mavlink.close()
         try:
-            self._control_msg(2)
+            self._control_msg(CONTROL_STOP)
             time.sleep(0.05)
             self.session.close()
         except Exception:
@@ -339,8 +379,12 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
         summary["autopilot_instants"] = world.held_instants.tolist()  # instants flown by the autopilot
         summary["control_instants"] = round(res.info["sim_time_s"] * cfg.control_hz) + 1
         summary["rejected"] = dict(
-            Counter(world.motors.rejected) + Counter(world.states.rejected) + Counter(world.commands.rejected)
+            Counter(world.motors.rejected)
+            + Counter(world.states.rejected)
+            + Counter(world.commands.rejected)
+            + Counter(world.handler_errors)
         )
+        summary["rejected_by_reason"] = dict(Counter(world.motors.reasons) + Counter(world.states.reasons))
         if run_dir:
             from rotorswarm.sim.results import write_parquet
 
