@@ -113,6 +113,9 @@ def test_a_secure_swarm_flies_over_mutual_tls_with_access_control(swarm_factory,
     res, world = _finish(sw, 180)
     assert world["shape_error_m"] < 0.05 and world["balance_error"] < 0.03, world
     assert all(res[f"agent-{i}"]["reason"] == "the world ended the run" for i in range(cfg.n))
+    # A finished record: one log file, the full summary and the marker; no parts left over.
+    assert world["complete"] is True and (sw.run / "COMPLETE").exists()
+    assert (sw.run / "world.parquet").exists() and not (sw.run / "world.parts").exists()
 
 
 def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
@@ -284,6 +287,17 @@ def test_agents_hold_then_land_when_the_world_goes_silent(swarm_factory):
         text = Path(sw.run / "logs" / f"agent-{i}.log").read_text()
         assert text.index("holding") < text.index("landing")
     assert cfg.sensor_timeout + cfg.hold_time < took < 10.0
+    # The world's record survives its kill -9: the parts of its log up to a second before, and a partial
+    # summary that says the record is incomplete (swarm up reports it as a problem).
+    from rotorswarm.sim.chunks import read_log
+    from rotorswarm.swarm.launch import run_problems
+
+    t = read_log(sw.run, "world")["t"].to_numpy()
+    assert len(t) and t[0] == 0.0 and t[-1] > 0.5 and np.all(np.diff(t) > 0)
+    world = res["world"]
+    assert world["complete"] is False and world["logged_until_s"] >= t[-1] - 1e-9
+    assert any("did not finish its record" in p for p in run_problems(cfg, world))
+    assert not (sw.run / "COMPLETE").exists()
 
 
 def test_swarm_up_and_swarm_down_from_the_command_line(tmp_path):

@@ -418,6 +418,20 @@ class Simulation:
         log = self._logger.finish() if self._logger is not None else {}
         return SimResult(log, out, list(switch))
 
+    def logged_since(self, row: int) -> tuple[dict[str, np.ndarray], int]:
+        """The log rows from ``row`` on (copies, the same keys as :attr:`SimResult.log`) and the next row.
+
+        For writing a running simulation's log incrementally (:mod:`rotorswarm.sim.chunks`): call it with
+        the row it returned last time.
+        """
+        lg = self._logger
+        if lg is None:
+            return {}, row
+        end = lg.i
+        out = {k: v[row:end].copy() for k, v in lg.data.items()}
+        out.update({f"ctrl_{k}": v[row:end].copy() for k, v in lg.extra.items()})
+        return out, end
+
     def run(self, duration: float, progress: Callable[[float], None] | None = None) -> SimResult:
         """Simulate ``duration`` seconds from t = 0 and log them.
 

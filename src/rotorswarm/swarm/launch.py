@@ -185,6 +185,11 @@ def run_problems(cfg: SwarmConfig, world: dict[str, Any]) -> list[str]:
     if not world:
         return ["the world wrote no summary (it was killed, or failed to start: see logs/world.out)"]
     out = []
+    if world.get("complete") is False:  # only the partial summary of a world that was killed
+        out.append(
+            f"the world did not finish its record (killed after t = {world.get('logged_until_s', 0.0):.1f} s); "
+            "the log up to then is in world.parts/ (rotorswarm.sim.chunks.read_log)"
+        )
     for e in world.get("events", []):
         if e.get("event") == "landed":
             out.append(

@@ -340,7 +340,23 @@ def swarm_metrics(
     return out
 
 
+RECORD_EVERY_S = 1.0  # wall-clock seconds between the world's log parts and partial summaries
+
+
+def _write_json_atomic(path: Path, obj: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=float))
+    os.replace(tmp, path)
+
+
 def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None) -> dict[str, Any]:
+    """Run the world of ``cfg`` (the ``rotorswarm world`` process) and return its summary.
+
+    With ``run_dir``, the log is written as it goes (``world.parts/``, one part per second of wall time,
+    and a partial ``world.json`` with ``"complete": false``); at the end ``world.parquet``, the full
+    ``world.json`` (``"complete": true``) and a ``COMPLETE`` marker replace them. A world killed with
+    ``kill -9`` leaves the parts (:func:`rotorswarm.sim.chunks.read_log` reads them) and the partial summary.
+    """
     from rotorswarm.swarm.process import ignore_interrupts, quiet_gc, setup_logging, terminate_as_interrupt
 
     terminate_as_interrupt()
@@ -351,6 +367,23 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
         "world up on %s: %d vehicles, %s", cfg.endpoint("world"), cfg.n, "lock-step" if cfg.lockstep else "real time"
     )
     interrupted = False
+    missing: list[int] = []
+    chunks = None
+    if run_dir:  # the log as it goes: a kill -9 loses at most RECORD_EVERY_S of it (sim/chunks.py)
+        from rotorswarm.sim.chunks import ChunkedLog
+
+        for stale in ("COMPLETE", "world.json"):
+            (run_dir / stale).unlink(missing_ok=True)
+        chunks = ChunkedLog(world, run_dir, "world", RECORD_EVERY_S, {"swarm": cfg.name})
+
+    def record(t: float) -> None:
+        if chunks is not None and chunks.due():
+            chunks.flush()
+            partial = {"complete": False, "logged_until_s": t, "missing_at_start": missing, "events": world.events}
+            _write_json_atomic(run_dir / "world.json", partial)
+        if progress is not None:
+            progress(t)
+
     try:
         world.warm_up()
         quiet_gc()
@@ -358,7 +391,7 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
         world.states_sub.undeclare()  # the states were needed for the roll call only
         world._control_msg(1)
         log.info("started: %d of %d agents present", cfg.n - len(missing), cfg.n)
-        res = world.run(cfg.duration, progress=progress)
+        res = world.run(cfg.duration, progress=record)
         interrupted = bool(res.info["interrupted"])
     except KeyboardInterrupt:
         interrupted = True
@@ -385,11 +418,11 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
             + Counter(world.handler_errors)
         )
         summary["rejected_by_reason"] = dict(Counter(world.motors.reasons) + Counter(world.states.reasons))
-        if run_dir:
-            from rotorswarm.sim.results import write_parquet
-
-            write_parquet(res, run_dir / "world.parquet", {"swarm": cfg.name})
+        if chunks is not None:
+            chunks.complete(res)
+    summary["complete"] = True
     if run_dir:
-        (run_dir / "world.json").write_text(json.dumps(summary, indent=2, default=float))
+        _write_json_atomic(run_dir / "world.json", summary)
+        (run_dir / "COMPLETE").write_text("world.json world.parquet\n")
     log.info("world done: %s", {k: summary.get(k) for k in ("shape_error_m", "balance_error", "min_separation_m")})
     return summary
