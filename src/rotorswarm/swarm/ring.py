@@ -27,9 +27,8 @@ from __future__ import annotations
 from collections.abc import Collection, Iterable, Mapping
 from typing import Any
 
-from rotorswarm.swarm.messages import Message, Mode
+from rotorswarm.swarm.messages import Message, Mode, mode_of
 
-STATE_MODE = 6  # index of the mode in a STATE body (position 3, velocity 3, mode 1)
 FLYING_MODES = (Mode.FLYING, Mode.HOLDING)
 FULL_LINKS_MAX = 32  # a closed-curve swarm of up to this many agents links every pair (order repair)
 ARC_TIE = 1e-3  # relative to the curve's length: nearer than this counts as equally near (keep neighbours)
@@ -37,13 +36,7 @@ ARC_TIE = 1e-3  # relative to the curve's length: nearer than this counts as equ
 
 def state_mode(msg: Message) -> Mode | None:
     """The mode a STATE message reports, or None if its value is not a known :class:`Mode`."""
-    value = float(msg.body[STATE_MODE])
-    if not value.is_integer():
-        return None
-    try:
-        return Mode(int(value))
-    except ValueError:
-        return None
+    return mode_of(msg.body)
 
 
 def live_states(
