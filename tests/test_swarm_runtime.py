@@ -336,6 +336,48 @@ def test_swarm_up_and_swarm_down_from_the_command_line(tmp_path):
         assert json.loads((run / f"agent-{i}.json").read_text())["steps"] > 0
 
 
+def test_swarm_up_lets_its_agents_land_when_the_world_is_killed(tmp_path):
+    """kill -9 of the world: `swarm up` does not stop the agents mid-air; they hold, land and exit by
+    themselves, and it exits 1 saying the world's record is unfinished."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    run = tmp_path / "cli"
+    cmd = [
+        sys.executable,
+        "-m",
+        "rotorswarm.cli",
+        "swarm",
+        "up",
+        "--agents",
+        "3",
+        "--duration",
+        "60",
+        "--run",
+        str(run),
+    ]
+    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        end = time.monotonic() + 60
+        log = run / "logs" / "world.log"
+        while not (log.exists() and "started:" in log.read_text()):
+            assert time.monotonic() < end and up.poll() is None
+            time.sleep(0.1)
+        time.sleep(2.5)
+        os.kill(json.loads((run / "pids.json").read_text())["world"], signal.SIGKILL)
+        out, _ = up.communicate(timeout=60)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 1, out
+    assert "did not finish its record" in out, out
+    for i in range(3):
+        agent = json.loads((run / f"agent-{i}.json").read_text())
+        assert agent["mode"] == "landed" and "no sensor data" in agent["reason"], agent
+
+
 def test_the_web_page_backend_drives_a_running_swarm(swarm_factory):
     """The draw-and-fly server's swarm backend: it sees the world's vehicles, its shape switch is flown by
     the agents and converges, a shape outside the geofence is refused before it is sent, and stop lands."""

@@ -137,6 +137,8 @@ def _swarm_up(args: argparse.Namespace) -> int:
             task = prog.add_task("fly", total=cfg.duration, procs="")
             while swarm.wait_world(0.25) is None:
                 prog.update(task, completed=min(time.monotonic() - t0, cfg.duration), procs=f"{len(swarm.alive())} up")
+        if not swarm.wait_agents_landed():  # a world that died leaves its agents to land themselves
+            console.print("[yellow]agents still running after the world ended: stopping them[/yellow]")
     except KeyboardInterrupt:
         console.print("[yellow]interrupted: stopping every process[/yellow]")
     codes = swarm.stop()

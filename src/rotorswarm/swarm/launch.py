@@ -110,6 +110,24 @@ class SwarmProcesses:
     def alive(self) -> list[str]:
         return [k for k, p in self.procs.items() if p.poll() is None]
 
+    def wait_agents_landed(self, timeout: float | None = None) -> bool:
+        """After the world has ended, give the agents time to end on their own, and say whether they did.
+
+        A world that ended normally has sent them its stop, and they exit at once. A world that died
+        (killed, crashed) leaves them without sensor data: each holds for ``sensor_timeout``, lands over
+        ``hold_time``, stops its motors and exits (the agent's failsafe), which is what a vehicle without
+        its link should do, rather than being stopped mid-air by a signal. ``timeout`` defaults to
+        ``sensor_timeout + hold_time + AGENT_LAND_GRACE_S``.
+        """
+        if timeout is None:
+            timeout = self.cfg.sensor_timeout + self.cfg.hold_time + AGENT_LAND_GRACE_S
+        end = time.monotonic() + timeout
+        while any(k != "world" for k in self.alive()):
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.1)
+        return True
+
     def stop(self, grace: float = 5.0) -> dict[str, int | None]:
         """SIGTERM every process, wait ``grace`` seconds, SIGKILL whatever is left; returns exit codes."""
         for p in self.procs.values():
@@ -173,6 +191,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
+AGENT_LAND_GRACE_S = 5.0  # beyond sensor_timeout + hold_time: motors off 2 s after landing, then exit
 SEPARATION_MARGIN_M = 0.05  # how far below min_separation two vehicles may come before a run fails
 
 
