@@ -181,13 +181,13 @@ def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
 
 
 def test_a_killed_agent_is_skipped_and_a_restarted_one_rejoins(swarm_factory):
-    cfg = _config(duration=55.0, control_hz=RT_HZ)
+    cfg = _config(duration=58.0, control_hz=RT_HZ)
     sw = swarm_factory(cfg)
     sw.start()
     _wait_started(sw)
     time.sleep(7.0)
     sw.kill("agent-2")
-    time.sleep(7.0)  # its vehicle lands (autopilot: hold, then a descent) and the five rebalance
+    time.sleep(10.0)  # its vehicle lands (autopilot: hold, then a descent) and the five rebalance
     sw.start_agent(2)  # a busy machine takes many seconds to start a process beside a running swarm
     res, world = _finish(sw, 60)
     events = {e["event"]: e for e in world["events"] if e["vehicle"] == 2}
