@@ -300,23 +300,42 @@ def test_agents_hold_then_land_when_the_world_goes_silent(swarm_factory):
     assert not (sw.run / "COMPLETE").exists()
 
 
+def _cli_swarm_up(run: Path):
+    """``rotorswarm swarm up`` of 3 agents for 60 s in a subprocess, returned once its world has started."""
+    import subprocess
+    import sys
+
+    cmd = [
+        sys.executable,
+        "-m",
+        "rotorswarm.cli",
+        "swarm",
+        "up",
+        "--agents",
+        "3",
+        "--duration",
+        "60",
+        "--run",
+        str(run),
+    ]
+    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    end = time.monotonic() + 60
+    log = run / "logs" / "world.log"
+    while not (log.exists() and "started:" in log.read_text()):
+        if time.monotonic() > end or up.poll() is not None:
+            up.kill()
+            raise AssertionError("swarm up did not start its world")
+        time.sleep(0.1)
+    return up
+
+
 def test_swarm_up_and_swarm_down_from_the_command_line(tmp_path):
     import subprocess
     import sys
 
     run = tmp_path / "cli"
-    up = subprocess.Popen(
-        [sys.executable, "-m", "rotorswarm.cli", "swarm", "up", "--agents", "3", "--duration", "60", "--run", str(run)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    up = _cli_swarm_up(run)
     try:
-        end = time.monotonic() + 60
-        log = run / "logs" / "world.log"
-        while not (log.exists() and "started:" in log.read_text()):
-            assert time.monotonic() < end and up.poll() is None
-            time.sleep(0.1)
         time.sleep(1.0)
         pids = json.loads((run / "pids.json").read_text())
         assert sorted(pids) == ["agent-0", "agent-1", "agent-2", "world"]
@@ -341,30 +360,10 @@ def test_swarm_up_lets_its_agents_land_when_the_world_is_killed(tmp_path):
     themselves, and it exits 1 saying the world's record is unfinished."""
     import os
     import signal
-    import subprocess
-    import sys
 
     run = tmp_path / "cli"
-    cmd = [
-        sys.executable,
-        "-m",
-        "rotorswarm.cli",
-        "swarm",
-        "up",
-        "--agents",
-        "3",
-        "--duration",
-        "60",
-        "--run",
-        str(run),
-    ]
-    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    up = _cli_swarm_up(run)
     try:
-        end = time.monotonic() + 60
-        log = run / "logs" / "world.log"
-        while not (log.exists() and "started:" in log.read_text()):
-            assert time.monotonic() < end and up.poll() is None
-            time.sleep(0.1)
         time.sleep(2.5)
         os.kill(json.loads((run / "pids.json").read_text())["world"], signal.SIGKILL)
         out, _ = up.communicate(timeout=60)
