@@ -80,7 +80,7 @@ class _SlowedSitl:
 
 
 def test_a_slowed_sitl_is_brought_back_to_its_clock_rate():
-    """Skipping stamps on every missed reply would keep a slowed SITL slowed for ever (CI: CALIB in 3 starts)."""
+    """Skipping stamps on every missed reply would keep a slowed SITL slowed for ever (a modelled lock-up)."""
     from rotorswarm.control.registry import make_controller
     from rotorswarm.disturbance.mismatch import ModelMismatch
     from rotorswarm.sensing.imu import IMU
@@ -110,6 +110,8 @@ def test_msp_frames_round_trip_and_bad_checksum():
 def test_bad_config_is_refused_by_name():
     with pytest.raises(ConfigError, match=r"betaflight\.max_rate_deg_s"):
         bf.BetaflightConfig(max_rate_deg_s=5000.0)
+    with pytest.raises(ConfigError, match=r"betaflight\.arm_timeout_s"):
+        bf.BetaflightConfig(arm_timeout_s=0.0)
     with pytest.raises(ConfigError, match=r"betaflight\.k_R"):
         bf.BetaflightConfig(k_R=(1.0, -1.0, 1.0))
 

@@ -79,8 +79,8 @@ SKIP_S = 0.021  # > the 20 ms beyond which sitl.c does not update its clock rate
 # After this many unanswered exchanges in a row the bridge stops skipping, so that sitl.c measures its clock
 # rate again from packets 2 ms apart. Skipping on every miss could lock a slowed SITL: a starved moment
 # leaves sitl.c with a clock rate ≪ 1, its PID loop then answers too late, every exchange misses, every
-# packet is stamped 23 ms after the last, and sitl.c never updates the rate again (seen on a loaded CI
-# machine as "arming disabled by CALIB": the gyro calibration never finished in 3 starts).
+# packet is stamped 23 ms after the last, and sitl.c never updates the rate again (modelled in
+# tests/test_betaflight.py; CI's "arming disabled by CALIB" turned out to be the barometer, see arm_timeout_s).
 RESYNC_AFTER_MISSES = 10
 
 
@@ -105,7 +105,12 @@ class BetaflightConfig:
     extra_cli : tuple of str
         CLI lines run after :data:`SITL_CLI` (e.g. PID gains).
     start_timeout_s : float
-        How long to wait for the SITL's MSP port and for it to arm.
+        How long to wait for the SITL's MSP port and its CLI.
+    arm_timeout_s : float
+        How long to wait for it to arm. The SITL build always has a virtual barometer (``baroInit`` ignores
+        ``baro_hardware``), and arming waits for its calibration (``CALIB``): 100 samples from a low-priority
+        task that the 8 kHz gyro loop leaves a few runs a second, about 12 s here on an idle machine, longer
+        on a busy one.
     """
 
     max_rate_deg_s: float = 1000.0
@@ -115,9 +120,11 @@ class BetaflightConfig:
     reply_timeout_s: float = 0.005
     extra_cli: tuple[str, ...] = ()
     start_timeout_s: float = 10.0
+    arm_timeout_s: float = 45.0
 
     def __post_init__(self) -> None:
-        for name in ("max_rate_deg_s", "exchange_hz", "outer_hz", "reply_timeout_s", "start_timeout_s"):
+        names = ("max_rate_deg_s", "exchange_hz", "outer_hz", "reply_timeout_s", "start_timeout_s", "arm_timeout_s")
+        for name in names:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"betaflight.{name}", f"must be a finite number > 0, got {v!r}")
@@ -145,7 +152,6 @@ SITL_CLI: tuple[str, ...] = (
     "set pwr_on_arm_grace = 0",
     "set throttle_boost = 0",  # the throttle stick is a thrust command: no high-pass boost
     "set small_angle = 180",  # may arm at any attitude (the vehicle arms in the air, frozen)
-    "set baro_hardware = NONE",  # unused in rate mode; its calibration held arming (CALIB) for ~10 s
     # RC lost for 2 s -> Betaflight's failsafe (it drops the vehicle). Shorter, a loaded machine that stalls
     # the bridge for half a second (CPU starvation, not a lost radio) made the SITL disarm in the air.
     "set failsafe_delay = 20",
@@ -582,7 +588,7 @@ class BetaflightLoop:
         Raises
         ------
         SitlError
-            If it does not arm within ``start_timeout_s``, naming Betaflight's reasons.
+            If it does not arm within ``arm_timeout_s``, naming Betaflight's reasons.
         """
         cfg = self.config
         off = rc_channels(np.zeros(3), 0.0, False, cfg.max_rate_deg_s, (0.0, 1.0))
@@ -599,9 +605,9 @@ class BetaflightLoop:
                 fdm_bytes(time.monotonic() - self.t0, np.zeros(3), f, R, pos, vel), (self.link.host, PORT_STATE)
             )
             time.sleep(0.002)
-        deadline = time.monotonic() + cfg.start_timeout_s
+        deadline = time.monotonic() + cfg.arm_timeout_s
         st = None
-        while time.monotonic() < deadline:  # wait for the gyro calibration and RX to settle
+        while time.monotonic() < deadline:  # wait for the gyro and barometer calibrations and RX to settle
             self._still(state, 0.2, off)
             st = msp.status()
             if set(st.arming_disabled) <= {"ARM_SWITCH"}:
@@ -612,7 +618,7 @@ class BetaflightLoop:
             if st.armed:
                 return
         reasons = ", ".join(st.arming_disabled) if st is not None else "no status"
-        raise SitlError(f"Betaflight SITL did not arm within {cfg.start_timeout_s} s: arming disabled by {reasons}")
+        raise SitlError(f"Betaflight SITL did not arm within {cfg.arm_timeout_s} s: arming disabled by {reasons}")
 
     def calibrate(
         self, state: tuple[np.ndarray, np.ndarray, np.ndarray], sticks: tuple[float, ...] = (0.3, 0.5, 0.7)
