@@ -40,7 +40,7 @@ sitl: $(STAMP)
 	$(BIN)/python -m rotorswarm.bridges.firmware
 
 test: $(STAMP) browser lint sitl
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=25
 
 bench: $(STAMP) browser
 	$(BIN)/python benchmarks/run_all.py

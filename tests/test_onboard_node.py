@@ -19,7 +19,7 @@ from rotorswarm.swarm.failsafe import LANDING_TIME_S, Action, Failsafe
 from rotorswarm.swarm.launch import number_along_shape
 from rotorswarm.swarm.messages import Kind, Message, Mode, sensor_body, state_body
 from rotorswarm.swarm.node import OLD_COMMAND, STALE_COMMAND, UNSTAMPED_COMMAND, OnboardNode
-from rotorswarm.swarm.operator import OperatorCommand, shape_command
+from rotorswarm.swarm.operator import OperatorCommand, parse_command, shape_command
 from rotorswarm.swarm.ring import RingRecord, live_states, ring_neighbours, state_mode, wanted
 
 CIRCLE = {"type": "circle", "center": [0, 0], "radius": 1.2}
@@ -204,6 +204,13 @@ def test_a_node_takes_its_neighbours_along_the_curve_whatever_their_ids():
     for k in range(3, 260):
         node.step(0.01 * k, _sensor(pos[1]), {j: _state(j, 0.01 * k, pos[j]) for j in (0, 2, 3, 4, 5)})
     assert node.ring_now == (4, 3) and node.wanted == {4, 0, 3, 2}  # 40° and 0° behind, 100° and 200° ahead
+    # A switch to a sphere (3D: every agent is a neighbour of the spacing law): it hears all of them again,
+    # and keeps hearing them (a narrowed listen had two agents that never heard each other meet at one spot).
+    sphere = parse_command(shape_command(9, {"type": "sphere", "center": [0, 0, 2.0], "radius": 1.2}), cfg)
+    assert node.offer(sphere) is None
+    for k in range(260, 300):
+        node.step(0.01 * k, _sensor(pos[1]), {j: _state(j, 0.01 * k, pos[j]) for j in (0, 2, 3, 4, 5)})
+    assert node.wanted == {0, 2, 3, 4, 5} and len(node.stack.nearby) == 5
 
 
 def test_a_large_swarm_keeps_the_ring_of_ids():

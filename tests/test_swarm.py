@@ -163,6 +163,31 @@ def test_a_good_command_gives_the_shape_at_its_altitude():
     assert np.allclose(moving.center(2.0), [1.0, 0.0, 1.0]) and moving.scale(2.0) == pytest.approx(1.2)
 
 
+def test_a_moving_shape_is_fenced_over_its_whole_motion():
+    """The geofence holds a moving shape over the whole flight (to ``duration``), not only at its t0."""
+    from rotorswarm.formation.specs import swept_box
+
+    box = np.array([[-1.0, -1.0, np.nan], [1.0, 1.0, np.nan]])
+    swept = swept_box(box, np.array([0.0, 0.0, 1.0]), np.array([0.1, 0.0, 0.0]), 0.0, 20.0)
+    assert np.allclose(swept[:, :2], [[-1.0, -1.0], [3.0, 1.0]]) and np.isnan(swept[:, 2]).all()
+    # The scale grows to its clip (4) at t = 30 s with rate 0.1 and stays there: the box is the clip's.
+    grown = swept_box(box, np.zeros(3), np.zeros(3), 0.1, 100.0)
+    assert np.allclose(grown[:, :2], [[-4.0, -4.0], [4.0, 4.0]])
+    shrink = swept_box(box, np.zeros(3), np.array([0.0, 0.2, 0.0]), -0.5, 10.0)  # clips at 0.25 after 1.5 s
+    assert np.allclose(shrink[:, :2], [[-1.0, -1.0], [1.0, 2.0 + 0.25]])
+    # A command whose circle drifts out of the ±5 m fence at 0.2 m/s within the 30 s flight is refused...
+    drift = {"type": "circle", "center": [0, 0], "radius": 1.2, "motion": {"velocity": [0.2, 0, 0]}}
+    with pytest.raises(ConfigError, match="leaves the flight area along x") as e:
+        parse_command(shape_command(1, drift, 1.0), _cfg())
+    assert e.value.field == "command.shape"
+    # ...one that stays inside until the end is taken, and so is the same drift in a shorter flight.
+    slow = {**drift, "motion": {"velocity": [0.1, 0, 0]}}
+    assert parse_command(shape_command(1, slow, 1.0), _cfg()).shape.center(30.0)[0] == pytest.approx(3.0)
+    assert parse_command(shape_command(1, drift, 1.0), _cfg(duration=15.0)).type == "shape"
+    with pytest.raises(ConfigError, match="leaves the flight area"):  # the launch shape is fenced the same way
+        _cfg(shape=drift)
+
+
 def test_header_layout_is_what_the_docs_say():
     data = _state(sender=5, seq=9, stamp=2.5, nonce=11, sent=3.0)
     magic, version, kind, sender, seq, stamp, sent, nonce = struct.unpack_from("<2sBBHIddI", data)

@@ -180,6 +180,39 @@ def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
     assert "already running" in (sw.run / "logs" / "agent-3-second.out").read_text()
 
 
+def test_shape_changes_keep_every_vehicle_apart(swarm_factory):
+    """A mission in lock-step (every agent takes each shape at the same instant): the circle moved 2.3 m,
+    then a triangle, a free curve and a sphere. Each switch reorders the agents along the new shape, and
+    the collision filter sees every vehicle, not only the ring neighbours: no two vehicles come closer than
+    min_separation − 5 cm at any sample, and each shape is formed (#20 item 4)."""
+    from rotorswarm.formation.metrics import min_separation
+
+    a = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    schedule = [
+        {"t": 6.0, "shape": {**CIRCLE, "center": [2.3, 0]}},
+        {"t": 14.0, "shape": {"type": "polygon", "vertices": [[0, 1.6], [-1.386, -0.8], [1.386, -0.8]]}},
+        {
+            "t": 22.0,
+            "shape": {"type": "curve", "points": np.column_stack([1.8 * np.cos(a), 1.1 * np.sin(a)]).round(4).tolist()},
+        },
+        {"t": 30.0, "shape": {"type": "sphere", "center": [0, 0, 2.0], "radius": 1.2}},
+    ]
+    cfg = _config(lockstep=True, duration=40.0, schedule=schedule, control_hz=RT_HZ)
+    sw = swarm_factory(cfg)
+    sw.start()
+    res, world = _finish(sw, 300)
+    log = _world_log(sw)
+    assert [s["t"] for s in world["shapes"]] == pytest.approx([0.0] + [e["t"] for e in schedule], abs=0.02)
+    assert all(res[f"agent-{i}"]["reason"] == "the world ended the run" for i in range(cfg.n)), res
+    sep = min_separation(log["position"][log["t"] > 1.0])  # after take-off from the 1 m start grid
+    assert sep >= cfg.min_separation - 0.05, sep
+    ends = [e["t"] for e in schedule] + [cfg.duration]
+    for k, entry in enumerate([{"shape": CIRCLE}, *schedule]):  # each shape formed before the next
+        alt = None if entry["shape"]["type"] == "sphere" else cfg.altitude
+        m = swarm_metrics(cfg, log, np.ones(cfg.n, bool), entry["shape"], alt, until=ends[k])
+        assert m["shape_error_m"] < 0.1, (k, m)
+
+
 def test_a_killed_agent_is_skipped_and_a_restarted_one_rejoins(swarm_factory):
     cfg = _config(duration=58.0, control_hz=RT_HZ)
     sw = swarm_factory(cfg)
@@ -229,8 +262,13 @@ def test_the_formation_converges_with_20_percent_loss_and_50_to_150_ms_delay(swa
     t_switch = world["shapes"][-1]["t"]
     circle = swarm_metrics(cfg, log, np.ones(6, bool), until=t_switch)
     assert circle["converged_at_s"] is not None and circle["shape_error_m"] < 0.05, circle
-    assert world["shapes"][-1]["shape"] == tri and world["converged_at_s"] is not None, world
-    assert world["shape_error_m"] < 0.05 and world["balance_error"] < 0.03
+    # On failure, say how long the triangle took and how the agents kept time (a slow CI run once converged
+    # only in the last 2 s, 17 s after the switch; here it takes about 7 s, idle or beside 2 CPU hogs).
+    timing = {k: world.get(k) for k in ("converged_at_s", "shape_error_m", "balance_error", "late_ticks")}
+    timing.update(t_switch=t_switch, late_commands=world.get("late_commands"))
+    timing.update(ring_changes={i: len(res[f"agent-{i}"]["ring_changes"]) for i in range(6)})
+    assert world["shapes"][-1]["shape"] == tri and world["converged_at_s"] is not None, timing
+    assert world["shape_error_m"] < 0.05 and world["balance_error"] < 0.03, timing
     dropped = sum(res[f"agent-{i}"]["dropped_by_injection"] for i in range(6))
     got = sum(res[f"agent-{i}"]["neighbour_messages"] for i in range(6))
     assert 0.17 < dropped / got < 0.23

@@ -32,6 +32,8 @@ import numpy as np
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.shapes import Circle, ClosedCurve, Ellipsoid, MovingShape, Shape, Sphere, polygon
 
+SCALE_BOUNDS = (0.25, 4.0)  # a moving shape's scale is clipped to this range (its motion's scale_rate)
+
 __all__ = [
     "ShapeType",
     "describe_shapes",
@@ -213,11 +215,15 @@ def shape_type(name: Any, where: str = "shape") -> ShapeType:
 
 
 # -- specifications ---------------------------------------------------------------------------------------
-def shape_from_spec(spec: Any, where: str = "shape", altitude: float | None = None) -> tuple[Shape, np.ndarray]:
+def shape_from_spec(
+    spec: Any, where: str = "shape", altitude: float | None = None, until: float | None = None
+) -> tuple[Shape, np.ndarray]:
     """Build a shape from its specification; also returns its bounding box ``(2, 3)`` (z unset for 2D).
 
     2D shapes given by (x, y) points are placed at ``altitude`` (0 if None). A ``"motion"`` makes the
-    shape a :class:`~rotorswarm.formation.shapes.MovingShape` (see the module docstring).
+    shape a :class:`~rotorswarm.formation.shapes.MovingShape` (see the module docstring); its box is then
+    the one it sweeps from its ``t0`` to ``until`` (:func:`swept_box`), or, with ``until`` None, its box at
+    ``t0``.
 
     Parameters
     ----------
@@ -227,6 +233,8 @@ def shape_from_spec(spec: Any, where: str = "shape", altitude: float | None = No
         The field the specification came from, for errors (``"formation.shape"``).
     altitude : float, optional
         The height (m) of a 2D shape.
+    until : float, optional
+        The time (s) up to which a moving shape's box is swept (the end of the flight).
 
     Returns
     -------
@@ -247,8 +255,27 @@ def shape_from_spec(spec: Any, where: str = "shape", altitude: float | None = No
         t0 = float(motion.get("t0", 0.0))
         if not (math.isfinite(rate) and math.isfinite(t0)):
             raise ConfigError(f"{where}.motion", "scale_rate and t0 must be finite")
+        if until is not None:
+            box = swept_box(box, _own_center(shape), vel, rate, until - t0)
         shape = _moving(kind, shape, vel, rate, t0)
     return shape, box
+
+
+def swept_box(box: np.ndarray, center: np.ndarray, velocity: np.ndarray, scale_rate: float, span: float) -> np.ndarray:
+    """The box ``(2, 3)`` a moving shape sweeps over ``span`` seconds of its motion (:func:`_moving`).
+
+    Its box at time τ after ``t0`` is ``c0 + v τ + (box − c0) s(τ)``, with ``s = clip(1 + rate τ, 0.25, 4)``:
+    piecewise linear in τ, so its extremes lie at τ = 0, τ = ``span`` or where ``s`` reaches a clip bound.
+    """
+    taus = [0.0, max(float(span), 0.0)]
+    if scale_rate != 0.0:
+        taus += [tk for bound in SCALE_BOUNDS if 0.0 < (tk := (bound - 1.0) / scale_rate) < taus[1]]
+    corners = []
+    for tau in taus:
+        s = float(np.clip(1.0 + scale_rate * tau, *SCALE_BOUNDS))
+        corners.append(center + velocity * tau + (box - center) * s)
+    c = np.array(corners)  # (k, 2, 3); NaN z (a 2D shape) stays NaN
+    return np.stack([c.min(axis=(0, 1)), c.max(axis=(0, 1))])
 
 
 def _own_center(shape: Shape) -> np.ndarray:
@@ -265,7 +292,7 @@ def _moving(kind: ShapeType, shape: Shape, vel: np.ndarray, rate: float, t0: flo
     return MovingShape(
         kind.local(shape, c0),
         center=lambda t: c0 + vel * max(t - t0, 0.0),
-        scale=lambda t: float(np.clip(1.0 + rate * max(t - t0, 0.0), 0.25, 4.0)),
+        scale=lambda t: float(np.clip(1.0 + rate * max(t - t0, 0.0), *SCALE_BOUNDS)),
     )
 
 

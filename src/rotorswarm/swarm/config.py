@@ -81,6 +81,9 @@ class SwarmConfig:
     # a relative path in a config file is relative to that file's folder.
     security: bool = False
     keys: str = ""
+    # A mission: shape changes at given world times, taken by every agent at the same control instant
+    # (the operator's command, scripted): [{"t": 10.0, "shape": {...}, "altitude": 1.2}, ...].
+    schedule: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.spacing, self.spacing_s = check_spacing(self.spacing, self.spacing_s)
@@ -90,7 +93,8 @@ class SwarmConfig:
             raise ConfigError("n", f"a swarm needs at least 2 agents, got {self.n!r}")
         if self.n > 400:
             raise ConfigError("n", f"at most 400 agents per swarm (one port each), got {self.n}")
-        shape, box = shape_from_spec(self.shape)
+        until = self.duration if isinstance(self.duration, (int, float)) else None  # checked below
+        shape, box = shape_from_spec(self.shape, until=until)  # a moving shape: fenced until the end
         self.geofence.check(box, self.altitude if holds_altitude(shape) else None)
         if holds_altitude(shape) and self.altitude is None:
             raise ConfigError("altitude", "a 2D shape needs the altitude to fly it at")
@@ -133,6 +137,41 @@ class SwarmConfig:
                 )
         if self.security and not self.keys:
             raise ConfigError("keys", "security is on: give the folder of the swarm's keys (`rotorswarm swarm keys`)")
+        self.scheduled_shapes()  # every entry checked by the agents' rules, before anything flies
+
+    def scheduled_shapes(self) -> list[tuple[float, Shape, float | None, dict]]:
+        """The :attr:`schedule` as ``(t, shape, altitude, spec)``, each shape checked as an operator's command
+        is (:func:`~rotorswarm.swarm.operator.check_shape`: fenced over its motion, room for every agent);
+        ConfigError naming ``schedule[k]...`` otherwise."""
+        from rotorswarm.swarm.operator import check_shape  # operator imports this module
+
+        if not isinstance(self.schedule, list):
+            raise ConfigError(
+                "schedule", f"must be a list of {{t, shape, altitude}}, got {type(self.schedule).__name__}"
+            )
+        out, last = [], 0.0
+        for k, entry in enumerate(self.schedule):
+            where = f"schedule[{k}]"
+            if not isinstance(entry, dict) or set(entry) - {"t", "shape", "altitude"}:
+                raise ConfigError(where, f"must be an object with t, shape and altitude, got {str(entry)[:60]!r}")
+            t = entry.get("t")
+            ok = isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)
+            if not (ok and last < t < self.duration):
+                raise ConfigError(
+                    f"{where}.t", f"must increase and lie in ({last:g}, duration {self.duration:g}), got {t!r}"
+                )
+            shape, alt = check_shape(
+                entry.get("shape"),
+                entry.get("altitude", self.altitude),
+                self.geofence,
+                self.min_separation,
+                self.n,
+                where,
+                until=self.duration,
+            )
+            out.append((float(t), shape, alt, entry["shape"]))
+            last = t
+        return out
 
     # -- derived ---------------------------------------------------------------------------------
     def target(self) -> Shape:

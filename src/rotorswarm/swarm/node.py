@@ -30,6 +30,7 @@ from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import agent_velocity, arc_positions
 from rotorswarm.formation.case import FormationCase, onboard_model
 from rotorswarm.formation.metrics import holds_altitude, shape_at, uses_cycle
+from rotorswarm.formation.shapes import Shape
 from rotorswarm.formation.stack import FormationController, formation_limits
 from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.messages import Message, Mode, split_sensor
@@ -226,6 +227,7 @@ class OnboardNode:
         self.wanted: set[int] = set(self.links)
         self.commands = CommandGate()
         self._pending: deque[OperatorCommand] = deque(maxlen=1)  # written by the agent's network thread
+        self._schedule = deque(cfg.scheduled_shapes())  # the mission's shape changes, by world time
 
     # -- operator commands ------------------------------------------------------------------------------
     def offer(self, cmd: OperatorCommand, now: float | None = None) -> str | None:
@@ -263,14 +265,15 @@ class OnboardNode:
             lands open loop), and the node's mode.
         """
         self.new_changes = []
+        while self._schedule and t + 1e-9 >= self._schedule[0][0]:  # the mission's next shape is due
+            _, shape, altitude, _ = self._schedule.popleft()
+            self._set_shape(shape, altitude)
         cmd = self._pending.popleft() if self._pending else None
         if cmd is not None:
             if cmd.type == "land":
                 self.mode, self.reason = Mode.LANDING, "the operator asked to land"
                 return None, self.mode
-            self.stack.set_shape(cmd.shape, cmd.altitude)
-            self.planar = uses_cycle(cmd.shape)
-            self._listen_wide_until = -1.0  # a new shape may reorder the agents: listen to everyone again
+            self._set_shape(cmd.shape, cmd.altitude)
         p, v, R, w, a = split_sensor(sensor)
         if self.steps % self.law_every == 0:
             self._law_inputs(t, p, neighbours)
@@ -280,6 +283,12 @@ class OnboardNode:
         speeds = self.allocator(out.thrust, out.torque)
         self.stack.applied(t, self.allocator.speeds_to_wrench(speeds))
         return speeds[0], self.mode
+
+    def _set_shape(self, shape: Shape, altitude: float | None) -> None:
+        self.stack.set_shape(shape, altitude)
+        self.planar = uses_cycle(shape)
+        self._listen_wide_until = -1.0  # a new shape may reorder the agents: listen to everyone again
+        self.wanted = set(self.links)
 
     def _listen(self, t: float, arcs: Mapping[int, float], length: float, nb: tuple[int, int] | None) -> None:
         """Whom to hear under the order repair: every linked agent for ``LISTEN_WIDE_S`` after the start, a
@@ -322,8 +331,9 @@ class OnboardNode:
             self.ring_now = nb
             if self.repairs:
                 self._listen(t, arcs, length, nb)
-        else:
+        else:  # a 3D shape: every linked agent is a neighbour of the spacing law, so hear them all
             stack.neighbour_positions = stack.nearby if len(live) else None
+            self.wanted = set(self.links)
         holding = stack.neighbour_positions is None
         self.mode = Mode.HOLDING if holding else Mode.FLYING
         self.reason = "no live neighbour on one side of the ring" if holding else ""

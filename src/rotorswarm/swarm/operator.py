@@ -125,7 +125,12 @@ def parse_command(data: bytes | str | dict, cfg: SwarmConfig) -> OperatorCommand
         raise ConfigError("command.type", f"must be 'shape' or 'land', got {str(kind)[:40]!r}")
     try:
         shape, altitude = check_shape(
-            data.get("shape"), data.get("altitude", cfg.altitude), cfg.geofence, cfg.min_separation, cfg.n
+            data.get("shape"),
+            data.get("altitude", cfg.altitude),
+            cfg.geofence,
+            cfg.min_separation,
+            cfg.n,
+            until=cfg.duration,
         )
     except ConfigError:
         raise
@@ -135,16 +140,26 @@ def parse_command(data: bytes | str | dict, cfg: SwarmConfig) -> OperatorCommand
 
 
 def check_shape(
-    spec: Any, altitude: Any, geofence: Geofence, min_separation: float, n: int, where: str = "command"
+    spec: Any,
+    altitude: Any,
+    geofence: Geofence,
+    min_separation: float,
+    n: int,
+    where: str = "command",
+    until: float | None = None,
 ) -> tuple[Shape, float | None]:
     """A shape for ``n`` agents: well formed, inside the geofence, holding them at ``min_separation``.
     Returns the shape and the altitude a 2D shape flies at (None for 3D); raises ConfigError naming the
-    field. Every agent checks operator commands with it, and so does the web page's server."""
+    field. A moving shape must stay inside the geofence over its whole motion up to ``until`` (the end of
+    the flight, world time); with ``until`` None a moving shape is refused (its motion has no end). Every
+    agent checks operator commands with it, and so does the web page's server."""
     if altitude is not None and (
         not isinstance(altitude, (int, float)) or isinstance(altitude, bool) or not math.isfinite(altitude)
     ):
         raise ConfigError(f"{where}.altitude", f"must be a number, got {altitude!r}")
-    shape, box = shape_from_spec(spec, f"{where}.shape", altitude)
+    if until is None and isinstance(spec, dict) and spec.get("motion") is not None:
+        raise ConfigError(f"{where}.shape.motion", "a moving shape needs a flight of known length to be fenced")
+    shape, box = shape_from_spec(spec, f"{where}.shape", altitude, until)
     planar = holds_altitude(shape)
     if planar and altitude is None:
         raise ConfigError(f"{where}.altitude", "a 2D shape needs an altitude")

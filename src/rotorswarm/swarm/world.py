@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections import Counter
+from collections import Counter, deque
 from pathlib import Path
 from typing import Any
 
@@ -116,6 +116,7 @@ class World(Simulation):
         self._subs = [self.session.declare_subscriber(key(cfg.name, "motor", "*"), self.motors)]
         self.states_sub = self.session.declare_subscriber(key(cfg.name, "state", "*"), self.states)
         self.shapes: list[dict[str, Any]] = [{"t": 0.0, "shape": cfg.shape, "altitude": cfg.altitude}]
+        self._schedule = deque(cfg.schedule)  # the mission's shape changes (checked by the configuration)
         self.commands = CommandGate()
         self.late_commands = np.zeros(n, int)
         self._t = 0.0
@@ -223,8 +224,12 @@ class World(Simulation):
 
     # -- the control instant -------------------------------------------------------------------------
     def _begin_instant(self, t: float) -> None:
-        """Before control instant ``t`` is sensed: note the time."""
+        """Before control instant ``t`` is sensed: note the time, and the mission's shapes now due."""
         self._t = t
+        while self._schedule and t + 1e-9 >= self._schedule[0]["t"]:
+            entry = self._schedule.popleft()
+            self.shapes.append({"t": t, "shape": entry["shape"], "altitude": entry.get("altitude", self.cfg.altitude)})
+            self.log.info("t = %.2f s: scheduled shape %s", t, entry["shape"])
 
     def _agents_command(self, t: float, est: StateEstimate, ref: Reference) -> np.ndarray:
         """The rotor speeds at control instant ``t``: publish every vehicle's sensor data, wait for the

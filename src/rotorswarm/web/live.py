@@ -126,6 +126,7 @@ class LiveFormation:
         self.area = area
         self.min_separation = min_separation
         self.max_uavs = max_uavs
+        self.until: float | None = None  # the flight's end (s): a moving shape is fenced up to it
         self.lock = threading.RLock()
         self.spec: dict | None = None
         self.altitude: float | None = None
@@ -142,7 +143,8 @@ class LiveFormation:
     # -- checks ------------------------------------------------------------------------------------------
     def check(self, spec: Any, altitude: Any, n: int) -> tuple[Shape, float | None]:
         """The shape of a request, or ConfigError naming the field (as an agent would refuse the command)."""
-        return check_shape(spec, 1.0 if altitude is None else altitude, self.area, self.min_separation, max(n, 2))
+        alt = 1.0 if altitude is None else altitude
+        return check_shape(spec, alt, self.area, self.min_separation, max(n, 2), until=self.until)
 
     # -- snapshots ------------------------------------------------------------------------------------------
     def _snap(self, t: float, x: np.ndarray, status: list[str]) -> None:
@@ -268,6 +270,7 @@ class SimFormation(LiveFormation):
         case_airframe(airframe)  # an unknown airframe is refused now, not when the operator presses Start
         self.speed, self.airframe, self.realistic = speed, airframe, realistic
         self.frame_hz, self.duration, self.seed = frame_hz, duration, seed
+        self.until = duration
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._pending: tuple[Shape, float | None] | None = None
@@ -388,6 +391,7 @@ class SwarmFormation(LiveFormation):
         from rotorswarm.swarm.transport import key
 
         super().__init__(cfg.geofence, cfg.min_separation, cfg.n)
+        self.until = cfg.duration
         self.cfg = cfg
         self.frame_hz = frame_hz
         self.operator = Operator(cfg)
