@@ -220,13 +220,14 @@ def test_builtin_airframes_load_and_match_the_tables():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         afs = {n: load_airframe(n) for n in list_airframes()}
-    assert set(afs) == {"quadroxl", "quadroxl_camera", "quadrol", "hexarotor"}
+    thesis = {"quadroxl", "quadroxl_camera", "quadrol", "hexarotor"}  # the others: tests/test_airframe_scales.py
+    assert thesis <= set(afs)
     assert afs["quadroxl"].mass == 1.605 and afs["quadroxl_camera"].mass == 1.715
     assert afs["quadrol"].mass == 1.055 and afs["hexarotor"].mass == 1.588
     np.testing.assert_allclose(np.diag(afs["quadrol"].inertia), [0.022, 0.021, 0.042])
     assert afs["hexarotor"].c_T[0] == 8.549e-6 and afs["quadroxl"].c_T[0] == 1.938e-5
-    for af in afs.values():
-        assert af.max_thrust() > 2 * af.mass * 9.81
+    for name in thesis:
+        assert afs[name].max_thrust() > 2 * afs[name].mass * 9.81
 
 
 def _table():

@@ -16,7 +16,7 @@ every step (:meth:`Controller.applied`, or ``safe_update(..., applied=wrench)``)
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
 import numpy as np
@@ -272,21 +272,28 @@ class VehicleModel:
         Inertia about the centre of mass (kg m²), body frame.
     gravity : float
         Gravitational acceleration (m/s²).
+    motor_time_constant : float
+        The nominal first-order lag (s) between a rotor-speed command and the speed (0: the command is the
+        output). A wrench observer passes the commanded wrench through it to learn the wrench produced
+        (:class:`~rotorswarm.control.observer.WrenchObserver`).
     """
 
     mass: float | np.ndarray
     inertia: np.ndarray
     gravity: float = 9.81
+    motor_time_constant: float = 0.0
 
     @staticmethod
     def of(
         airframe: Airframe, mass: float | np.ndarray | None = None, inertia: np.ndarray | None = None
     ) -> VehicleModel:
-        """The model of ``airframe``, with ``mass`` and ``inertia`` in place of its own where given."""
+        """The model of ``airframe`` (its motor lag too), with ``mass`` and ``inertia`` in place of its own where
+        given."""
         m = airframe.mass if mass is None else mass
         return VehicleModel(
             mass=float(m) if np.ndim(m) == 0 else np.asarray(m, float),
             inertia=np.asarray(airframe.inertia if inertia is None else inertia, float),
+            motor_time_constant=float(airframe.motor.time_constant),
         )
 
     @property
@@ -317,6 +324,50 @@ def inertia_times(J: np.ndarray, w: np.ndarray) -> np.ndarray:
     if np.ndim(J) == 2:
         return w @ J.T
     return np.einsum("nij,nj->ni", J, w)
+
+
+ACCELERATION_FEEDFORWARD = ("measured", "reference")
+
+
+def feedforward_estimate(name: str, mode: str, est: StateEstimate) -> StateEstimate:
+    """``est`` as a controller's reference-rate feedforward (``ḟ``, ``f̈``) should see it.
+
+    ``"measured"``: the estimated acceleration as given (the thesis). ``"reference"``: none, so the
+    feedforward takes the reference's: with slow actuators the measured acceleration closes a second
+    loop through the motor lag (about 2 Hz with 75 ms motors), which this opens. ConfigError for any
+    other ``mode``.
+    """
+    return est if check_feedforward(name, mode) == "measured" else replace(est, acceleration=None)
+
+
+def check_feedforward(name: str, mode: str) -> str:
+    """``mode`` if it is one of :data:`ACCELERATION_FEEDFORWARD`, else ConfigError naming the field."""
+    if mode not in ACCELERATION_FEEDFORWARD:
+        raise ConfigError(
+            f"{name}.acceleration_feedforward", f"must be one of {', '.join(ACCELERATION_FEEDFORWARD)}, got {mode!r}"
+        )
+    return mode
+
+
+ACTUATOR_PHASE_BUDGET = 0.5  # ω_c τ at the attitude loop's crossover: a first-order lag costs atan(0.5) = 27°
+DESIGN_ATTITUDE_BANDWIDTH = 11.0  # rad/s: the default gains' attitude loop (GeoTrack's √(k_R/J) = √120)
+
+
+def actuator_time_scale(model: VehicleModel) -> float:
+    """The factor ``s ∈ (0, 1]`` by which the default gains' loops are slowed for the model's actuators.
+
+    The defaults are one design, scaled by mass and inertia, whose attitude loop closes at
+    :data:`DESIGN_ATTITUDE_BANDWIDTH` ω₀. Rotors with a first-order lag τ leave it a phase margin only
+    while ω₀ τ stays small; past :data:`ACTUATOR_PHASE_BUDGET` β the whole cascade is slowed uniformly,
+    ``s = min(1, β / (τ ω₀))``: every rate gain (1/s) times ``s``, every stiffness (1/s²) times ``s²``,
+    which keeps each loop's damping ratio and the separation between the loops. ``s = 1`` for every
+    thesis vehicle (τ ≤ 30 ms → β/τ ≥ 16.7 rad/s); 0.61 for a 75 ms nano quadrotor. Gains given
+    explicitly are used as given.
+    """
+    tau = float(model.motor_time_constant)
+    if not tau > 0.0:
+        return 1.0
+    return min(1.0, ACTUATOR_PHASE_BUDGET / (tau * DESIGN_ATTITUDE_BANDWIDTH))
 
 
 def positive_gain(name: str, value: np.ndarray | float, size: int | tuple[int, ...] = 3) -> np.ndarray:

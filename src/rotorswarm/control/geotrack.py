@@ -21,7 +21,16 @@ from typing import ClassVar
 
 import numpy as np
 
-from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
+from rotorswarm.control.base import (
+    Command,
+    Controller,
+    Reference,
+    StateEstimate,
+    actuator_time_scale,
+    check_feedforward,
+    feedforward_estimate,
+    positive_gain,
+)
 from rotorswarm.control.registry import register_controller
 from rotorswarm.geometry import E3, attitude_from_thrust_and_yaw, cross, hat, vee
 
@@ -29,33 +38,41 @@ from rotorswarm.geometry import E3, attitude_from_thrust_and_yaw, cross, hat, ve
 @register_controller("geotrack", "geometric tracking on SE(3), thesis 2.2.3 (Lee et al. 2010)")
 @dataclass
 class GeoTrack(Controller):
-    """Geometric tracking controller. Gains are per axis; defaults scale with the model."""
+    """Geometric tracking controller. Gains are per axis; defaults scale with the model's mass, inertia and
+    motor lag (:func:`~rotorswarm.control.base.actuator_time_scale`). ``acceleration_feedforward``:
+    ``"measured"`` (the estimated acceleration in ḟ, f̈) or ``"reference"``
+    (:func:`~rotorswarm.control.base.feedforward_estimate`)."""
 
     kx: np.ndarray | float | None = None
     kv: np.ndarray | float | None = None
     kR: np.ndarray | float | None = None
     kW: np.ndarray | float | None = None
     min_thrust_fraction: float = 0.05
+    acceleration_feedforward: str = "measured"
     _Kx: np.ndarray = field(init=False, repr=False)
 
     per_vehicle_model: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         # A per-vehicle model gives per-vehicle default gains, (N, 3); one model gives (3,) as always.
+        # Defaults: one design scaled by mass, inertia and the actuators' lag (actuator_time_scale).
         m = self.model.mass_column
         Jd = self.model.inertia_diagonal()
+        s = actuator_time_scale(self.model)
         shape = (self.n, 3) if self.model.per_vehicle else 3
-        self._Kx = positive_gain("geotrack.kx", m * 8.0 if self.kx is None else self.kx, shape)
-        self._Kv = positive_gain("geotrack.kv", m * 5.0 if self.kv is None else self.kv, shape)
-        self._KR = positive_gain("geotrack.kR", Jd * 120.0 if self.kR is None else self.kR, shape)
-        self._KW = positive_gain("geotrack.kW", Jd * 18.0 if self.kW is None else self.kW, shape)
+        self._Kx = positive_gain("geotrack.kx", m * 8.0 * s**2 if self.kx is None else self.kx, shape)
+        self._Kv = positive_gain("geotrack.kv", m * 5.0 * s if self.kv is None else self.kv, shape)
+        self._KR = positive_gain("geotrack.kR", Jd * 120.0 * s**2 if self.kR is None else self.kR, shape)
+        self._KW = positive_gain("geotrack.kW", Jd * 18.0 * s if self.kW is None else self.kW, shape)
+        check_feedforward("geotrack", self.acceleration_feedforward)
 
     def desired_force(self, est: StateEstimate, ref: Reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``f`` of (2.16)/(2.18) and its first two time derivatives."""
         m, g = self.model.mass_column, self.model.gravity
         ex = est.position - ref.position
         ev = est.velocity - ref.velocity
-        acc = ref.acceleration if est.acceleration is None else est.acceleration
+        measured = feedforward_estimate("geotrack", self.acceleration_feedforward, est).acceleration
+        acc = ref.acceleration if measured is None else measured
         ea = acc - ref.acceleration
         f = -self._Kx * ex - self._Kv * ev + m * g * E3 + m * ref.acceleration
         df = -self._Kx * ev - self._Kv * ea + m * ref.jerk

@@ -139,12 +139,18 @@ def tube_tightening(
     )
 
 
+DISTURBANCE_BOX_ACC = np.array([3.0, 3.0, 4.0]) / 1.4  # m/s²: the thesis's tube bound (N) on its nominal mass
+
+
 @dataclass
 class MPCPosition(Controller):
     """Position MPC at ``mpc_rate_hz`` with the SO(3) attitude controller at ``rate_hz``, for ``n`` vehicles.
 
     ``mode``: ``"nominal"`` (4.2–4.5), ``"tube"`` (4.9–4.17) or ``"robust"`` (4.18–4.25). ``solves`` and
     ``failures`` count the vehicles' QPs; ``solve_times`` holds one entry per vehicle and MPC step.
+    ``disturbance_box_N``: the tube's force bound per axis (N); unset, the model's mass times
+    :data:`DISTURBANCE_BOX_ACC` (the thesis's (3, 3, 4) N on its 1.4 kg nominal model), so that a 30 g
+    vehicle is not given a bound of 100 m/s².
     """
 
     mode: str = "nominal"
@@ -155,7 +161,7 @@ class MPCPosition(Controller):
     limits: MPCLimits = field(default_factory=MPCLimits)
     k_rot: float = 12.0
     k_omega: np.ndarray | float = (14.0, 14.0, 8.0)
-    disturbance_box_N: tuple[float, float, float] = (3.0, 3.0, 4.0)
+    disturbance_box_N: tuple[float, float, float] | None = None
     lqr_q: tuple[float, float] = (60.0, 8.0)
     lqr_r: float = 1.0
     k_force: float = 5.0
@@ -181,7 +187,8 @@ class MPCPosition(Controller):
         self.tube: list[TubeSet] = []
         if self.mode == "tube":
             self.K = lqr_gain(self.dt, self.lqr_q, self.lqr_r)
-            d = np.array(self.disturbance_box_N, float) / self.model.mass
+            box = self.disturbance_box_N
+            d = DISTURBANCE_BOX_ACC if box is None else np.array(box, float) / self.model.mass
             self.tube = [tube_tightening(self.dt, (float(self.K[0]), float(self.K[1])), float(d[i])) for i in range(3)]
             tp = np.array([z.position for z in self.tube])
             tv = np.array([z.velocity for z in self.tube])
@@ -195,7 +202,8 @@ class MPCPosition(Controller):
                 )
         self.block = BlockMPC(self.axis, self._a_lo, self._a_hi, self._p_lo, self._p_hi, self._v)
         self.observer = (
-            WrenchObserver(self.model, self.n, self.rate_hz, self.k_force, self.k_torque)
+            # The thesis's observer (the command taken as the wrench): see observer.py on the motor model.
+            WrenchObserver(self.model, self.n, self.rate_hz, self.k_force, self.k_torque, motor_model=False)
             if self.mode == "robust"
             else None
         )

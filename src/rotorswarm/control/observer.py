@@ -12,6 +12,17 @@ the residual
 obeys ṙ = K_I (Λ_ext − r) (3.38): a first-order filter of the true external wrench, and of every
 model error — mass mismatch and weak motors included — since both show up as unexplained momentum.
 
+**The wrench produced, not the one commanded** (beyond the thesis, issue #13): rotors answer a command
+with a lag, and a lag the observer does not know shows up as an external wrench (with 75 ms motors it
+is compensated into a growing ~3 Hz oscillation). With the model's ``motor_time_constant`` τ > 0 the
+commanded wrench u passes through the nominal motor model, a first-order lag ẏ = (u − y)/τ (the rotors'
+ω̇ = (ω_c − ω)/τ moves ω² with the same τ to first order), integrated exactly over each interval with u
+held: y⁺ = u + (y − u) e^(−Δt/τ), and the momentum integral takes its mean over the interval,
+u + (y − u) τ/Δt (1 − e^(−Δt/τ)). A vehicle that measures its rotor speeds should pass the wrench of
+those (``applied``) with τ = 0. ``motor_model=False`` takes the command as the wrench (the thesis's
+observer): the MPC family keeps it for now, because with the motor model the obstacle NMPC stalled in
+front of a box added on its route in flight (3 of 3 seeds, against 1 of 4 without; cause not yet found).
+
 Discretised at the control rate with the wrench held over each interval, the update is
 ``r⁺ = (1 − K_I Δt) r + K_I Δt Λ_ext``, stable for ``0 < K_I Δt < 2`` and free of overshoot for
 ``K_I Δt ≤ 1``; gains outside ``(0, 2/Δt)`` are refused at construction.
@@ -30,13 +41,17 @@ from rotorswarm.geometry import E3, cross
 
 @dataclass
 class WrenchObserver:
-    """Momentum-residual estimate of the external force (world) and torque (body) on N vehicles."""
+    """Momentum-residual estimate of the external force (world) and torque (body) on N vehicles.
+
+    ``motor_model``: pass the commanded wrench through the model's motor lag (module docstring).
+    """
 
     model: VehicleModel
     n: int = 1
     rate_hz: float = 100.0
     k_force: np.ndarray | float = 20.0
     k_torque: np.ndarray | float = 20.0
+    motor_model: bool = True
     force: np.ndarray = field(init=False)
     torque: np.ndarray = field(init=False)
 
@@ -63,6 +78,7 @@ class WrenchObserver:
         self._p0 = np.zeros((self.n, 3))
         self._h0 = np.zeros((self.n, 3))
         self._last: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.produced: np.ndarray | None = None  # (N, 4): the nominal motor model's output wrench
 
     def update(self, t: float, est: StateEstimate) -> tuple[np.ndarray, np.ndarray]:
         """Advance to the state ``est`` at time ``t`` with the wrench recorded by :meth:`applied`."""
@@ -77,6 +93,7 @@ class WrenchObserver:
             t0, R0, wrench, w0 = self._last
             dt = t - t0
             if dt > 0:
+                wrench = self._through_motors(wrench, dt)
                 thrust_world = R0[:, :, 2] * wrench[:, :1]
                 gravity = m * g * E3  # (3,), or (N, 3) for a per-vehicle model
                 self._int_p += dt * (thrust_world - gravity + self.force)
@@ -85,6 +102,18 @@ class WrenchObserver:
                 self.force = self._kf * (p - self._p0 - self._int_p)
                 self.torque = self._kt * (h - self._h0 - self._int_h)
         return self.force, self.torque
+
+    def _through_motors(self, command: np.ndarray, dt: float) -> np.ndarray:
+        """The mean wrench the nominal motors produce over ``dt`` with ``command`` held; advances
+        :attr:`produced`. The command itself when the model has no motor lag."""
+        tau = float(self.model.motor_time_constant) if self.motor_model else 0.0
+        if tau <= 0.0:
+            return command
+        y = command if self.produced is None else self.produced
+        decay = np.exp(-dt / tau)
+        mean = command + (y - command) * (tau / dt) * (1.0 - decay)
+        self.produced = command + (y - command) * decay
+        return mean
 
     def applied(self, t: float, est: StateEstimate, wrench: np.ndarray) -> None:
         """Record the ``(N, 4)`` thrust/torque sent at ``t``, held until the next update."""

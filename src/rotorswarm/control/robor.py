@@ -39,7 +39,17 @@ from typing import ClassVar
 
 import numpy as np
 
-from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, inertia_times, positive_gain
+from rotorswarm.control.base import (
+    Command,
+    Controller,
+    Reference,
+    StateEstimate,
+    actuator_time_scale,
+    check_feedforward,
+    feedforward_estimate,
+    inertia_times,
+    positive_gain,
+)
 from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.control.pid import wrap_angle
 from rotorswarm.control.registry import register_controller
@@ -152,23 +162,43 @@ class OutputRegulation(Controller):
     """Backstepping position + output-regulation attitude control, (3.3)–(3.29), no disturbance estimate.
 
     Gains: ``k0`` (K₀, 1/s), ``k`` (K, 1/s), ``k_rot`` (1/s), ``k_omega`` (1/s), per axis where vectors.
+    Left unset, each is its :data:`DEFAULT_GAINS` value times the actuator time scale ``s``
+    (:func:`~rotorswarm.control.base.actuator_time_scale`: 1 for the thesis's vehicles, < 1 for slow motors).
     ``thrust``: ``"norm"`` is the thesis's T = ‖F'‖; ``"projected"`` uses F'·R e3 (gentler far from R_ref).
+    ``acceleration_feedforward``: ``"measured"`` (the estimated acceleration in Ḟ', F̈', as the thesis) or
+    ``"reference"`` (:func:`~rotorswarm.control.base.feedforward_estimate`).
     """
 
-    k0: np.ndarray | float = (1.2, 1.2, 1.5)
-    k: np.ndarray | float = (2.5, 2.5, 3.0)
-    k_rot: float = 12.0
-    k_omega: np.ndarray | float = (14.0, 14.0, 8.0)
+    DEFAULT_GAINS: ClassVar[dict[str, tuple[float, ...]]] = {
+        "k0": (1.2, 1.2, 1.5),
+        "k": (2.5, 2.5, 3.0),
+        "k_rot": (12.0,),
+        "k_omega": (14.0, 14.0, 8.0),
+    }
+
+    k0: np.ndarray | float | None = None
+    k: np.ndarray | float | None = None
+    k_rot: float | None = None
+    k_omega: np.ndarray | float | None = None
     thrust: str = "norm"
+    acceleration_feedforward: str = "measured"
     _b: np.ndarray = field(init=False, repr=False)
 
     per_vehicle_model: ClassVar[bool] = True
 
+    def _gain(self, name: str, size: int = 3) -> np.ndarray:
+        """Gain ``name`` as given, else its default slowed by the actuator time scale (every gain is a rate)."""
+        value = getattr(self, name)
+        if value is None:
+            value = np.asarray(self.DEFAULT_GAINS[name]) * actuator_time_scale(self.model)
+        return positive_gain(f"{self.name}.{name}", value, size)
+
     def __post_init__(self) -> None:
-        self._K0 = positive_gain(f"{self.name}.k0", self.k0)
-        self._K = positive_gain(f"{self.name}.k", self.k)
-        self._krot = float(positive_gain(f"{self.name}.k_rot", self.k_rot, 1)[0])
-        self._kw = positive_gain(f"{self.name}.k_omega", self.k_omega)
+        self._K0 = self._gain("k0")
+        self._K = self._gain("k")
+        self._krot = float(self._gain("k_rot", 1)[0])
+        self._kw = self._gain("k_omega")
+        check_feedforward(self.name, self.acceleration_feedforward)
         if self.thrust not in ("norm", "projected"):
             from rotorswarm.errors import ConfigError
 
@@ -195,7 +225,8 @@ class OutputRegulation(Controller):
         F = thrust_vector(m, g, self._K0, self._K, est, ref, self._b)
         # Keep F' pointing up (a thrust can only push along +z_B).
         F[:, 2] = np.maximum(F[:, 2], 0.05 * self.model.mass * g)
-        dF, ddF = thrust_vector_derivatives(m, self._K0, self._K, est, ref, self._db, np.zeros_like(self._db))
+        ff = feedforward_estimate(self.name, self.acceleration_feedforward, est)
+        dF, ddF = thrust_vector_derivatives(m, self._K0, self._K, ff, ref, self._db, np.zeros_like(self._db))
         R_ref, w_ref, dw_ref = reference_attitude(F, dF, ddF, est.attitude, est.angular_velocity, ref)
         torque, e_w = attitude_torque(
             J, est.attitude, est.angular_velocity, R_ref, w_ref, dw_ref, self._krot, self._kw, self._btau
