@@ -64,7 +64,7 @@ def _reports(spec: dict, altitude: float | None, log: dict[str, np.ndarray]) -> 
     shape = shape_from_spec(spec, altitude=altitude)[0]
     P = log["position"]
     sim = formation_metrics(FormationCase("same", shape, P[0], altitude=altitude), SimpleNamespace(log=log))
-    cfg = SwarmConfig(n=P.shape[1], shape=spec, altitude=altitude, start=P[0].tolist())
+    cfg = SwarmConfig(n=P.shape[1], shape=spec, altitude=altitude, start=P[0].tolist(), duration=float(T[-1]))
     world = swarm_metrics(cfg, log, np.ones(P.shape[1], bool), spec, altitude)
     page = Page()
     page._accept(spec, shape_from_spec(spec, altitude=altitude)[0], altitude)

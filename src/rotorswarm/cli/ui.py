@@ -10,7 +10,7 @@ from rotorswarm.cli.render import console
 def cmd_ui(args: argparse.Namespace) -> int:
     from rotorswarm.swarm.config import Geofence, SwarmConfig
     from rotorswarm.web.live import LiveFormation, SimFormation, SwarmFormation
-    from rotorswarm.web.server import serve
+    from rotorswarm.web.server import ServerLimits, serve
 
     if args.host not in ("127.0.0.1", "localhost", "::1"):
         console.print(f"[yellow]warning:[/yellow] serving on {args.host}: anyone who reaches it can fly the swarm")
@@ -25,5 +25,7 @@ def cmd_ui(args: argparse.Namespace) -> int:
         )
         what = f"the in-process simulation ({args.airframe}s, {args.speed:g} × real time)"
     console.print(f"rotorswarm ui: open [bold]http://{args.host}:{args.port}/[/bold] (driving {what}); Ctrl-C stops")
-    serve(live, args.host, args.port, args.ws_hz)
+    # Bodies ≤ 1 MiB (413 before parsing), headers within 10 s, idle keep-alive 5 s, 256 connections
+    # (docs/web.md, Hardening); the defaults are meant for a page on this machine or a lab network.
+    serve(live, args.host, args.port, args.ws_hz, limits=ServerLimits())
     return 0

@@ -19,12 +19,14 @@ UAVs' positions, their status, and the formation's shape and balance errors agai
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -35,6 +37,49 @@ from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, Sphere
 from rotorswarm.formation.specs import local_shape, moved_spec, shape_from_spec, spec_center
 from rotorswarm.swarm.config import Geofence, SwarmConfig
 from rotorswarm.swarm.operator import check_shape, next_command_seq, shape_command
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+# How long a request waits for another one to finish (s): a start never waits (a second start while one is
+# being built is refused, not queued behind it); a change of shape or a move waits briefly; a stop waits
+# for a start being built, so that it always takes effect.
+START_WAIT, CHANGE_WAIT, STOP_WAIT = 0.0, 2.0, 30.0
+
+
+def serialised(wait: float) -> Callable[[_F], _F]:
+    """Run a backend's request under its control lock (:attr:`LiveFormation.control`).
+
+    One start, stop, shape change or move at a time, so that two requests never interleave (two starts
+    would otherwise both stop the old flight and both start a new one). The lock is re-entrant: a start
+    stops the old flight through :meth:`stop`.
+
+    Parameters
+    ----------
+    wait : float
+        How long (s) to wait for the lock; 0 to refuse at once if another request holds it.
+
+    Raises
+    ------
+    ConfigError
+        ``flight`` (the server answers 409), if another request still holds the lock after ``wait``.
+    """
+
+    def wrap(fn: _F) -> _F:
+        @functools.wraps(fn)
+        def inner(self: LiveFormation, *args: Any, **kwargs: Any) -> Any:
+            got = self.control.acquire(timeout=wait) if wait > 0 else self.control.acquire(blocking=False)
+            if not got:
+                raise ConfigError(
+                    "flight", f"busy: another start, stop or change is in progress; try again ({fn.__name__})"
+                )
+            try:
+                return fn(self, *args, **kwargs)
+            finally:
+                self.control.release()
+
+        return inner  # type: ignore[return-value]
+
+    return wrap
 
 
 # -- the time-varying mode: a shape that glides towards the operator's centre and size -------------------
@@ -127,7 +172,8 @@ class LiveFormation:
         self.min_separation = min_separation
         self.max_uavs = max_uavs
         self.until: float | None = None  # the flight's end (s): a moving shape is fenced up to it
-        self.lock = threading.RLock()
+        self.lock = threading.RLock()  # the shape and the snapshot's fields: held only while they are read or set
+        self.control = threading.RLock()  # one request at a time (:func:`serialised`); never taken by a flight
         self.spec: dict | None = None
         self.altitude: float | None = None
         self.shape: Shape | None = None
@@ -281,6 +327,7 @@ class SimFormation(LiveFormation):
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    @serialised(START_WAIT)
     def start(self, spec: dict, n: int, altitude: float | None) -> None:
         from rotorswarm.formation.case import FormationCase, grid_start
         from rotorswarm.formation.stack import formation_limits
@@ -290,7 +337,10 @@ class SimFormation(LiveFormation):
         if not isinstance(n, int) or isinstance(n, bool) or not 2 <= n <= self.max_uavs:
             raise ConfigError("n", f"must be 2..{self.max_uavs} UAVs, got {n!r}")
         shape, alt = self.check(spec, altitude, n)
-        self.stop()
+        self.stop()  # under the control lock: no other request starts or stops a flight meanwhile
+        if self.running():
+            raise ConfigError("flight", "the previous simulation did not stop within 5 s; try again")
+        self.snapshot = None  # the new flight's figures only (a request in flight sees n of this one)
         c = spec_center(spec, alt)
         moving, glide = gliding(spec, shape, c)
         start = grid_start(n, float(c[2]), spacing=max(1.0, self.min_separation + 0.3), seed=self.seed)
@@ -348,6 +398,7 @@ class SimFormation(LiveFormation):
         if not self.running() or self.snapshot is None:
             raise ConfigError("flight", "nothing is flying: start a formation first")
 
+    @serialised(CHANGE_WAIT)
     def set_shape(self, spec: dict, altitude: float | None) -> None:
         self._require_flight()
         n = len(self.snapshot.positions)  # type: ignore[union-attr]
@@ -358,6 +409,7 @@ class SimFormation(LiveFormation):
         self._pending = (moving, alt)
         self.message = f"new shape: {spec['type']}"
 
+    @serialised(CHANGE_WAIT)
     def move(self, center: list[float] | None, scale: float | None) -> None:
         self._require_flight()
         with self.lock:
@@ -373,6 +425,7 @@ class SimFormation(LiveFormation):
         glide.retarget(self.snapshot.t, c_new, s_new)  # type: ignore[union-attr]
         self.message = "gliding to centre " + ", ".join(f"{v:.2f}" for v in c_new[:2]) + f", size × {s_new:.2f}"
 
+    @serialised(STOP_WAIT)
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
@@ -441,6 +494,7 @@ class SwarmFormation(LiveFormation):
         self.operator.send(shape_command(self.seq, spec, alt))
         self._accept(spec, shape, alt)
 
+    @serialised(START_WAIT)
     def start(self, spec: dict, n: int, altitude: float | None) -> None:
         if n != self.cfg.n:
             raise ConfigError("n", f"the running swarm has {self.cfg.n} UAVs, not {n}")
@@ -448,11 +502,13 @@ class SwarmFormation(LiveFormation):
         self._base = spec
         self.message = f"sent the shape to {self.cfg.n} agents"
 
+    @serialised(CHANGE_WAIT)
     def set_shape(self, spec: dict, altitude: float | None) -> None:
         self._send(spec, altitude)
         self._base = spec
         self.message = f"new shape sent: {spec['type']}"
 
+    @serialised(CHANGE_WAIT)
     def move(self, center: list[float] | None, scale: float | None) -> None:
         # The swarm's command schema has no gliding target, so the shape is sent where the operator holds
         # it, at most 5 times a second (each command is a small step of the shape).
@@ -467,6 +523,7 @@ class SwarmFormation(LiveFormation):
             c[: len(center)] = center
         self._send(moved_spec(spec, c, 1.0 if scale is None else float(scale)), alt)
 
+    @serialised(STOP_WAIT)
     def stop(self) -> None:
         self.seq = next_command_seq(self.seq)
         self.operator.send(json.dumps({"v": 1, "seq": self.seq, "type": "land"}), check=False)
