@@ -9,6 +9,8 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev]'
+	# MAVProxy (a ground station, for tests/test_mavlink.py) without VTK and OpenCV: its console needs neither.
+	$(BIN)/python -m pip install --quiet --no-deps -c constraints.txt mavproxy pynmeagps defusedxml pyserial
 	touch $(STAMP)
 
 install: $(STAMP)

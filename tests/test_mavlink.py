@@ -268,3 +268,48 @@ def test_any_simulation_of_a_swarm_shows_every_vehicle_through_the_world_hook(mo
     assert tel.counters["unknown"] >= 1 and tel.counters["commands"] >= 1  # (pymavlink sends to every client)
     lp = next(m for m in msgs if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == 3)  # at t = 0
     np.testing.assert_allclose([lp.x, lp.y, lp.z], enu_to_ned(starts[2]), atol=1e-3)
+
+
+def test_mavproxy_sees_every_vehicle_of_a_running_swarm(monkeypatch, tmp_path):
+    """A ground station nobody here wrote (MAVProxy 1.8.75) on a running swarm: the world process, with
+    ``$ROTORSWARM_MAVLINK`` set, shows each of its 4 vehicles as a system, and MAVProxy detects them all."""
+    import re
+    import threading
+    from pathlib import Path
+
+    from rotorswarm.formation.case import grid_start
+    from rotorswarm.swarm.config import SwarmConfig
+    from rotorswarm.swarm.launch import SwarmProcesses, free_base_port, number_along_shape
+
+    mavproxy = Path(sys.executable).parent / "mavproxy.py"
+    assert mavproxy.exists(), "MAVProxy is installed by the Makefile (make install)"
+    port = free_port()
+    mp = subprocess.Popen(
+        [sys.executable, "-u", str(mavproxy), f"--master=udpin:127.0.0.1:{port}", "--non-interactive"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        cwd=tmp_path,  # it writes its logs where it runs
+    )
+    out: list[str] = []
+    threading.Thread(target=lambda: out.extend(mp.stdout), daemon=True).start()
+    circle = {"type": "circle", "center": [0, 0], "radius": 1.2}
+    start = number_along_shape(circle, grid_start(4, 1.0))
+    cfg = SwarmConfig(n=4, shape=circle, altitude=1.0, start=start.tolist(), base_port=free_base_port(4))
+    cfg.duration = 30.0  # stopped as soon as MAVProxy has seen them all
+    monkeypatch.setenv("ROTORSWARM_MAVLINK", f"127.0.0.1:{port}")
+    sw = SwarmProcesses(cfg, tmp_path / "run")
+    seen: set[int] = set()
+    try:
+        sw.start()
+        end = time.monotonic() + 90.0
+        while time.monotonic() < end and len(seen) < 4:
+            seen = {int(m) for m in re.findall(r"Detected vehicle (\d+):1", "".join(out))}
+            time.sleep(0.2)
+        assert sw.procs["world"].poll() is None  # the swarm was flying all along
+    finally:
+        sw.stop(grace=3.0)
+        mp.terminate()
+        mp.wait(10)
+    assert seen == {1, 2, 3, 4}, "".join(out)[-2000:]
