@@ -115,6 +115,19 @@ def test_commands_are_acknowledged_and_fly_and_bad_input_is_counted():
             conn.write(raw)
         wait_for(lambda: veh.counters["malformed"] >= 1 and veh.counters["unknown"] >= 1, 5, "bad frames counted")
         assert not veh.state_of(0)["armed"]  # the broken arm command did nothing
+        # Attitude setpoints with a NaN or a zero quaternion, or a NaN thrust: dropped as malformed, never
+        # taken as setpoints; a known message the vehicle does not handle is counted as ignored.
+        before = veh.counters["malformed"]
+        for q, thrust in (
+            ([float("nan"), 0.0, 0.0, 0.0], 0.5),
+            ([0.0, 0.0, 0.0, 0.0], 0.5),
+            ([1.0, 0, 0, 0], float("nan")),
+        ):
+            conn.mav.set_attitude_target_send(0, 1, 1, 0, q, 0.0, 0.0, 0.0, thrust)
+        conn.mav.system_time_send(0, 0)
+        wait_for(lambda: veh.counters["malformed"] >= before + 3, 5, "bad setpoints counted")
+        wait_for(lambda: veh.counters["ignored"] >= 1, 5, "an unhandled message counted")
+        assert veh.counters["setpoints"] == 0
 
         conn.mav.command_long_send(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0)  # no such command
         assert ack_of(conn, 31999) == mav.MAV_RESULT_UNSUPPORTED
