@@ -3,7 +3,7 @@
 1. A 1,000-trial sweep of short flights (2 s hover, perfect state; geotrack and robor+ × 10 mass errors ×
    5 winds × 10 seeds): trials/s batched with 1 and 2 local workers and through a local Ray cluster (a head
    and a worker node, 1 CPU each, started and stopped here), and unbatched (``batch_size = 1``) with 2
-   workers on 200 of them; baseline in the same run: the direct loop (each trial built and flown alone,
+   workers on 100 of them; baseline in the same run: the direct loop (each trial built and flown alone,
    no engine), its per-trial cost p50/p99 over 100 trials.
 2. Batched trials: 1,000 trials of a 20 s RobOR+ circle with motion capture and IMU (random mass error,
    wind and sensor noise), batched with 1 and 2 local workers; baseline in the same run: the same trials
