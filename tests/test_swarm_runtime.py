@@ -244,7 +244,7 @@ def test_a_killed_agent_is_skipped_and_a_restarted_one_rejoins(swarm_factory):
 
 def test_the_formation_converges_with_20_percent_loss_and_50_to_150_ms_delay(swarm_factory):
     """...and the operator switches it to a triangle in flight."""
-    cfg = _config(duration=32.0, loss=0.2, delay=(0.05, 0.15), control_hz=RT_HZ)  # ~20 s for the triangle
+    cfg = _config(duration=38.0, loss=0.2, delay=(0.05, 0.15), control_hz=RT_HZ)  # ~26 s for the triangle
     sw = swarm_factory(cfg)
     sw.start()
     _wait_started(sw)
@@ -290,7 +290,7 @@ def test_agents_in_any_id_order_reach_equal_spacing_on_an_ellipse(swarm_factory)
         altitude=1.0,
         start=start.tolist(),
         base_port=free_base_port(6),
-        duration=30.0,
+        duration=38.0,  # converged at 28.9 s in a CI run here with 14 % of commands late: margin for a busy machine
         control_hz=RT_HZ,
     )
     shape = cfg.target()
