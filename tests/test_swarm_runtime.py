@@ -290,7 +290,7 @@ def test_agents_in_any_id_order_reach_equal_spacing_on_an_ellipse(swarm_factory)
         altitude=1.0,
         start=start.tolist(),
         base_port=free_base_port(6),
-        duration=38.0,  # converged at 28.9 s in a CI run here with 14 % of commands late: margin for a busy machine
+        duration=24.0,  # converges at about 4.4 s, idle or beside 2 CPU hogs
         control_hz=RT_HZ,
     )
     shape = cfg.target()
@@ -298,8 +298,9 @@ def test_agents_in_any_id_order_reach_equal_spacing_on_an_ellipse(swarm_factory)
     assert not ring_in_order(length, s, np.arange(6))  # the ring of ids is out of order along the shape
     sw = swarm_factory(cfg)
     sw.start()
-    _, world = _finish(sw, 90)
-    assert world["shape_error_m"] < 0.05 and world["balance_error"] < 0.03, world
+    _, world = _finish(sw, 180)
+    summary = {k: world.get(k) for k in ("converged_at_s", "shape_error_m", "balance_error")}
+    assert world["shape_error_m"] < 0.05 and world["balance_error"] < 0.03, summary
     P = np.array(world["final_position"])
     s, length = arc_positions(shape, P)
     gaps = np.diff(np.sort(s), append=np.sort(s)[0] + length)

@@ -241,13 +241,18 @@ class World(Simulation):
         if cfg.lockstep:
             self.motors.wait(lambda: all(self._answered(i, t) for i in live), cfg.command_timeout)
         else:
-            # Real time: the agents have until the deadline (by default one control period) to answer
-            # this instant; the physics of the coming period then runs with the answers that made it,
-            # applied from the instant of their sample — the latency within the deadline is not modelled,
-            # as in lock-step — while late agents hold their last command and are counted. Integrating a
-            # period takes far less wall time than a period, so the world keeps up with the clock.
+            # Real time: the agents have until the deadline (by default one control period after the
+            # sample went out) to answer this instant; the physics of the coming period then runs with the
+            # answers that made it, applied from the instant of their sample — the latency within the
+            # deadline is not modelled, as in lock-step — while late agents hold their last command and are
+            # counted. Integrating a period takes far less wall time than a period, so the world keeps up
+            # with the clock. The deadline counts from the sample's sending, not from the instant's due
+            # time: a world catching up after a stall of its own still gives every agent its period to
+            # answer each sample (counted from the due time, a 40 ms stall left the agents no time at all
+            # for two instants, and six vehicles flew open loop at once: 5 cm altitude bumps).
             assert isinstance(self.clock, WallClock)
-            deadline = self.clock.wall_at(t) + cfg.deadline / cfg.control_hz
+            sent = time.monotonic()
+            deadline = max(self.clock.wall_at(t), sent) + cfg.deadline / cfg.control_hz
             self.motors.wait(lambda: all(self._answered(i, t) for i in live), max(0.0, deadline - time.monotonic()))
             for i in live:
                 if not self._answered(i, t) and self.ever_commanded[i]:
