@@ -25,15 +25,6 @@ FAULT_WALL_S = 8.0  # wall s after the start before the fault: the circle is wit
 # Margins for a busy machine: the runtime's own bounds are 5 cm and 3 % (formation/metrics.py).
 SHAPE_BOUND_M = 0.08
 BALANCE_BOUND = 0.05
-# Known to fail on a busy machine, and kept running so that a fix shows as XPASS: an agent that comes back
-# from a stall or a run of missed deadlines flies its vehicle hard (its stack carries on from its old state
-# and takes its own commands as applied, while the world's autopilot flew the vehicle), which flipped
-# vehicles in 6 of 30 fault-injection runs (docs/reliability.md); a fresh-clone CI run here at 16:25 failed
-# the 1.0 s agent stop (vehicles at 150° and 95°) and the world stop (shape error 0.42 m). The cure is issue
-# #20 item 1 (the inner loop in the world) and a bumpless hand-back; neither is built.
-KNOWN_UNDER_LOAD = pytest.mark.xfail(
-    reason="the runtime flips vehicles after a stall on a busy machine (docs/reliability.md, issue #20)", strict=False
-)
 
 
 def _record(sw) -> dict[str, np.ndarray]:
@@ -67,7 +58,6 @@ def _flown_safely(cfg, world, log) -> None:
     assert sep >= cfg.min_separation - 0.05, sep
 
 
-@KNOWN_UNDER_LOAD
 @pytest.mark.parametrize("stall_s", [0.3, 1.0])
 def test_a_stopped_agent_s_vehicle_is_held_level_by_the_autopilot_then_resumes(swarm_factory, stall_s):  # noqa: F811
     """SIGSTOP of agent 2 for 0.3 s or 1.0 s: its vehicle's autopilot (in the world, on simulation time) holds
@@ -98,7 +88,6 @@ def test_a_stopped_agent_s_vehicle_is_held_level_by_the_autopilot_then_resumes(s
     assert all(res[f"agent-{i}"]["reason"] == "the world ended the run" for i in range(cfg.n)), res
 
 
-@KNOWN_UNDER_LOAD
 def test_a_world_stopped_for_0_6_s_lands_nobody_and_the_swarm_flies_on(swarm_factory):  # noqa: F811
     """SIGSTOP of the world for 0.6 s: its failsafe runs on simulation time, which a stopped world does not
     advance, so it lands no vehicle; the agents, without sensor data for longer than sensor_timeout, hold
