@@ -295,6 +295,7 @@ SCENARIO = Schema(
         _pos("reference.speed_m_s", "speed along the eight (3.62)-(3.63)", "m/s", 1.25, variant="lemniscate"),
         _pos("reference.duration_s", "duration of the eight", "s", 60.0, variant="lemniscate"),
         _nonneg("reference.start_s", "time the eight starts", "s", 0.0, variant="lemniscate"),
+        _pos("reference.scale", "size of the eight relative to (3.62)", "1", 1.0, variant="lemniscate"),
         # sensing
         _tab("sensing", "the sensing chain of 2.2.1"),
         _str("sensing.mode", "perfect: the controller gets the true state", "perfect", ("perfect", "realistic")),

@@ -247,23 +247,36 @@ class Lemniscate:
         When the vehicle starts along the curve (s); before it, the reference rests at the start.
     center : ndarray, shape (3,), optional
         The curve's centre (m); default ``(0, 0, 1.2)`` as in (3.63).
+    scale : float
+        The curve's size relative to (3.62) (1: the thesis's eight, 0.7 m by 2 m); at a speed V its
+        largest acceleration is V² times its largest curvature, which falls as 1/scale.
     """
 
     def __init__(
-        self, speed: float = 1.25, duration: float = 30.0, start_s: float = 0.0, center: np.ndarray | None = None
+        self,
+        speed: float = 1.25,
+        duration: float = 30.0,
+        start_s: float = 0.0,
+        center: np.ndarray | None = None,
+        scale: float = 1.0,
     ) -> None:
         from scipy.integrate import solve_ivp
 
         if not speed > 0:
             raise ConfigError("reference.speed_m_s", f"must be > 0, got {speed}")
+        if not (np.isfinite(scale) and scale > 0):
+            raise ConfigError("reference.scale", f"must be a finite number > 0, got {scale}")
+        self.scale = float(scale)
         self.speed = float(speed)
+        rate = self.speed / self.scale  # along the unit curve: σ̇ = (V / scale) √(sin²σ + 1)
+        self._rate = rate
         self.start_s = float(start_s)
         self.center = np.array([0.0, 0.0, 1.2]) if center is None else np.asarray(center, float)
         from rotorswarm.geometry import rot_x, rot_z
 
         self.rotation = rot_x(np.pi / 6) @ rot_z(np.pi / 12)
         sol = solve_ivp(
-            lambda t, s: self.speed * np.sqrt(np.sin(s) ** 2 + 1.0),
+            lambda t, s: rate * np.sqrt(np.sin(s) ** 2 + 1.0),
             (0.0, duration + 5.0),
             [0.0],
             method="DOP853",
@@ -278,14 +291,14 @@ class Lemniscate:
         """The point P(σ) ``(..., 3)`` of (3.62) at curve parameter ``sigma``."""
         s = np.asarray(sigma, float)
         d = np.sin(s) ** 2 + 1.0
-        local = np.stack([np.sin(s) * np.cos(s) / d, np.cos(s) / d, np.zeros_like(s)], axis=-1)
+        local = self.scale * np.stack([np.sin(s) * np.cos(s) / d, np.cos(s) / d, np.zeros_like(s)], axis=-1)
         return local @ self.rotation.T + self.center
 
     def __call__(self, t: float) -> Reference:
         tau = min(max(t - self.start_s, 0.0), self._t_end)
         s = float(self._sigma(tau)[0])
-        sd = self.speed * np.sqrt(np.sin(s) ** 2 + 1.0) if t >= self.start_s else 0.0
-        sdd = self.speed**2 * np.sin(s) * np.cos(s) if t >= self.start_s else 0.0  # d/dt of σ̇
+        sd = self._rate * np.sqrt(np.sin(s) ** 2 + 1.0) if t >= self.start_s else 0.0
+        sdd = self._rate**2 * np.sin(s) * np.cos(s) if t >= self.start_s else 0.0  # d/dt of σ̇
         h = 1e-4
         p0, pp, pm = self.curve(s), self.curve(s + h), self.curve(s - h)
         d1 = (pp - pm) / (2 * h)

@@ -85,6 +85,7 @@ class Scenario:
     # The simulation built when the scenario was checked, handed out by the first build_simulation() that
     # asks for the same controller and seed (so a checked scenario is not built a second time to fly it).
     _checked: tuple[tuple[str, int], Simulation] | None = field(default=None, repr=False, compare=False)
+    _capacity_checked: float | None = field(default=None, repr=False, compare=False)  # for this duration
 
     def with_controller(self, name: str) -> Scenario:
         """A copy flown by controller ``name`` (keeping ``controller_params`` only for the same controller)."""
@@ -95,7 +96,7 @@ class Scenario:
                 "controller", f"a [formation] scenario is flown by {FORMATION_CONTROLLER!r}, not {name!r}"
             )
         params = self.controller_params if name == self.controller else {}
-        return replace(self, controller=name, controller_params=params, _checked=None)
+        return replace(self, controller=name, controller_params=params, _checked=None, _capacity_checked=None)
 
     @property
     def obstacles(self) -> ObstacleMap | None:
@@ -120,6 +121,15 @@ class Scenario:
                 msg = (str(exc).splitlines() or [""])[0][:200]
                 raise ConfigError(_culprit(self), f"{type(exc).__name__}: {msg}", self.source) from None
             self._checked = ((self.controller, self.seed), sim)
+            self._capacity_checked = None
+        if self.formation is None and self._capacity_checked != self.duration:
+            # Thrust and yaw authority of the true vehicle against the reference (vehicle/capacity.py).
+            from rotorswarm.vehicle.capacity import check_capacity, scenario_demand
+
+            sim = self._checked[1]
+            true = self.airframe.with_mass(float(sim.plant.params.mass[0]))
+            check_capacity(true, scenario_demand(sim, self.duration), self.source)
+            self._capacity_checked = self.duration
         return self
 
     def with_duration(self, duration: Any) -> Scenario:
@@ -340,7 +350,7 @@ def _reference(t: Table):
     kind = t.variant
     t.check_unknown()
     if kind == "lemniscate":
-        return Lemniscate(t.number("speed_m_s"), t.number("duration_s"), t.number("start_s"))
+        return Lemniscate(t.number("speed_m_s"), t.number("duration_s"), t.number("start_s"), scale=t.number("scale"))
     if kind == "hover":
         return Hover(t.vector("position_m"), np.deg2rad(t.number("yaw_deg")))
     if kind == "circle":

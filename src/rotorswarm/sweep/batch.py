@@ -58,9 +58,13 @@ def _scenario(trial: Trial):
     from rotorswarm.vehicle.airframe import load_airframe
 
     sc = load_scenario(trial.scenario)
-    changes: dict[str, Any] = {"duration": trial.duration, "_checked": None}
+    changes: dict[str, Any] = {"duration": trial.duration, "_checked": None, "_capacity_checked": None}
     if trial.airframe:
         changes["airframe"] = load_airframe(trial.airframe)
+    lag = trial.values.get("motor_lag_s", 0.0)
+    if lag:  # the vehicle's motors: its airframe says so, and the controller's model knows it
+        af = changes.get("airframe", sc.airframe)
+        changes["airframe"] = replace(af, motor=replace(af.motor, time_constant=float(lag)))
     if trial.controller != sc.controller:
         changes.update(controller=trial.controller, controller_params={})
     return replace(sc, **changes)
@@ -71,6 +75,7 @@ def batch_key(trial: Trial) -> tuple:
     from rotorswarm.control.registry import CONTROLLERS
 
     key: tuple = (trial.scenario, trial.controller, trial.airframe, trial.duration, trial.settle)
+    key += (trial.values.get("motor_lag_s", 0.0),)  # the airframe's own motors (one model per batch)
     if not getattr(CONTROLLERS.entry(trial.controller).cls, "per_vehicle_model", False):
         v = trial.values
         key += (v["mass_error"], v["inertia_error"])
@@ -120,14 +125,10 @@ def flight(trials: list[Trial]) -> tuple[FlightSpec, float]:
     mismatch = ModelMismatch(nominal_mass, nominal_inertia, com, mm.thrust_tilt_deg)
 
     plant_airframes = None
-    lag = col("motor_lag_scale")
-    if np.ndim(lag) == 0:
-        if lag != 1.0:
-            plant_airframes = (replace(af, motor=replace(af.motor, time_constant=af.motor.time_constant * lag)),) * n
-    else:
-        plant_airframes = tuple(
-            replace(af, motor=replace(af.motor, time_constant=af.motor.time_constant * s)) for s in lag
-        )
+    own = af.motor.time_constant  # with motor_lag_s, already the airframe's (_scenario)
+    lags = [own * v["motor_lag_scale"] for v in vals]  # the plant's: an unmodelled lag scales it
+    if any(lag != own for lag in lags):
+        plant_airframes = tuple(replace(af, motor=replace(af.motor, time_constant=lag)) for lag in lags)
 
     sensing = base.sensing
     noise = col("sensor_noise_scale")

@@ -13,7 +13,11 @@ The swept parameters (:data:`PARAMETERS`) act on a scenario's flight (:mod:`roto
 * ``com_offset_m``: the centre of mass moves by this much along body x (added to the scenario's offset);
 * ``wind_m_s``: a constant wind along world x (added to the scenario's);
 * ``gust_m_s``: a gust along world y from 40 % to 70 % of the flight, 0.5 s ramps (added to the scenario's);
-* ``motor_lag_scale``: the plant's motor time constant × s;
+* ``motor_lag_scale``: the plant's motor time constant × s (an unmodelled lag: the controller's model keeps
+  the airframe's);
+* ``motor_lag_s``: the airframe's motor time constant set to this many seconds (0, the default: its own),
+  in the plant and in the controller's model alike (the vehicle's motors, as its airframe file would give
+  them), for one lag across airframes whose own lags differ;
 * ``sensor_noise_scale``: motion-capture and IMU noise and biases × s (realistic sensing only).
 
 Every trial has an id (:attr:`Trial.trial_id`), a hash of what it flies, so a rerun recognises finished
@@ -72,6 +76,7 @@ PARAMETERS: dict[str, Parameter] = {
         Parameter("wind_m_s", "m/s", 0.0, -15.0, 15.0, "constant wind along world x"),
         Parameter("gust_m_s", "m/s", 0.0, -15.0, 15.0, "gust along world y, 40–70 % of the flight"),
         Parameter("motor_lag_scale", "1", 1.0, 0.1, 10.0, "plant motor time constant × this"),
+        Parameter("motor_lag_s", "s", 0.0, 0.0, 0.5, "airframe motor time constant set to this (0: its own)"),
         Parameter("sensor_noise_scale", "1", 1.0, 0.0, 20.0, "mocap and IMU noise × this"),
     )
 }
