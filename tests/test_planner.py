@@ -167,3 +167,30 @@ def test_bad_planner_settings_are_refused():
         PlannerWeights(jerk=0.0)
     with pytest.raises(ConfigError, match=r"planner\.mode"):
         TrajectoryPlanner(wp, mode="zigzag")
+
+
+@pytest.mark.parametrize("scale, ramp_s", [(1.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.5, 1.0)])
+def test_a_scaled_and_ramped_eight_has_consistent_derivatives(scale, ramp_s):
+    """The eight at any size and with a speed ramp: velocity, acceleration, jerk and snap are the finite
+    differences of position, velocity, acceleration and jerk, the speed is V once the ramp is over, and the largest acceleration at V
+    falls as 1/scale."""
+    from rotorswarm.trajectory import Lemniscate
+
+    V, start = 2.0, 0.5
+    L = Lemniscate(V, 10.0, start, scale=scale, ramp_s=ramp_s)
+    h = 1e-4
+    for t in np.arange(start + 0.05, 9.0, 0.37):
+        fd_v = (L(t + h).position - L(t - h).position) / (2 * h)
+        fd_a = (L(t + h).velocity - L(t - h).velocity) / (2 * h)
+        assert np.abs(fd_v - L(t).velocity).max() < 1e-6, t
+        assert np.abs(fd_a - L(t).acceleration).max() < 1e-5 * max(1.0, np.abs(L(t).acceleration).max()), t
+        H = 1e-3  # jerk and snap: the differences of acceleration and jerk (their σ-derivatives are coarser)
+        for a, b, tol in (("acceleration", "jerk", 1e-3), ("jerk", "snap", 1e-2)):
+            fd = (getattr(L(t + H), a) - getattr(L(t - H), a)) / (2 * H)
+            assert np.abs(fd - getattr(L(t), b)).max() < tol * max(1.0, np.abs(getattr(L(t), b)).max()), (t, b)
+        if t > start + ramp_s:
+            assert np.linalg.norm(L(t).velocity) == pytest.approx(V, rel=1e-6)
+    a_max = max(np.linalg.norm(L(t).acceleration) for t in np.arange(start + ramp_s + 0.01, 9.0, 0.005))
+    unit = Lemniscate(V, 10.0, start)
+    a_unit = max(np.linalg.norm(unit(t).acceleration) for t in np.arange(start + 0.01, 9.0, 0.005))
+    assert a_max == pytest.approx(a_unit / scale, rel=0.02)

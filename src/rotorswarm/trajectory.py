@@ -234,8 +234,9 @@ class Lemniscate:
     ``P(σ) = Rx(π/6) Rz(π/12) (sinσ cosσ, cosσ, 0)/(sin²σ + 1) + (0, 0, 1.2)`` with
     ``σ̇ = V √(sin²σ + 1)`` (erratum 8: the printed ``sin² t`` is ``sin² σ``); since
     ``‖dP/dσ‖ = 1/√(sin²σ + 1)``, the speed is exactly V. σ(t) is integrated once (DOP853,
-    tolerance 1e-12); velocity and acceleration follow by the chain rule with dP/dσ and d²P/dσ²
-    from central differences in σ. Jerk and snap are left to the planner, which tracks this as a path.
+    tolerance 1e-12); velocity, acceleration, jerk and snap follow by the chain rule from σ's time
+    derivatives (analytic) and dP/dσ … d⁴P/dσ⁴ (central differences in σ), so a tracking controller gets
+    the flat outputs' feedforward (a planner tracks this as a path and uses the positions).
 
     Parameters
     ----------
@@ -250,6 +251,9 @@ class Lemniscate:
     scale : float
         The curve's size relative to (3.62) (1: the thesis's eight, 0.7 m by 2 m); at a speed V its
         largest acceleration is V² times its largest curvature, which falls as 1/scale.
+    ramp_s : float
+        The speed rises from 0 to V over this long after ``start_s`` (the smoothstep of :class:`Circle`);
+        0 (the default, as (3.62)–(3.63)): it starts at V, a step.
     """
 
     def __init__(
@@ -259,6 +263,7 @@ class Lemniscate:
         start_s: float = 0.0,
         center: np.ndarray | None = None,
         scale: float = 1.0,
+        ramp_s: float = 0.0,
     ) -> None:
         from scipy.integrate import solve_ivp
 
@@ -267,8 +272,11 @@ class Lemniscate:
         if not (np.isfinite(scale) and scale > 0):
             raise ConfigError("reference.scale", f"must be a finite number > 0, got {scale}")
         self.scale = float(scale)
+        if not (np.isfinite(ramp_s) and ramp_s >= 0):
+            raise ConfigError("reference.ramp_s", f"must be a finite number >= 0, got {ramp_s}")
+        self.ramp_s = float(ramp_s)
         self.speed = float(speed)
-        rate = self.speed / self.scale  # along the unit curve: σ̇ = (V / scale) √(sin²σ + 1)
+        rate = self.speed / self.scale  # along the unit curve: σ̇ = r(t) √(sin²σ + 1), r = (V / scale) · ramp
         self._rate = rate
         self.start_s = float(start_s)
         self.center = np.array([0.0, 0.0, 1.2]) if center is None else np.asarray(center, float)
@@ -276,7 +284,7 @@ class Lemniscate:
 
         self.rotation = rot_x(np.pi / 6) @ rot_z(np.pi / 12)
         sol = solve_ivp(
-            lambda t, s: rate * np.sqrt(np.sin(s) ** 2 + 1.0),
+            lambda t, s: rate * self._ramp(t)[0] * np.sqrt(np.sin(s) ** 2 + 1.0),
             (0.0, duration + 5.0),
             [0.0],
             method="DOP853",
@@ -286,6 +294,15 @@ class Lemniscate:
         )
         self._sigma = sol.sol
         self._t_end = duration + 5.0
+
+    def _ramp(self, tau: float) -> tuple[float, float, float, float]:
+        """The speed's fraction of V at ``tau`` s after the start, and its first three time derivatives."""
+        T = self.ramp_s
+        if T <= 0 or tau >= T:
+            return 1.0, 0.0, 0.0, 0.0
+        u = max(tau, 0.0) / T
+        s0, s1, s2, s3 = _smoothstep_derivs(u)
+        return s0, s1 / T, s2 / T**2, s3 / T**3
 
     def curve(self, sigma: np.ndarray | float) -> np.ndarray:
         """The point P(σ) ``(..., 3)`` of (3.62) at curve parameter ``sigma``."""
@@ -297,14 +314,32 @@ class Lemniscate:
     def __call__(self, t: float) -> Reference:
         tau = min(max(t - self.start_s, 0.0), self._t_end)
         s = float(self._sigma(tau)[0])
-        sd = self._rate * np.sqrt(np.sin(s) ** 2 + 1.0) if t >= self.start_s else 0.0
-        sdd = self._rate**2 * np.sin(s) * np.cos(s) if t >= self.start_s else 0.0  # d/dt of σ̇
+        # σ's time derivatives: σ̇ = r g(σ) with g = √(sin²σ + 1) (so g g' = sinσ cosσ), r = (V/scale)·ramp.
+        if t >= self.start_s:
+            r0, r1, r2, r3 = (self._rate * f for f in self._ramp(tau))
+        else:
+            r0 = r1 = r2 = r3 = 0.0
+        g = np.sqrt(np.sin(s) ** 2 + 1.0)
+        sc, c2, s2 = np.sin(s) * np.cos(s), np.cos(2 * s), np.sin(2 * s)
+        d1s = r0 * g
+        d2s = r1 * g + r0**2 * sc
+        d3s = r2 * g + 3 * r0 * r1 * sc + r0**3 * g * c2
+        d4s = r3 * g + (4 * r0 * r2 + 3 * r1**2) * sc + 6 * r0**2 * r1 * g * c2 + r0**4 * (sc * c2 - 2 * g**2 * s2)
+        # The curve's σ-derivatives by central differences: a fine step for the first two, a coarser one
+        # (5 points) for the third and fourth, whose round-off grows as 1/h³ and 1/h⁴.
         h = 1e-4
         p0, pp, pm = self.curve(s), self.curve(s + h), self.curve(s - h)
-        d1 = (pp - pm) / (2 * h)
-        d2 = (pp - 2 * p0 + pm) / (h * h)
-        z = np.zeros(3)
-        return _ref(p0, d1 * sd, d2 * sd * sd + d1 * sdd, z, z, 0.0)
+        P1 = (pp - pm) / (2 * h)
+        P2 = (pp - 2 * p0 + pm) / h**2
+        H = 3e-3
+        Q = [self.curve(s + k * H) for k in (-2, -1, 1, 2)]
+        P3 = (Q[3] - 2 * Q[2] + 2 * Q[1] - Q[0]) / (2 * H**3)
+        P4 = (Q[3] - 4 * Q[2] + 6 * p0 - 4 * Q[1] + Q[0]) / H**4
+        vel = P1 * d1s
+        acc = P2 * d1s**2 + P1 * d2s
+        jerk = P3 * d1s**3 + 3 * P2 * d1s * d2s + P1 * d3s
+        snap = P4 * d1s**4 + 6 * P3 * d1s**2 * d2s + 3 * P2 * d2s**2 + 4 * P2 * d1s * d3s + P1 * d4s
+        return _ref(p0, vel, acc, jerk, snap, 0.0)
 
     def switch_times(self) -> list[float]:
         """``[start_s]``: the eight is one segment."""
