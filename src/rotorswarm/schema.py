@@ -296,7 +296,9 @@ SCENARIO = Schema(
         _pos("reference.duration_s", "duration of the eight", "s", 60.0, variant="lemniscate"),
         _nonneg("reference.start_s", "time the eight starts", "s", 0.0, variant="lemniscate"),
         _pos("reference.scale", "size of the eight relative to (3.62)", "1", 1.0, variant="lemniscate"),
-        _nonneg("reference.ramp_s", "the speed rises from 0 over this long (0: a step)", "s", 0.0, variant="lemniscate"),
+        _nonneg(
+            "reference.ramp_s", "the speed rises from 0 over this long (0: a step)", "s", 0.0, variant="lemniscate"
+        ),
         # sensing
         _tab("sensing", "the sensing chain of 2.2.1"),
         _str("sensing.mode", "perfect: the controller gets the true state", "perfect", ("perfect", "realistic")),

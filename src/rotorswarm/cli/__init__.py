@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     from rotorswarm.control import CONTROLLERS
     from rotorswarm.experiments import groups, names, ordered
     from rotorswarm.sim.plots import FORMATS
-    from rotorswarm.vehicle.airframe import list_airframes
+    from rotorswarm.vehicle.airframe import DEFAULT_SWARM_AIRFRAME, list_airframes
 
     p = argparse.ArgumentParser(
         prog="rotorswarm",
@@ -121,7 +121,11 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--delay", type=float, nargs=2, default=[0.0, 0.0], metavar=("MIN", "MAX"), help="delay (s)")
     sw.add_argument("--seed", type=int, default=0)
     sw.add_argument("--name", default="swarm", help="swarm name (the key prefix)")
-    sw.add_argument("--airframe", default="hexarotor", help=f"one of {', '.join(list_airframes())} (default hexarotor)")
+    sw.add_argument(
+        "--airframe",
+        default=DEFAULT_SWARM_AIRFRAME,
+        help=f"one of {', '.join(list_airframes())} (default {DEFAULT_SWARM_AIRFRAME})",
+    )
     sw.add_argument("--base-port", type=int, help="first port (default: a free range)")
     sw.set_defaults(func=cmd_swarm)
     w = sub.add_parser("world", help="the simulator process of a swarm", description="Run the world of a swarm.")
@@ -156,8 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     ui.add_argument("--speed", type=float, default=1.0, help="simulation speed, × real time (default 1)")
     ui.add_argument(
         "--airframe",
-        default="hexarotor",
-        help=f"a built-in airframe ({', '.join(list_airframes())}) or an airframe file (default hexarotor)",
+        default=DEFAULT_SWARM_AIRFRAME,
+        help=f"a built-in airframe ({', '.join(list_airframes())}) or an airframe file (default {DEFAULT_SWARM_AIRFRAME})",
     )
     ui.add_argument("--ideal", action="store_true", help="perfect state instead of motion capture, IMU, estimator")
     ui.add_argument(

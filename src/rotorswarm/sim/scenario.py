@@ -351,7 +351,11 @@ def _reference(t: Table):
     t.check_unknown()
     if kind == "lemniscate":
         return Lemniscate(
-            t.number("speed_m_s"), t.number("duration_s"), t.number("start_s"), scale=t.number("scale"), ramp_s=t.number("ramp_s")
+            t.number("speed_m_s"),
+            t.number("duration_s"),
+            t.number("start_s"),
+            scale=t.number("scale"),
+            ramp_s=t.number("ramp_s"),
         )
     if kind == "hover":
         return Hover(t.vector("position_m"), np.deg2rad(t.number("yaw_deg")))

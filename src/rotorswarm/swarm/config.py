@@ -19,6 +19,7 @@ from rotorswarm.formation.shapes import Shape
 from rotorswarm.formation.specs import shape_from_spec
 from rotorswarm.formation.spread import DEFAULT_SPACING_S, check_spacing
 from rotorswarm.swarm.ring import FULL_LINKS_MAX
+from rotorswarm.vehicle.airframe import DEFAULT_SWARM_AIRFRAME
 
 
 @dataclass
@@ -54,7 +55,7 @@ class SwarmConfig:
     altitude: float | None = 1.0
     start: list = field(default_factory=list)  # (n, 3); ids are numbered along the shape (cycle order)
     name: str = "swarm"
-    airframe: str = "hexarotor"
+    airframe: str = DEFAULT_SWARM_AIRFRAME
     host: str = "127.0.0.1"
     base_port: int = 7500  # world listens on base_port, agent i on base_port + 1 + i
     endpoints: dict = field(default_factory=dict)  # optional overrides: {"world": "tcp/...", "3": "tcp/..."}

@@ -422,6 +422,13 @@ def airframe_from_table(data: dict, source: str | None = None) -> Airframe:
     return af
 
 
+DEFAULT_SWARM_AIRFRAME = "hexarotor_physical"
+"""The airframe ``swarm`` and ``ui`` fly by default: the thesis's hexarotor with alternating spins and a
+physical inertia. The as-printed ``hexarotor`` (kept for the chapter 5 reproductions) couples roll and yaw
+through its printed spin signs (THESIS-NOTES erratum 16) and has a third of this one's yaw authority
+(:func:`rotorswarm.vehicle.capacity.torque_authority`)."""
+
+
 def builtin_airframe_dir() -> Path:
     return Path(str(resources.files("rotorswarm") / "vehicle" / "airframes"))
 

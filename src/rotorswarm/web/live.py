@@ -37,6 +37,7 @@ from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, Sphere
 from rotorswarm.formation.specs import local_shape, moved_spec, shape_from_spec, spec_center
 from rotorswarm.swarm.config import Geofence, SwarmConfig
 from rotorswarm.swarm.operator import check_shape, next_command_seq, shape_command
+from rotorswarm.vehicle.airframe import DEFAULT_SWARM_AIRFRAME
 
 _F = TypeVar("_F", bound=Callable[..., Any])
 
@@ -293,7 +294,7 @@ class SimFormation(LiveFormation):
         area: Geofence | None = None,
         min_separation: float = 0.6,
         speed: float = 1.0,
-        airframe: str = "hexarotor",
+        airframe: str = DEFAULT_SWARM_AIRFRAME,
         realistic: bool = True,
         frame_hz: float = 30.0,
         max_uavs: int = 200,
