@@ -15,7 +15,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_robor_plus_flies_the_matrix_corner_and_beats_geotrack_in_every_cell(tmp_path):
-    tasks = ", ".join(f'"{ROOT / "examples" / "robustness" / f}.toml"' for f in ("hover-wind", "circle", "eight", "dryden"))
+    tasks = ", ".join(
+        f'"{ROOT / "examples" / "robustness" / f}.toml"' for f in ("hover-wind", "circle", "eight", "dryden")
+    )
     spec = tmp_path / "corner.toml"
     spec.write_text(
         f'name = "corner"\nmode = "grid"\ncontrollers = ["geotrack", "robor+"]\nscenarios = [{tasks}]\n'
