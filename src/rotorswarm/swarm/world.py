@@ -63,6 +63,10 @@ from rotorswarm.trajectory import Hover
 HOLD_AFTER_S = 0.05
 # An agent's rotor speeds above this multiple of the plant's largest are not a command but a forgery.
 MAX_SPEED_FACTOR = 2.0
+# A vehicle tilted past this is upside down (the single-vehicle metrics' rule, sim/metrics.py): "flipped".
+FLIP_TILT_DEG = 90.0
+# A touchdown faster than this is not a landing but a crash (the autopilot lands at 0.25 m/s): "crashed".
+CRASH_SPEED_M_S = 1.0
 
 
 class World(Simulation):
@@ -95,6 +99,9 @@ class World(Simulation):
             AutopilotSettings(hold_after_s=HOLD_AFTER_S, land_after_s=max(cfg.command_timeout, HOLD_AFTER_S)),
         )
         self.held_instants = np.zeros(n, int)  # control instants a vehicle was flown by its autopilot
+        self.flipped = np.zeros(n, bool)  # past FLIP_TILT_DEG (reported once, again only after it righted)
+        self.crashed = np.zeros(n, bool)  # a touchdown faster than CRASH_SPEED_M_S, until it flies again
+        self._touchdowns = plant.touchdowns.copy()
         self.agent_cmd = self.rotor_cmd.copy()  # each agent's newest rotor-speed command
         self.last_cmd_stamp = np.full(n, -np.inf)
         self.last_cmd_wall = np.full(n, -np.inf)
@@ -236,6 +243,7 @@ class World(Simulation):
         agents' answers, and pass them through each vehicle's autopilot (:mod:`.autopilot`: a late agent's
         vehicle holds, a silent one's lands)."""
         cfg = self.cfg
+        self._watch()
         self._publish(t, est)
         live = np.flatnonzero(~self.landed).tolist()
         if cfg.lockstep:
@@ -283,6 +291,23 @@ class World(Simulation):
         self.landed = self.autopilot.flight == Flight.LANDED
         self.held_instants += (self.autopilot.flight != Flight.AGENT) & self.ever_commanded
         return speeds
+
+    def _watch(self) -> None:
+        """Flips and crashes, from the true state, as events: the world's record of a vehicle lost."""
+        p = self.plant
+        up = p.attitude[:, 2, 2]  # cos(tilt): body z against world z
+        over = up < np.cos(np.deg2rad(FLIP_TILT_DEG))
+        for i in np.flatnonzero(over & ~self.flipped):
+            self._event("flipped", int(i), f"tilted {np.degrees(np.arccos(np.clip(up[i], -1, 1))):.0f}° (past 90°)")
+        self.flipped = over | (self.flipped & (up < 0.5))  # righted: past 60° the other way
+        new = np.flatnonzero(p.touchdowns > self._touchdowns)
+        self._touchdowns = p.touchdowns.copy()
+        for i in new:
+            speed = float(p.touchdown_speed[i])
+            if speed > CRASH_SPEED_M_S:
+                self.crashed[i] = True
+                self._event("crashed", int(i), f"hit the ground at {speed:.2f} m/s")
+        self.crashed &= p.on_ground
 
     def _answered(self, i: int, t: float) -> bool:
         return self.last_cmd_stamp[i] >= t - 1e-9
@@ -412,7 +437,8 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
         world.close()
     summary: dict[str, Any] = {"interrupted": interrupted, "missing_at_start": missing, "events": world.events}
     if res is not None:
-        flying = ~world.landed
+        flying = ~world.landed & ~world.crashed & ~world.flipped
+        summary["lost"] = np.flatnonzero(world.crashed | world.flipped).tolist()  # at the end of the run
         last = world.shapes[-1]
         summary.update(swarm_metrics(cfg, res.log, flying, last["shape"], last["altitude"], since=last["t"]))
         summary["shapes"] = world.shapes
