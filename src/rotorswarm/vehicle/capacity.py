@@ -63,17 +63,12 @@ def torque_authority(airframe, thrust: float) -> np.ndarray:
     u0 = P @ np.array([float(thrust), 0.0, 0.0, 0.0])
     if (u0 < lo - 1e-12).any() or (u0 > hi + 1e-12).any():
         return np.zeros(3)
-    out = np.empty(3)
-    for k in range(3):
-        d = P[:, k + 1]
-        room_up = np.where(d > 0, (hi - u0) / np.where(d > 0, d, 1), np.inf)
-        room_dn = np.where(d < 0, (lo - u0) / np.where(d < 0, d, 1), np.inf)
-        pos = min(room_up.min(), room_dn.min())  # the largest s with u0 + s d inside the box
-        room_up = np.where(d < 0, (hi - u0) / np.where(d < 0, -d, 1), np.inf)
-        room_dn = np.where(d > 0, (lo - u0) / np.where(d > 0, -d, 1), np.inf)
-        neg = min(room_up.min(), room_dn.min())
-        out[k] = max(0.0, min(pos, neg))
-    return out
+    # A torque s moves the rotors along d = P[:, k + 1]; both signs stay inside the box while, for every
+    # rotor that moves, s |d_i| is within its room both ways: min(ω_max² − u0_i, u0_i − ω_min²).
+    room = np.minimum(hi - u0, u0 - lo)
+    d = np.abs(P[:, 1:])  # (M, 3)
+    with np.errstate(divide="ignore"):
+        return np.maximum(0.0, np.where(d > 1e-15, room[:, None] / d, np.inf).min(axis=0))
 
 
 @dataclass(frozen=True)
