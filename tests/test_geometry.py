@@ -96,3 +96,33 @@ def test_gram_schmidt_reference_keeps_heading_and_is_proper():
     # The second column is the current r2 made orthogonal to r3 (3.9a–b).
     r2 = R[:, 1] - (R[:, 1] @ r3) * r3
     np.testing.assert_allclose(Rr[:, 1], r2 / np.linalg.norm(r2))
+
+
+@pytest.mark.parametrize("scale", [1e-9, 1e-5, 1e-2, 1.0, 3.0])
+def test_compiled_exponential_equals_the_matrix_exponential(scale):
+    # expm_so3 is a compiled Rodrigues formula: it must equal the series exp(hat(φ)) at every size,
+    # across the switch to the Taylor coefficients (θ² < 1e-12), and broadcast over leading dimensions.
+    from scipy.linalg import expm
+
+    phi = rng.normal(size=(4, 5, 3)) * scale
+    R = expm_so3(phi)
+    assert R.shape == (4, 5, 3, 3)
+    for idx in np.ndindex(4, 5):
+        np.testing.assert_allclose(R[idx], expm(hat(phi[idx])), atol=1e-13, rtol=0)
+
+
+def test_small_kernels_broadcast_and_name_a_wrong_shape():
+    a = rng.normal(size=(6, 3))
+    np.testing.assert_allclose(cross(a, [0.0, 0.0, 1.0]), np.cross(a, [0.0, 0.0, 1.0]), atol=1e-15)
+    np.testing.assert_allclose(vee(rng.normal(size=(2, 3, 3, 3))).shape, (2, 3, 3))
+    M = rng.normal(size=(3, 3))
+    np.testing.assert_allclose(vee(M), vee(0.5 * (M - M.T)))  # only the skew part counts
+    for fn, bad in ((hat, np.zeros(2)), (vee, np.zeros((3, 2))), (expm_so3, np.zeros(4)), (cross, np.zeros(2))):
+        args = (bad, bad) if fn is cross else (bad,)
+        with pytest.raises(ValueError, match="expected shape"):
+            fn(*args)
+
+
+def test_integer_input_is_taken_as_float():
+    np.testing.assert_allclose(hat([1, 2, 3]), hat([1.0, 2.0, 3.0]))
+    np.testing.assert_allclose(expm_so3([0, 0, 0]), np.eye(3))

@@ -109,3 +109,27 @@ def test_battery_drains_across_trials():
     assert eta[0] == 1.0 and abs(eta[-1] - 0.85) < 1e-12 and np.all(np.diff(eta) < 0)
     with pytest.raises(ConfigError, match="trial"):
         Battery(1.0, 0.9, 13, 13)
+
+
+def test_compiled_filter_steps_are_the_printed_update():
+    # One propagate and one correct of the compiled filter against the module docstring's equations,
+    # written with numpy: R̂ exp(hat((ω − b̂)Δt)); σ = vee(P_a(R̂ᵀR_meas)), R̂ exp(hat(k_P σ Δt)) with one
+    # Newton re-orthonormalisation step, b̂ − k_I σ Δt. Three vehicles, one filter.
+    from rotorswarm.geometry import reorthonormalize, vee
+
+    rng = np.random.default_rng(11)
+    cf = ComplementaryFilter(3, k_p=4.0, k_i=0.7)
+    R0 = expm_so3(rng.normal(size=(3, 3)))
+    cf.correct(R0, 0.0)
+    assert cf.initialised and np.array_equal(cf.attitude, R0)
+    cf.gyro_bias[:] = rng.normal(size=(3, 3)) * 0.05
+    b0 = cf.gyro_bias.copy()
+    gyro, dt = rng.normal(size=(3, 3)), 1 / 120
+    cf.propagate(gyro, dt)
+    R1 = R0 @ expm_so3((gyro - b0) * dt)
+    np.testing.assert_allclose(cf.attitude, R1, atol=1e-15)
+    Rm = R1 @ expm_so3(rng.normal(size=(3, 3)) * 0.05)
+    cf.correct(Rm, dt)
+    sigma = vee(np.swapaxes(R1, 1, 2) @ Rm)
+    np.testing.assert_allclose(cf.attitude, reorthonormalize(R1 @ expm_so3(4.0 * dt * sigma)), atol=1e-15)
+    np.testing.assert_allclose(cf.gyro_bias, b0 - 0.7 * dt * sigma, atol=1e-15)

@@ -297,3 +297,32 @@ def test_no_ground_when_asked(quad):
     plant.ground_z = -np.inf
     plant.step(np.zeros((1, 4)), 1000)
     assert plant.position[0, 2] < -1.0 and plant.touchdowns[0] == 0
+
+
+@pytest.mark.parametrize("name", ["quad", "hexa"])
+def test_compiled_allocation_is_the_yaw_last_rule(name, request):
+    # The allocator's kernel against its definition in numpy: ω² = B⁺(T, τx, τy, 0) + s·B⁺(0, 0, 0, τz)
+    # with the largest s in [0, 1] keeping every rotor inside [ω_min², ω_max²], then clipped; counts
+    # of yaw-limited and saturated commands; non-finite rows command idle and count as saturated.
+    af = request.getfixturevalue(name)
+    alloc = Allocator(af)
+    rng = np.random.default_rng(5)
+    n = 500
+    T = rng.uniform(-0.2, 2.5, n) * af.mass * 9.81
+    tau = rng.normal(0, 1.0, (n, 3)) * np.array([0.3, 0.3, 0.2]) * af.mass
+    T[7], tau[9, 2], tau[11, 0] = np.nan, np.inf, -np.inf
+    w = alloc(T, tau)
+    lo, hi = af.motor.omega_min**2, af.motor.omega_max**2
+    ok = np.isfinite(T) & np.isfinite(tau).all(axis=1)
+    T0, tau0 = np.where(ok, T, 0.0), np.where(ok[:, None], tau, 0.0)
+    base = np.column_stack([T0, tau0[:, :2], np.zeros(n)]) @ alloc.B_pinv.T
+    yaw = np.outer(tau0[:, 2], alloc.B_pinv[:, 3])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(yaw > 0, (hi - base) / yaw, np.where(yaw < 0, (lo - base) / yaw, np.inf))
+    s = np.clip(room.min(axis=1), 0.0, 1.0)
+    w2 = base + s[:, None] * yaw
+    clipped = ((w2 < lo - 1e-9) | (w2 > hi + 1e-9)).any(axis=1)
+    np.testing.assert_allclose(w, np.sqrt(np.clip(w2, lo, hi)), rtol=1e-12)
+    assert alloc.yaw_limited_count == np.count_nonzero(s < 1) > 0
+    assert alloc.saturated_count == np.count_nonzero(clipped | (s < 1) | ~ok)
+    assert alloc.command_count == n and np.isfinite(w).all()

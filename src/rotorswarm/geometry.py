@@ -16,13 +16,39 @@ Array = NDArray[np.float64]
 E3 = np.array([0.0, 0.0, 1.0])
 
 
-def cross(a: Array, b: Array) -> Array:
+# Small fixed-size kernels as compiled generalized ufuncs: they broadcast over any leading (batch)
+# dimensions as numpy does, at about 1-2 µs a call for a handful of vehicles (numpy's indexing took ~7).
+@nb.guvectorize(["void(f8[:], f8[:], f8[:])"], "(n),(n)->(n)", cache=True)
+def _cross(a, b, out):  # pragma: no cover - compiled
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+
+
+@nb.guvectorize(["void(f8[:], f8[:, :])"], "(n)->(n,n)", cache=True)
+def _hat(v, out):  # pragma: no cover - compiled
+    out[0, 0], out[0, 1], out[0, 2] = 0.0, -v[2], v[1]
+    out[1, 0], out[1, 1], out[1, 2] = v[2], 0.0, -v[0]
+    out[2, 0], out[2, 1], out[2, 2] = -v[1], v[0], 0.0
+
+
+@nb.guvectorize(["void(f8[:, :], f8[:])"], "(n,n)->(n)", cache=True)
+def _vee(m, out):  # pragma: no cover - compiled
+    out[0] = 0.5 * (m[2, 1] - m[1, 2])
+    out[1] = 0.5 * (m[0, 2] - m[2, 0])
+    out[2] = 0.5 * (m[1, 0] - m[0, 1])
+
+
+def _three(x: ArrayLike, what: str, matrix: bool = False) -> Array:
+    x = np.asarray(x, dtype=float)
+    if x.shape[-1:] != (3,) or (matrix and x.shape[-2:] != (3, 3)):
+        raise ValueError(f"{what}: expected shape (..., 3{', 3' if matrix else ''}), got {x.shape}")
+    return x
+
+
+def cross(a: ArrayLike, b: ArrayLike) -> Array:
     """Cross product over the last axis (a lean replacement for :func:`numpy.cross` on small batches)."""
-    out = np.empty(a.shape if a.size >= b.size else b.shape)
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
+    return _cross(_three(a, "cross"), _three(b, "cross"))
 
 
 def hat(v: ArrayLike) -> Array:
@@ -30,25 +56,12 @@ def hat(v: ArrayLike) -> Array:
 
     Erratum 1: the matrix printed at (2.24) has a wrong last row; this is (3.2).
     """
-    v = np.asarray(v, dtype=float)
-    out = np.zeros((*v.shape[:-1], 3, 3))
-    out[..., 0, 1] = -v[..., 2]
-    out[..., 0, 2] = v[..., 1]
-    out[..., 1, 0] = v[..., 2]
-    out[..., 1, 2] = -v[..., 0]
-    out[..., 2, 0] = -v[..., 1]
-    out[..., 2, 1] = v[..., 0]
-    return out
+    return _hat(_three(v, "hat"))
 
 
 def vee(m: ArrayLike) -> Array:
     """Inverse of :func:`hat` (``Q⁻¹``); takes the skew part of ``m`` if it is not exactly skew."""
-    m = np.asarray(m, dtype=float)
-    out = np.empty(m.shape[:-1])
-    out[..., 0] = 0.5 * (m[..., 2, 1] - m[..., 1, 2])
-    out[..., 1] = 0.5 * (m[..., 0, 2] - m[..., 2, 0])
-    out[..., 2] = 0.5 * (m[..., 1, 0] - m[..., 0, 1])
-    return out
+    return _vee(_three(m, "vee", matrix=True))
 
 
 def rot_x(angle: ArrayLike) -> Array:
@@ -101,20 +114,43 @@ def tilt_angle(R: ArrayLike) -> Array:
     return np.arccos(np.clip(R[..., 2, 2], -1.0, 1.0))
 
 
+@nb.njit(cache=True)
+def rodrigues(x: float, y: float, z: float, out: Array) -> None:  # pragma: no cover - compiled
+    """Write ``exp(hat((x, y, z)))`` into the ``(3, 3)`` array ``out``: the compiled core of
+    :func:`expm_so3`, callable from other compiled kernels (the attitude filter's)."""
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-12:
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        th = np.sqrt(th2)
+        a = np.sin(th) / th
+        b = (1.0 - np.cos(th)) / th2
+    # I + a K + b K², K = hat(phi), K² = phi phiᵀ − θ² I.
+    out[0, 0] = 1.0 + b * (x * x - th2)
+    out[0, 1] = -a * z + b * x * y
+    out[0, 2] = a * y + b * x * z
+    out[1, 0] = a * z + b * x * y
+    out[1, 1] = 1.0 + b * (y * y - th2)
+    out[1, 2] = -a * x + b * y * z
+    out[2, 0] = -a * y + b * x * z
+    out[2, 1] = a * x + b * y * z
+    out[2, 2] = 1.0 + b * (z * z - th2)
+
+
+@nb.guvectorize(["void(f8[:], f8[:, :])"], "(n)->(n,n)", cache=True)
+def _expm(phi, out):  # pragma: no cover - compiled
+    rodrigues(phi[0], phi[1], phi[2], out)
+
+
 def expm_so3(phi: ArrayLike) -> Array:
-    """Exponential map ``exp(hat(phi))`` by Rodrigues' formula (stable near zero)."""
-    phi = np.asarray(phi, dtype=float)
-    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
-    K = hat(phi)
-    small = th2 < 1e-12
-    th = np.sqrt(np.where(small, 1.0, th2))
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / (th * th))
-    out = a * K + b * (K @ K)
-    out[..., 0, 0] += 1.0
-    out[..., 1, 1] += 1.0
-    out[..., 2, 2] += 1.0
-    return out
+    """Exponential map ``exp(hat(phi))`` by Rodrigues' formula (stable near zero).
+
+    ``exp(K) = I + (sin θ/θ) K + ((1 − cos θ)/θ²) K²`` with ``K = hat(phi)``, ``θ = ‖phi‖`` and
+    ``K² = phi phiᵀ − θ² I``; below θ² = 1e-12 the coefficients are their Taylor series. Compiled: the
+    sensing chain calls it several times per sample.
+    """
+    return _expm(_three(phi, "expm_so3"))
 
 
 def rotation_angle(R: ArrayLike) -> Array:
@@ -222,10 +258,16 @@ def attitude_from_thrust_and_yaw(
     n = int(np.prod(lead)) if lead else 1
 
     def vec(a: ArrayLike) -> Array:
-        return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), (*lead, 3))).reshape(n, 3)
+        a = np.asarray(a, dtype=float)
+        if a.shape != (*lead, 3):
+            a = np.broadcast_to(a, (*lead, 3))
+        return np.ascontiguousarray(a).reshape(n, 3)
 
     def scalar(a: ArrayLike) -> Array:
-        return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), lead)).reshape(n)
+        a = np.asarray(a, dtype=float)
+        if a.shape != lead:
+            a = np.broadcast_to(a, lead)
+        return np.ascontiguousarray(a).reshape(n)
 
     z = np.zeros(lead)
     R = np.empty((n, 3, 3))

@@ -323,7 +323,7 @@ def inertia_times(J: np.ndarray, w: np.ndarray) -> np.ndarray:
     """
     if np.ndim(J) == 2:
         return w @ J.T
-    return np.einsum("nij,nj->ni", J, w)
+    return np.matvec(J, w)
 
 
 ACCELERATION_FEEDFORWARD = ("measured", "reference")

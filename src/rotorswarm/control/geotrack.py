@@ -32,7 +32,7 @@ from rotorswarm.control.base import (
     positive_gain,
 )
 from rotorswarm.control.registry import register_controller
-from rotorswarm.geometry import E3, attitude_from_thrust_and_yaw, cross, hat, vee
+from rotorswarm.geometry import E3, attitude_from_thrust_and_yaw, cross, vee
 
 
 @register_controller("geotrack", "geometric tracking on SE(3), thesis 2.2.3 (Lee et al. 2010)")
@@ -86,20 +86,18 @@ class GeoTrack(Controller):
         f[:, 2] = np.maximum(f[:, 2], fmin)
         R = est.attitude
         Rd, Wd, dWd = attitude_from_thrust_and_yaw(f, df, ddf, ref.yaw, ref.yaw_rate, ref.yaw_acceleration)
-        thrust = np.einsum("ni,ni->n", f, R[:, :, 2])
-        thrust = np.maximum(thrust, 0.0)
-        Rt = np.swapaxes(R, 1, 2)
-        RtRd = Rt @ Rd
-        eR = 0.5 * vee(np.swapaxes(Rd, 1, 2) @ R - Rt @ Rd)
+        thrust = np.maximum(np.vecdot(f, R[:, :, 2]), 0.0)
+        RtRd = np.swapaxes(R, 1, 2) @ Rd
+        eR = 0.5 * vee(np.swapaxes(RtRd, 1, 2) - RtRd)  # R_dᵀR = (RᵀR_d)ᵀ
         W = est.angular_velocity
-        Wd_b = np.einsum("nij,nj->ni", RtRd, Wd)
+        Wd_b = np.matvec(RtRd, Wd)
         eW = W - Wd_b
         JW = self.model.times_inertia(W)
         torque = (
             -self._KR * eR
             - self._KW * eW
             + cross(W, JW)
-            - self.model.times_inertia(np.einsum("nij,nj->ni", hat(W), Wd_b) - np.einsum("nij,nj->ni", RtRd, dWd))
+            - self.model.times_inertia(cross(W, Wd_b) - np.matvec(RtRd, dWd))  # hat(Ω) a = Ω × a
         )
         self.telemetry = {"attitude_ref": Rd, "e_R": eR, "e_W": eW}
         return Command(thrust, torque)

@@ -56,7 +56,7 @@ class Estimator:
         dt = 1.0 / self.imu.rate_hz
         self.attitude_filter.propagate(gyro, dt)
         self._rate = gyro - self.attitude_filter.gyro_bias
-        a_world = np.einsum("nij,nj->ni", self.attitude_filter.attitude, accel)
+        a_world = np.matvec(self.attitude_filter.attitude, accel)
         a_world[:, 2] -= self.gravity
         alpha = 1.0 - np.exp(-2.0 * np.pi * self.accel_cutoff_hz * dt)
         self._acc = self._acc + alpha * (a_world - self._acc)

@@ -61,6 +61,6 @@ class IMU:
         gyro = angular_velocity + self.gyro_bias + self.gyro_noise_density / sq * self.rng.standard_normal((self.n, 3))
         f_world = acceleration.copy()
         f_world[:, 2] += self.gravity
-        f_body = np.einsum("nji,nj->ni", attitude, f_world)
+        f_body = np.vecmat(f_world, attitude)  # Rᵀ f
         accel = f_body + self.accel_bias + self.accel_noise_density / sq * self.rng.standard_normal((self.n, 3))
         return gyro, accel

@@ -259,7 +259,7 @@ class Simulation:
         tasks.append(_Task("control", self.controller.rate_hz, self._control_instant, dt))
         self._logger = None
         if log_duration is not None:
-            logger = _Logger(self.plant, int(log_duration * self.log_rate_hz) + 2)
+            logger = _Logger(self.plant, self.allocator, int(log_duration * self.log_rate_hz) + 2)
             tasks.append(_Task("log", self.log_rate_hz, lambda t: logger.record(t, self), dt))
             self._logger = logger
         self._tasks = tasks
@@ -428,9 +428,7 @@ class Simulation:
         if lg is None:
             return {}, row
         end = lg.i
-        out = {k: v[row:end].copy() for k, v in lg.data.items()}
-        out.update({f"ctrl_{k}": v[row:end].copy() for k, v in lg.extra.items()})
-        return out, end
+        return lg.rows(row, end), end
 
     def run(self, duration: float, progress: Callable[[float], None] | None = None) -> SimResult:
         """Simulate ``duration`` seconds from t = 0 and log them.
@@ -501,15 +499,15 @@ def _broadcast_reference(ref: Reference, n: int) -> Reference:
 class _Logger:
     """Preallocated arrays at the log rate; ``finish`` trims them to what was recorded."""
 
-    def __init__(self, plant: Multirotors, capacity: int) -> None:
+    def __init__(self, plant: Multirotors, allocator: Allocator, capacity: int) -> None:
         n, m = plant.n, plant.params.n_rotors
+        self.allocator = allocator
         shapes = {
             "t": (),
             "position": (n, 3),
             "velocity": (n, 3),
-            "euler": (n, 3),
+            "attitude": (n, 3, 3),
             "angular_velocity": (n, 3),
-            "tilt": (n,),
             "ref_position": (n, 3),
             "ref_velocity": (n, 3),
             "est_position": (n, 3),
@@ -525,9 +523,13 @@ class _Logger:
             "target_position": (n, 3),
             "acceleration": (n, 3),
             "angular_acceleration": (n, 3),
-            "wrench_sent": (n, 4),
         }
         self.data = {k: np.full((capacity, *s), np.nan) for k, s in shapes.items()}
+        # The log's signals in their documented order; ``finish`` derives euler, tilt and wrench_sent.
+        self.keys = [k for k in shapes if k != "attitude"]
+        self.keys.insert(self.keys.index("velocity") + 1, "euler")
+        self.keys.insert(self.keys.index("angular_velocity") + 1, "tilt")
+        self.keys.append("wrench_sent")
         self.extra: dict[str, np.ndarray] = {}
         self.i = 0
         self.capacity = capacity
@@ -539,9 +541,8 @@ class _Logger:
         d["t"][i] = t
         d["position"][i] = p.position
         d["velocity"][i] = p.velocity
-        d["euler"][i] = rotation_to_euler(p.attitude)
+        d["attitude"][i] = p.attitude
         d["angular_velocity"][i] = p.angular_velocity
-        d["tilt"][i] = tilt_angle(p.attitude)
         d["ref_position"][i] = sim.reference.position
         d["ref_velocity"][i] = sim.reference.velocity
         d["est_position"][i] = sim.estimate.position
@@ -558,7 +559,6 @@ class _Logger:
         d["target_position"][i] = sim.reference.position if target is None else target(t).position
         d["acceleration"][i] = p.acceleration
         d["angular_acceleration"][i] = p.angular_acceleration
-        d["wrench_sent"][i] = sim.allocator.speeds_to_wrench(sim.rotor_cmd)
         for key, val in sim.controller.telemetry.items():
             val = np.asarray(val)
             if 1 <= val.ndim <= 3 and val.shape[0] == p.n:
@@ -567,7 +567,21 @@ class _Logger:
                 self.extra[key][i] = val
         self.i += 1
 
-    def finish(self) -> dict[str, np.ndarray]:
-        out = {k: v[: self.i] for k, v in self.data.items()}
-        out.update({f"ctrl_{k}": v[: self.i] for k, v in self.extra.items()})
+    def rows(self, start: int, end: int) -> dict[str, np.ndarray]:
+        """Copies of rows ``start:end`` of every signal, with the derived ones (euler, tilt, wrench_sent)
+        computed once over those rows rather than at every sample."""
+        out = {k: v[start:end].copy() for k, v in self.data.items()}
+        attitude = out.pop("attitude")
+        rotor_cmd = out["rotor_cmd"]
+        sent = self.allocator.speeds_to_wrench(rotor_cmd.reshape(-1, rotor_cmd.shape[-1]))
+        derived = {
+            "euler": rotation_to_euler(attitude),
+            "tilt": tilt_angle(attitude),
+            "wrench_sent": sent.reshape(*rotor_cmd.shape[:-1], 4),
+        }
+        out = {k: out[k] if k in out else derived[k] for k in self.keys}
+        out.update({f"ctrl_{k}": v[start:end].copy() for k, v in self.extra.items()})
         return out
+
+    def finish(self) -> dict[str, np.ndarray]:
+        return self.rows(0, self.i)

@@ -13,9 +13,42 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
 
 from rotorswarm.vehicle.airframe import Airframe
+
+
+@nb.njit(cache=True)
+def _allocate(thrust, torque, B_pinv, lo, hi, omega, flags):
+    """Yaw-last allocation per vehicle: ``ω² = B⁺(T, τx, τy, 0) + s B⁺(0, 0, 0, τz)`` with the largest
+    ``s ∈ [0, 1]`` keeping every rotor in ``[lo, hi]``, then clipped; ``flags = (yaw limited,
+    saturated)``. Non-finite inputs command ``lo`` (idle) and count as saturated."""
+    m = B_pinv.shape[0]
+    base = np.empty(m)
+    yaw = np.empty(m)
+    for i in range(thrust.shape[0]):
+        T, tx, ty, tz = thrust[i], torque[i, 0], torque[i, 1], torque[i, 2]
+        ok = np.isfinite(T) and np.isfinite(tx) and np.isfinite(ty) and np.isfinite(tz)
+        if not ok:
+            T = tx = ty = tz = 0.0
+        s = 1.0
+        for j in range(m):
+            base[j] = B_pinv[j, 0] * T + B_pinv[j, 1] * tx + B_pinv[j, 2] * ty
+            yaw[j] = tz * B_pinv[j, 3]
+            if yaw[j] > 0:
+                s = min(s, (hi - base[j]) / yaw[j])
+            elif yaw[j] < 0:
+                s = min(s, (lo - base[j]) / yaw[j])
+        s = max(s, 0.0)
+        clipped = False
+        for j in range(m):
+            w2 = base[j] + s * yaw[j]
+            if w2 < lo - 1e-9 or w2 > hi + 1e-9:
+                clipped = True
+            omega[i, j] = np.sqrt(min(max(w2, lo), hi))
+        flags[i, 0] = s < 1.0
+        flags[i, 1] = clipped or s < 1.0 or not ok
 
 
 def force_allocation_matrix(af: Airframe) -> np.ndarray:
@@ -77,24 +110,15 @@ class Allocator:
 
     def __call__(self, thrust: np.ndarray, torque: np.ndarray) -> np.ndarray:
         """Rotor speed commands ``(N, M)`` in rad/s; never NaN (non-finite inputs command idle)."""
-        thrust = np.asarray(thrust, float)
-        torque = np.asarray(torque, float)
-        ok = np.isfinite(thrust) & np.isfinite(torque).all(axis=1)
-        thrust = np.where(ok, thrust, 0.0)
-        torque = np.where(ok[:, None], torque, 0.0)
-        base = self.wrench_to_speed_squared(thrust, np.column_stack([torque[:, :2], np.zeros(len(thrust))]))
-        yaw = np.outer(torque[:, 2], self.B_pinv[:, 3])
-        # Largest s in [0, 1] keeping base + s*yaw inside [lo, hi] for every rotor.
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s_hi = np.where(yaw > 0, (self._hi - base) / yaw, np.where(yaw < 0, (self._lo - base) / yaw, np.inf))
-        s = np.clip(np.min(s_hi, axis=1), 0.0, 1.0)
-        w2 = base + s[:, None] * yaw
-        clipped = (w2 < self._lo - 1e-9) | (w2 > self._hi + 1e-9)
-        w2 = np.clip(w2, self._lo, self._hi)
+        thrust = np.ascontiguousarray(thrust, dtype=float).reshape(-1)
+        torque = np.ascontiguousarray(torque, dtype=float).reshape(-1, 3)
+        omega = np.empty((len(thrust), self.B_pinv.shape[0]))
+        flags = np.empty((len(thrust), 2), dtype=np.bool_)
+        _allocate(thrust, torque, self.B_pinv, self._lo, self._hi, omega, flags)
         self.command_count += len(thrust)
-        self.yaw_limited_count += int(np.count_nonzero(s < 1.0))
-        self.saturated_count += int(np.count_nonzero(clipped.any(axis=1) | (s < 1.0) | ~ok))
-        return np.sqrt(w2)
+        self.yaw_limited_count += int(np.count_nonzero(flags[:, 0]))
+        self.saturated_count += int(np.count_nonzero(flags[:, 1]))
+        return omega
 
     def speeds_to_wrench(self, omega: np.ndarray) -> np.ndarray:
         """``(N, 4)`` thrust and torque produced by rotor speeds ``(N, M)`` on the nominal geometry."""
