@@ -109,3 +109,57 @@ def test_one_set_of_default_gains_flies_every_scale(name):
         rmse[ctrl] = float(np.sqrt(np.mean(e[res.log["t"] > 3.0] ** 2)))
     assert max(rmse.values()) < 0.10, rmse
     assert rmse["robor+"] <= min(rmse["geotrack"], rmse["robor"]), rmse
+
+
+def test_rotor_telemetry_corrects_a_wrong_motor_time_constant():
+    """The same 1 N thrust step through 75 ms motors, but the model believes 40 ms: predicting the motors
+    alone, the observer sees the model's error as a force; with the rotor speeds measured at each step
+    (the wrench of the true lagged thrust, ``applied(..., measured=)``) only one interval is predicted, and
+    the phantom force falls several-fold. Without a motor model the measurement is ignored."""
+    tau_true, m, g, dt = 0.075, 0.5, 9.81, 0.01
+    peak = {}
+    for telemetry in (False, True):
+        model = VehicleModel(m, np.eye(3) * 1e-3, motor_time_constant=0.040)
+        obs = WrenchObserver(model, 1, 100.0, k_force=20.0, k_torque=20.0)
+        worst = 0.0
+        for t, est, wrench in _lagged_climb(tau_true):
+            f, _ = obs.update(t, est)
+            worst = max(worst, float(np.abs(f).max()))
+            s = max(t - dt, 0.0)
+            produced = np.array([[m * g + (1.0 - np.exp(-s / tau_true)) * (t >= dt), 0.0, 0.0, 0.0]])
+            obs.applied(t, est, wrench, produced if telemetry else None)
+        peak[telemetry] = worst
+    assert peak[False] > 0.05, peak  # a 35 ms error in τ, seen as a force
+    assert peak[True] < 0.3 * peak[False], peak
+
+
+def test_a_scenario_with_rotor_telemetry_gives_the_plants_rotor_speeds_to_the_observer():
+    # End to end: the Crazyflie (75 ms motors) flies a circle with RobOR+ with and without
+    # `sensing.rotor_telemetry`. With telemetry the controller is told the wrench of the plant's rotor speeds
+    # at every step, and the observer's motor state after the last step is exactly that wrench; without, it
+    # is the model's prediction, which differs (the plant lags each rotor's speed, not its thrust: ω² follows
+    # a first-order lag only to first order).
+    from rotorswarm.control.robor import RobORPlus
+
+    af = load_airframe("crazyflie")
+    seen = []
+    for telemetry in (False, True):
+        ref = rs.Circle(center=np.array([0.0, 0.0, 1.0]), radius=0.5, speed=0.5, ramp_s=1.0)
+        spec = rs.FlightSpec(
+            airframe=af,
+            controller="robor+",
+            reference=ref,
+            start=np.array([[0.5, 0.0, 1.0]]),
+            sensing=rs.SensingSpec(realistic=True, rotor_telemetry=telemetry),
+            seed=2,
+        )
+        sim = rs.assemble(spec)
+        assert sim.rotor_telemetry is telemetry
+        res = sim.run(3.0)
+        ctrl = sim.controller
+        assert isinstance(ctrl, RobORPlus)
+        produced = ctrl.observer.produced
+        truth = sim.allocator.speeds_to_wrench(sim.plant.rotor_speed)
+        seen.append(float(np.abs(produced - truth).max()))
+        assert res.info["nonfinite_commands"] == 0
+    assert seen[1] < 1e-9 < 1e-6 < seen[0], seen

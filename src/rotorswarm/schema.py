@@ -304,6 +304,13 @@ SCENARIO = Schema(
         _str("sensing.mode", "perfect: the controller gets the true state", "perfect", ("perfect", "realistic")),
         _pos("sensing.velocity_cutoff_hz", "velocity filter cutoff", "Hz", 12.0, hi=_RATE),
         _pos("sensing.accel_cutoff_hz", "accelerometer filter cutoff", "Hz", 15.0, hi=_RATE),
+        Field(
+            "sensing.rotor_telemetry",
+            "bool",
+            "the vehicles report their rotor speeds (ESC telemetry) to the observer's motor model (beyond the thesis)",
+            "",
+            False,
+        ),
         _tab("sensing.mocap", "motion capture"),
         _pos("sensing.mocap.rate_hz", "capture rate", "Hz", 120.0, hi=_RATE),
         _nonneg("sensing.mocap.latency_s", "delivery latency", "s", 0.008, hi=1.0),

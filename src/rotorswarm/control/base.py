@@ -316,6 +316,16 @@ class VehicleModel:
         return inertia_times(self.inertia, w)
 
 
+def _wrench(name: str, wrench: np.ndarray, n: int) -> np.ndarray:
+    """``wrench`` as a finite ``(n, 4)`` float array (thrust, torque), or ConfigError naming ``name``."""
+    w = np.asarray(wrench, dtype=float)
+    if w.shape != (n, 4):
+        raise ConfigError(name, f"must have shape ({n}, 4) (thrust, torque), got {w.shape}")
+    if not np.isfinite(w).all():
+        raise ConfigError(name, "must be finite (the thrust and torque actually applied)")
+    return w
+
+
 def inertia_times(J: np.ndarray, w: np.ndarray) -> np.ndarray:
     """``J w_n`` for every row of ``w`` ``(N, 3)``, with one inertia ``(3, 3)`` or one per row ``(N, 3, 3)``.
 
@@ -442,23 +452,24 @@ class Controller(ABC):
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
         """Compute the command for the estimate ``est`` and reference ``ref`` at time ``t``."""
 
-    def applied(self, t: float, wrench: np.ndarray) -> None:
+    def applied(self, t: float, wrench: np.ndarray, measured: np.ndarray | None = None) -> None:
         """Told the ``(N, 4)`` thrust and torque of the rotor commands actually sent at ``t`` (after saturation).
 
         Controllers with an observer (:attr:`observes_wrench`) need it after every step; others ignore it.
-        A subclass records the wrench in :meth:`_record_applied`.
+        ``measured``, if the vehicles report their rotor speeds (ESC telemetry), is the ``(N, 4)`` wrench
+        of the speeds measured at ``t``: an observer with a motor model then starts the interval's motor
+        response from it instead of from its own prediction (``control/observer.py``). A subclass records
+        the wrenches in :meth:`_record_applied`.
         """
         self._pending_step = None
         if self.observes_wrench:
-            w = np.asarray(wrench, dtype=float)
-            if w.shape != (self.n, 4):
-                raise ConfigError("applied.wrench", f"must have shape ({self.n}, 4) (thrust, torque), got {w.shape}")
-            if not np.isfinite(w).all():
-                raise ConfigError("applied.wrench", "must be finite (the thrust and torque actually applied)")
-            self._record_applied(t, w)
+            w = _wrench("applied.wrench", wrench, self.n)
+            m = None if measured is None else _wrench("applied.measured", measured, self.n)
+            self._record_applied(t, w, m)
 
-    def _record_applied(self, t: float, wrench: np.ndarray) -> None:  # noqa: B027 (optional hook)
-        """Hook: keep the applied ``(N, 4)`` wrench of the step at ``t`` (for the observer)."""
+    def _record_applied(self, t: float, wrench: np.ndarray, measured: np.ndarray | None) -> None:  # noqa: B027
+        """Hook (optional): keep the applied ``(N, 4)`` wrench of the step at ``t``, and the measured one if
+        given (for the observer)."""
 
     def expect_applied(self, t: float, applied: np.ndarray | None = None) -> None:
         """Start a step at ``t`` of a controller with a wrench observer.
@@ -479,15 +490,24 @@ class Controller(ABC):
             )
         self._pending_step = t
 
-    def safe_update(self, t: float, est: StateEstimate, ref: Reference, applied: np.ndarray | None = None) -> Command:
+    def safe_update(
+        self,
+        t: float,
+        est: StateEstimate,
+        ref: Reference,
+        applied: np.ndarray | None = None,
+        measured: np.ndarray | None = None,
+    ) -> Command:
         """:meth:`update`, but a non-finite output becomes a hover-thrust, zero-torque command.
 
         A controller never emits a NaN; the number of replaced commands is counted. ``applied``, if
         given, is the ``(N, 4)`` wrench actually applied since the previous step, given to :meth:`applied`
-        first (the one-call step for a plant of one's own); on the first step it is ignored.
+        first (the one-call step for a plant of one's own); on the first step it is ignored. ``measured``
+        is, for vehicles that report their rotor speeds, the wrench of the speeds measured at that previous
+        step (:meth:`applied`).
         """
         if applied is not None and self._pending_step is not None:
-            self.applied(self._pending_step, applied)
+            self.applied(self._pending_step, applied, measured)
         cmd = self.update(t, est, ref)
         bad = ~(np.isfinite(cmd.thrust) & np.isfinite(cmd.torque).all(axis=1))
         if bad.any():

@@ -297,9 +297,9 @@ class MPCPosition(Controller):
         """True in robust mode: the observer needs :meth:`applied` after every step."""
         return getattr(self, "observer", None) is not None
 
-    def _record_applied(self, t: float, wrench: np.ndarray) -> None:
+    def _record_applied(self, t: float, wrench: np.ndarray, measured: np.ndarray | None) -> None:
         if self.observer is not None and self._est is not None:
-            self.observer.applied(t, self._est, wrench)
+            self.observer.applied(t, self._est, wrench, measured)
 
 
 @register_controller("mpc", "MPC position control at 50 Hz, N = 12, SO(3) attitude control, thesis 4.2-4.3")

@@ -18,8 +18,10 @@ is compensated into a growing ~3 Hz oscillation). With the model's ``motor_time_
 commanded wrench u passes through the nominal motor model, a first-order lag ẏ = (u − y)/τ (the rotors'
 ω̇ = (ω_c − ω)/τ moves ω² with the same τ to first order), integrated exactly over each interval with u
 held: y⁺ = u + (y − u) e^(−Δt/τ), and the momentum integral takes its mean over the interval,
-u + (y − u) τ/Δt (1 − e^(−Δt/τ)). A vehicle that measures its rotor speeds should pass the wrench of
-those (``applied``) with τ = 0. ``motor_model=False`` takes the command as the wrench (the thesis's
+u + (y − u) τ/Δt (1 − e^(−Δt/τ)). A vehicle that reports its rotor speeds (ESC telemetry) passes
+the wrench of the speeds measured at each step as ``applied(..., measured=)``: the model's state y is
+then reset to the measurement before the interval, so only the response within one interval is
+predicted (``sensing.rotor_telemetry`` in a scenario). ``motor_model=False`` takes the command as the wrench (the thesis's
 observer): the MPC family keeps it for now, because with the motor model the obstacle NMPC stalled in
 front of a box added on its route in flight (3 of 3 seeds, against 1 of 4 without; cause not yet found).
 
@@ -115,8 +117,17 @@ class WrenchObserver:
         self.produced = command + (y - command) * decay
         return mean
 
-    def applied(self, t: float, est: StateEstimate, wrench: np.ndarray) -> None:
-        """Record the ``(N, 4)`` thrust/torque sent at ``t``, held until the next update."""
+    def applied(self, t: float, est: StateEstimate, wrench: np.ndarray, measured: np.ndarray | None = None) -> None:
+        """Record the ``(N, 4)`` thrust/torque sent at ``t``, held until the next update.
+
+        ``measured``: the ``(N, 4)`` wrench of the rotor speeds measured at ``t`` (ESC telemetry), if the
+        vehicles report them. With the motor model on, it replaces the model's prediction of what the
+        rotors produce at ``t`` (:attr:`produced`), so the interval's response starts from the measured
+        state and a wrong or drifting motor time constant cannot accumulate. Ignored when the model has
+        no motor lag (τ = 0, or ``motor_model=False``): the command is then the wrench.
+        """
         if self._int_p is None:
             self.update(t, est)
+        if measured is not None and self.motor_model:
+            self.produced = np.array(measured, dtype=float)
         self._last = (t, est.attitude.copy(), np.asarray(wrench, float).copy(), est.angular_velocity.copy())

@@ -302,6 +302,6 @@ class RobORPlus(OutputRegulation):
     def observes_wrench(self) -> bool:
         return True
 
-    def _record_applied(self, t: float, wrench: np.ndarray) -> None:
+    def _record_applied(self, t: float, wrench: np.ndarray, measured: np.ndarray | None) -> None:
         if self._est is not None:
-            self.observer.applied(t, self._est, wrench)
+            self.observer.applied(t, self._est, wrench, measured)

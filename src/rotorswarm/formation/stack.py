@@ -216,6 +216,7 @@ class FormationController(Controller):
         self.telemetry = {"v_des": self.v_des.copy()}
         return cmd
 
-    def applied(self, t: float, wrench: np.ndarray) -> None:
+    def applied(self, t: float, wrench: np.ndarray, measured: np.ndarray | None = None) -> None:
+        """The ``(N, 4)`` wrench sent at ``t`` (and that of measured rotor speeds, if reported), for the observer."""
         if self.obs is not None and self._est is not None:
-            self.obs.applied(t, self._est, wrench)
+            self.obs.applied(t, self._est, wrench, measured)

@@ -70,6 +70,9 @@ class SensingSpec:
         Gains of the complementary filter on SO(3).
     accel_cutoff_hz : float
         Cut-off of the acceleration estimate's filter (Hz).
+    rotor_telemetry : bool
+        The vehicles report their rotor speeds (ESC telemetry) to the controller's observer
+        (:class:`~rotorswarm.sim.runner.Simulation`); with either sensing mode.
     """
 
     realistic: bool = False
@@ -83,6 +86,7 @@ class SensingSpec:
     attitude_k_p: float = 5.0
     attitude_k_i: float = 0.5
     accel_cutoff_hz: float = 15.0
+    rotor_telemetry: bool = False
 
     def estimator(self, n: int, rng: np.random.Generator | VehicleGenerators, gravity: float) -> Estimator | None:
         """The estimator for ``n`` vehicles, drawing its noise from ``rng``; None for perfect state.
@@ -262,5 +266,13 @@ def assemble(spec: FlightSpec) -> Simulation:
         )
     estimator = spec.sensing.estimator(n, rng, params.gravity)
     return Simulation(
-        plant, controller, allocator, spec.reference, estimator, dist, log_rate_hz=spec.log_hz, clock=spec.clock
+        plant,
+        controller,
+        allocator,
+        spec.reference,
+        estimator,
+        dist,
+        log_rate_hz=spec.log_hz,
+        clock=spec.clock,
+        rotor_telemetry=spec.sensing.rotor_telemetry,
     )

@@ -134,6 +134,10 @@ class Simulation:
         Paces the control instants (default :class:`~rotorswarm.sim.clock.SimulatedClock`).
     command_source : callable, optional
         ``(t, estimate, reference) -> rotor speeds (N, M)`` in place of the controller and allocator.
+    rotor_telemetry : bool
+        The vehicles report their rotor speeds (ESC telemetry): at each control instant the wrench of the
+        plant's rotor speeds is given to the controller with the wrench sent (``Controller.applied``'s
+        ``measured``), for an observer's motor model to start from. Default False (the thesis).
 
     Attributes
     ----------
@@ -160,8 +164,10 @@ class Simulation:
         log_rate_hz: float = 100.0,
         clock: Clock | None = None,
         command_source: CommandSource | None = None,
+        rotor_telemetry: bool = False,
     ) -> None:
         self.plant = plant
+        self.rotor_telemetry = bool(rotor_telemetry)
         self.controller = controller
         self.allocator = allocator
         self.trajectory = trajectory
@@ -238,8 +244,10 @@ class Simulation:
         cmd = self.controller.safe_update(t, est, ref)
         self.command = cmd
         self.rotor_cmd = self.allocator(cmd.thrust, cmd.torque)
-        # Observers need the wrench of the rotor commands actually sent, after saturation (3.37).
-        self.controller.applied(t, self.allocator.speeds_to_wrench(self.rotor_cmd))
+        # Observers need the wrench of the rotor commands actually sent, after saturation (3.37), and, with
+        # rotor telemetry, that of the rotor speeds at this instant.
+        measured = self.allocator.speeds_to_wrench(self.plant.rotor_speed) if self.rotor_telemetry else None
+        self.controller.applied(t, self.allocator.speeds_to_wrench(self.rotor_cmd), measured)
 
     def _plan(self, t: float) -> None:
         assert isinstance(self.trajectory, Planner)

@@ -454,6 +454,7 @@ def _sensing(t: Table) -> SensingSpec:
         attitude_k_p=af.number("k_p"),
         attitude_k_i=af.number("k_i"),
         accel_cutoff_hz=t.number("accel_cutoff_hz"),
+        rotor_telemetry=t.boolean("rotor_telemetry", False),
     )
 
 
