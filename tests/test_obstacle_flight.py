@@ -169,7 +169,10 @@ def test_obstacle_metrics_define_reached_settled_and_tip_contact():
     assert m["reached"] and m["settled"] and m["success"] and not m["tip_contact"]
     assert abs(m["overshoot_m"] - 0.12) < 1e-6
     assert abs(m["time_to_goal_s"] - t[np.flatnonzero(np.abs(x - 2.0) >= 0.1)[-1] + 1]) < 1e-9
-    assert abs(m["path_length_m"] - (2.12 + (2.12 - (2.0 + 0.1 - 0.0)) + 0.0)) < 0.05
+    # Flown to 2.12, back to 2.1 (inside 10 cm), then the straight rest to the goal, 0.1 m: it ends where the
+    # shortest path ends, so the ratio to a shortest path can never come out below 1 by stopping short.
+    assert abs(m["path_length_m"] - (2.12 + 0.02 + 0.1)) < 0.01
+    assert abs(m["path_ratio"] - m["path_length_m"] / 2.0) < 1e-12
     assert abs(m["min_clearance_m"] - 0.8) < 1e-6 and abs(m["min_tip_clearance_m"] - 0.383) < 1e-6
     # 20 cm beyond: reached, not settled; a pass through the goal without staying: not reached.
     x2 = np.interp(t, [0.0, 5.0, 6.0, 10.0], [0.0, 2.2, 2.0, 2.0])
@@ -245,3 +248,48 @@ def test_rotorswarm_fly_reports_the_obstacle_metrics():
     assert m["obstacle_shortest_path_m"] > 4.9  # the start and the goal are 5 m apart, boxes between
     assert m["obstacle_min_tip_clearance_m"] > 0 and not m["obstacle_tip_contact"]
     assert not m["obstacle_reached"] and m["obstacle_final_distance_m"] > 0.5  # 3 s is too short to get there
+
+
+def test_fly_reports_obstacle_metrics_and_plots_the_route(tmp_path):
+    # `rotorswarm fly obstacles`: the summary table carries the obstacle columns (not the tracking RMSE to a
+    # goal held from t = 0), info lists the global routes, and the top view draws the route and the goal.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from rich.console import Console
+
+    from rotorswarm.cli.render import OBSTACLE_COLUMNS, metrics_table
+    from rotorswarm.sim.fly import fly_scenario
+    from rotorswarm.sim.scenario import load_scenario
+
+    flown = fly_scenario(load_scenario("obstacles"), tmp_path / "r")
+    routes = flown.result.info["routes"]
+    assert routes and routes[0]["t_s"] == 0.0
+    pts = np.asarray(routes[0]["points_m"])
+    assert pts.shape[1] == 3 and np.allclose(pts[-1], flown.result.log["target_position"][-1, 0], atol=1e-6)
+    m = flown.metrics
+    assert m["obstacle_reached"] and m["obstacle_path_ratio"] >= 1.0
+    console = Console(width=300, record=True)
+    console.print(metrics_table([m], "t"))
+    text = console.export_text()
+    for _, label, _, _ in OBSTACLE_COLUMNS:
+        assert label in text, label
+    assert "RMSE" not in text and "yes" in text
+    assert (tmp_path / "r" / "top.png").stat().st_size > 0
+    # The route is drawn inside the axes: draw it as plot_top does and read the line back.
+    import matplotlib.pyplot as plt
+
+    from rotorswarm.sim.plots import draw_routes_top, finish_top_view
+
+    fig, ax = plt.subplots()
+    draw_routes_top(ax, routes)
+    p = flown.result.log["position"][:, 0]
+    ax.plot(p[:, 0], p[:, 1], label="flown")
+    finish_top_view(ax)
+    fig.canvas.draw()
+    (line,) = [ln for ln in ax.get_lines() if ln.get_label() == "global route"]
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    xs, ys = line.get_xdata(), line.get_ydata()
+    assert x0 <= xs.min() and xs.max() <= x1 and y0 <= ys.min() and ys.max() <= y1
+    plt.close(fig)

@@ -34,6 +34,19 @@ FORMATION_COLUMNS = (
     ("arrival_spread_s", "arrival spread [s]", 1.0, 1),
     ("realtime_factor", "x real time", 1.0, 1),
 )
+# … and of an obstacle flight's (sim/metrics.py obstacle_metrics; decimals None: a yes/no cell).
+OBSTACLE_COLUMNS = (
+    ("obstacle_reached", "reached", 1.0, None),
+    ("obstacle_settled", "settled", 1.0, None),
+    ("obstacle_time_to_goal_s", "time to goal [s]", 1.0, 1),
+    ("obstacle_final_distance_m", "final distance [cm]", 100.0, 1),
+    ("obstacle_overshoot_m", "overshoot [cm]", 100.0, 1),
+    ("obstacle_path_length_m", "path [m]", 1.0, 2),
+    ("obstacle_path_ratio", "× shortest", 1.0, 2),
+    ("obstacle_min_tip_clearance_m", "tip clearance [cm]", 100.0, 1),
+    ("max_tilt_deg", "max tilt [deg]", 1.0, 1),
+    ("realtime_factor", "x real time", 1.0, 1),
+)
 LOST_COLUMN = "lost"
 """The flight table's last column: "—", or "LOST at T s" when the vehicle was lost (see sim/metrics.py)."""
 
@@ -55,6 +68,11 @@ def number(value: Any, scale: float = 1.0, decimals: int = 2) -> str:
     return f"{v:.{decimals}f}" if abs(v) != float("inf") else ("∞" if v > 0 else "−∞")
 
 
+def yes_no(value: Any) -> str:
+    """A yes/no cell; "—" when missing."""
+    return "—" if value is None else ("yes" if value else "no")
+
+
 def table(title: str, columns: Sequence[str], rows: Iterable[Sequence[Any]], right_from: int | None = None) -> Table:
     """A table whose cells are shown as text (never read as markup, so ``[cm]`` stays); one value per cell."""
     t = Table(title=escape(title))
@@ -74,13 +92,14 @@ def lost_cell(row: dict[str, Any]) -> str:
 
 
 def metrics_table(rows: list[dict[str, Any]], title: str) -> Table:
-    """One row per flight: scenario, controller and its metrics (a formation's when the flight is one), each
-    to its column's precision; a single vehicle's flight ends with the "lost" flag."""
+    """One row per flight: scenario, controller and its metrics (a formation's, or an obstacle flight's, when
+    the flights are), each to its column's precision; a single vehicle's flight ends with the "lost" flag."""
     formation = bool(rows) and "shape_error_m" in rows[0]
-    cols = FORMATION_COLUMNS if formation else FLIGHT_COLUMNS
+    obstacle = bool(rows) and not formation and all("obstacle_reached" in r for r in rows)
+    cols = FORMATION_COLUMNS if formation else OBSTACLE_COLUMNS if obstacle else FLIGHT_COLUMNS
     cells = []
     for r in rows:
-        vals = [number(r.get(key), scale, dec) for key, _, scale, dec in cols]
+        vals = [yes_no(r.get(key)) if dec is None else number(r.get(key), scale, dec) for key, _, scale, dec in cols]
         if not formation:
             vals.append(lost_cell(r))
         cells.append([r["scenario"], r["controller"], *vals])

@@ -173,8 +173,9 @@ def obstacle_metrics(
       ``(p − goal)·u`` from the first time it came within 1 m of the goal, u the unit vector from there to
       the goal (0 if it never passed it, NaN if it never came within 1 m); ``settled``: reached, and an
       overshoot within :data:`OVERSHOOT_LIMIT_M`.
-    * ``path_length_m``: flown from the start to ``time_to_goal_s`` (the whole flight if not reached), and
-      ``path_ratio`` to ``shortest_m``, the shortest path that keeps the same clearance
+    * ``path_length_m``: flown from the start to ``time_to_goal_s`` plus the straight rest from there to the
+      goal (< :data:`GOAL_RADIUS_M`), so that it ends where the shortest path does (the whole flight if
+      not reached), and ``path_ratio`` to ``shortest_m``, the shortest path that keeps the same clearance
       (:func:`rotorswarm.mpc.guide.shortest_clear_path`), if given.
     * ``min_clearance_m``: from the vehicle's centre to the obstacle surfaces (``obstacles`` a map or
       ``t -> map``); ``min_tip_clearance_m``: that less ``tip_radius`` (:func:`rotor_tip_radius`), so
@@ -200,7 +201,7 @@ def obstacle_metrics(
         clear = np.array([float(obstacles(tk).clearance(pk)) for tk, pk in zip(t, p, strict=True)])
     else:
         clear = np.asarray(obstacles.clearance(p), float)
-    length = path_length(p[: k_in + 1] if reached else p)
+    length = path_length(p[: k_in + 1]) + float(d[k_in]) if reached else path_length(p)
     min_clear = float(clear.min()) if len(clear) else float("inf")
     settled = bool(reached and overshoot <= OVERSHOOT_LIMIT_M)
     tip = min_clear - float(tip_radius)

@@ -276,7 +276,7 @@ def plot_path3d(
     obstacles=None,
     shape=None,
 ) -> list[Path]:
-    """The flown path (and reference) in 3D with equal axes; obstacles and the shape when given."""
+    """The flown path (and reference) in 3D with equal axes; obstacles, global routes and the shape when given."""
     path, formats = _pathname(path, formats)
     log = result.log
     vs = _vehicles(result, vehicle)
@@ -289,6 +289,11 @@ def plot_path3d(
         pts += obstacle_points(obstacles)
     if shape is not None:
         pts += draw_shape_3d(ax, shape, float(log["t"][-1]) if len(log["t"]) else 0.0)
+    for k, route in enumerate(result.info.get("routes") or []):
+        q = np.asarray(route["points_m"], float)
+        ax.plot(q[:, 0], q[:, 1], q[:, 2], "--", color="tab:green" if k == 0 else "yellowgreen", lw=1.2,
+                label="global route" if k == 0 else ("re-planned route" if k == 1 else None))  # fmt: skip
+        pts.append(q)
     for j, i in enumerate(vs):
         r = log["ref_position"][:, i]
         p = log["position"][:, i]
@@ -320,6 +325,22 @@ def finish_top_view(ax, margin: float = 0.08) -> None:
     ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.02, 0.5))
 
 
+def draw_routes_top(ax, routes: list[dict]) -> None:
+    """The global routes of a run (``SimResult.info["routes"]``) from above: the first dashed, re-plans
+    lighter; the axes' limits take them in, as the paths."""
+    for k, r in enumerate(routes):
+        pts = np.asarray(r["points_m"], float)
+        first = k == 0
+        ax.plot(
+            pts[:, 0],
+            pts[:, 1],
+            "--",
+            color="tab:green" if first else "yellowgreen",
+            lw=1.4 if first else 1.0,
+            label="global route" if first else ("re-planned route" if k == 1 else None),
+        )
+
+
 def plot_top(
     result: SimResult,
     path: Path,
@@ -339,6 +360,7 @@ def plot_top(
         draw_obstacles_top(ax, obstacles)
     if shape is not None:
         draw_shape_top(ax, shape, float(log["t"][-1]) if len(log["t"]) else 0.0)
+    draw_routes_top(ax, result.info.get("routes") or [])
     for j, i in enumerate(vs):
         p = log["position"][:, i]
         if n == 1:
@@ -348,6 +370,8 @@ def plot_top(
         if len(p):
             ax.plot(*p[0, :2], "o", mfc="none", color="0.4", label="start" if j == 0 else None)
             ax.plot(*p[-1, :2], "o", color=_color(j, n), label="end" if j == 0 else None)
+    if obstacles is not None and n == 1 and "target_position" in log and len(log["t"]):
+        ax.plot(*log["target_position"][-1, 0, :2], "*", color="k", ms=11, label="goal")
     finish_top_view(ax, 0.08)
     ax.set_title(title or "top view")
     return save_figure(fig, path, formats)

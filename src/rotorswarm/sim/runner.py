@@ -403,6 +403,16 @@ class Simulation:
         self._advance(k_end, self._control_index)
         return self.time
 
+    def routes(self) -> list[dict[str, object]]:
+        """Every global route planned in the run (an obstacle controller's or planner's route follower,
+        :mod:`rotorswarm.mpc.follow`): ``[{"t_s": planned at, "points_m": vertices (K, 3)}, …]``, first to
+        last; empty without one. In :meth:`result`'s ``info["routes"]``, for the plots."""
+        for owner in (self.controller, self.trajectory):
+            follower = getattr(owner, "follower", None)
+            if follower is not None and getattr(follower, "routes", None):
+                return [{"t_s": float(t), "points_m": np.asarray(p).tolist()} for t, p in follower.routes]
+        return []
+
     def estimated(self) -> StateEstimate:
         """What the controller would see now: the estimator's state, or the true state (perfect sensing)."""
         return self._estimated(self.time)
@@ -422,6 +432,9 @@ class Simulation:
         }
         for key, value in getattr(self.trajectory, "stats", dict)().items():
             out[f"planner_{key}"] = value
+        routes = self.routes()
+        if routes:
+            out["routes"] = routes  # type: ignore[assignment]
         switch = getattr(self.trajectory, "switch_times", lambda: [0.0])()
         log = self._logger.finish() if self._logger is not None else {}
         return SimResult(log, out, list(switch))
