@@ -2,6 +2,7 @@
 settling, the metrics, bad fields refused, and flights with boxes moved or added in flight."""
 
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -293,3 +294,45 @@ def test_fly_reports_obstacle_metrics_and_plots_the_route(tmp_path):
     xs, ys = line.get_xdata(), line.get_ydata()
     assert x0 <= xs.min() and xs.max() <= x1 and y0 <= ys.min() and ys.max() <= y1
     plt.close(fig)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [7101, 7104, 7105])
+def test_a_box_added_on_the_route_does_not_pin_the_vehicle(seed):
+    """The seeds and box offsets that stalled before the second start (the vehicle pinned 0.65 m in front of the
+    box for the rest of the flight, ε ≈ 0.47 m² at every step): reached, settled and clear of the box."""
+    for dy in (-0.1, 0.1):
+        added = AddedBox(ObstacleMap(), Box((0.6, dy), (0.6, 0.6), 2.3), t0=2.0)
+        info, _, o = _fly(added, seed)
+        print(seed, dy, o, info.get("obstacle_restarts"))
+        assert o["success"] and o["min_clearance_m"] >= S.face_clearance, (seed, dy, o)
+        assert info["obstacle_restarts"] >= 1
+
+
+def test_a_local_optimum_through_a_new_obstacle_is_left_for_the_route_track():
+    # One receding step recorded where the vehicle was pinned (seed 7101 at t = 8 s, before the second start:
+    # tests/data/obstacle_pinned_step.npz): at rest 0.65 m in front of a box added at t = 2 s, the references
+    # along the re-planned route round it, the warm start the previous plan, which runs into the box. From
+    # that start alone the optimum had ε = 0.50 m² (it flew into the box). The vehicle stands inside two corner
+    # discs, so ε cannot fall below that violation, R² − d² (0.14 m²); the step must come down to it, and
+    # its plan must lead away from the box, with either solver.
+    d = np.load(Path(__file__).parent / "data" / "obstacle_pinned_step.npz")
+    assert float(d["slack"]) > 0.4  # what the recorded step gave
+    nm = ObstacleNMPC(
+        limits=OBSTACLE_LIMITS,
+        input_weight=OBSTACLE_WEIGHTS["input_weight"],
+        terminal=OBSTACLE_WEIGHTS["terminal_weight"],
+        steps=tuple(d["steps"]),
+        stage=ROUTE_STAGE_WEIGHT,
+    )
+    box = ObstacleMap(boxes=(Box((0.6, 0.0), (0.6, 0.6), 2.3),))
+    xi0 = d["xi0"]
+    for solver in ("sqp", "ipopt"):
+        res, sel = nm.receding_solve(solver, xi0, d["target"], box, d["previous"], d["lookahead"])
+        slots = sel.around[sel.around[:, 0] < 1e3]
+        forced = float(np.max(slots[:, 2] ** 2 - np.sum((slots[:, :2] - xi0[:2, 0]) ** 2, axis=1)))
+        assert sel.decision == "around" and 0.1 < forced < 0.2
+        assert res.ok and res.slack <= forced + 0.01, (solver, res.slack, forced, nm.restarts)
+        ends = nm._keepout_points(res.plan, xi0)
+        assert box.clearance(np.column_stack([ends[:, :2], np.full(len(ends), 1.0)])).min() > 0.6  # never closer
+    assert nm.restarts == 2

@@ -113,6 +113,7 @@ class ObstacleMPC(MPCPosition):
 
     def stats(self) -> dict[str, float | int]:
         out: dict = dict(solve_stats(self.solves, self.failures, self.solve_times))
+        out["restarts"] = self.nmpc.restarts
         if self.follower is not None:
             out.update(self.follower.stats())
         return out

@@ -40,10 +40,19 @@ Both return a :class:`~rotorswarm.mpc.result.SolveResult` (plan: the acceleratio
 (:class:`~rotorswarm.control.obstacle_mpc.ObstacleMPC`) and the planner
 (:class:`~rotorswarm.mpc.obstacle_planner.ObstaclePlanner`): select the obstacles, warm-start from the
 shifted previous plan, solve. A failed solve is reported, never NaN; its caller keeps its last feasible plan.
+
+**A second start (beyond the thesis).** The keep-out is nonconvex, and the warm start from the previous plan
+can lie in the wrong basin: when an obstacle appears on the route (a box added in flight), the previous
+plan runs through it, and both solvers settle on a local optimum that flies into it with a large ε (0.47 m²
+here) rather than round it; the vehicle, which cannot follow, stays pinned in front of the obstacle. So
+along a route, when the optimum leaves ε above :data:`RESTART_SLACK` with a keep-out slot occupied, the
+step is solved again from the route's own track (the optimum without keep-outs, which follows the
+collision-free route) and the cheaper of the two is kept (counted in ``restarts``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -55,6 +64,9 @@ from rotorswarm.mpc.limits import MPCLimits
 from rotorswarm.mpc.result import SolveResult, solve_qp
 
 SOLVERS = ("ipopt", "sqp")
+
+
+RESTART_SLACK = 1e-3  # m²: a keep-out violation at the optimum that sends the receding step to a second start
 
 
 class ObstacleNMPC:
@@ -117,6 +129,7 @@ class ObstacleNMPC:
         self.settings = settings or AvoidanceSettings()
         self.P, self.L, self.lam, self.mu = input_weight, np.array(terminal, float), lam, mu
         self.lam_box = lam_box
+        self.restarts = 0  # receding steps solved from a second start (receding_solve)
         self.stage = (float(stage[0]), float(stage[1]))
         h = np.array(steps)
         self.w_in = self.P * h / h[0]  # input weights per step (P for equal steps)
@@ -310,7 +323,22 @@ class ObstacleNMPC:
         else:
             sel = select_along(nominal, xi0[:, 0], target[:, :, 0], s, lookahead)
         warm = None if previous is None else shift_plan(previous, self.steps, self.dt)
-        return self.solve(solver, xi0, target, sel, warm), sel
+        res = self.solve(solver, xi0, target, sel, warm)
+        if target.ndim == 3 and res.slack > RESTART_SLACK and (sel.around[:, 0] < FAR / 2).any():
+            # A keep-out is violated at the optimum found from the previous plan: on this nonconvex problem that
+            # can be a local optimum through the obstacle (the previous plan predates it). Solve again from
+            # the route's own track (the optimum without keep-outs, which follows the collision-free route)
+            # and keep the better of the two.
+            free = dataclasses.replace(sel, around=np.tile([FAR, FAR, s.r_i + s.r_r], (len(sel.around), 1)))
+            track = self.solve(solver, xi0, target, free, None)
+            if track.ok:
+                again = self.solve(solver, xi0, target, sel, track.plan)
+                again = dataclasses.replace(again, seconds=res.seconds + track.seconds + again.seconds)
+                self.restarts += 1
+                if again.ok and again.cost < res.cost:
+                    return again, sel
+                res = dataclasses.replace(res, seconds=again.seconds)
+        return res, sel
 
     # -- SQP with DAQP --------------------------------------------------------------------------
     def _build_qp_parts(self) -> None:

@@ -165,6 +165,7 @@ class ObstaclePlanner:
 
     def stats(self) -> dict[str, float | int]:
         out: dict = dict(solve_stats(self.solves, self.failures, self.solve_times, "ms", (50, 99)))
+        out["restarts"] = self.nmpc.restarts
         if self.follower is not None:
             out.update(self.follower.stats())
         return out
