@@ -239,6 +239,12 @@ def test_a_wrench_of_the_wrong_shape_is_refused():
     assert exc.value.field == "applied.wrench"
     with pytest.raises(ConfigError):
         ctrl.applied(0.0, np.full((1, 4), np.nan))
+    # The wrench of measured rotor speeds (ESC telemetry) is checked the same way, under its own name.
+    good = np.array([[15.0, 0.0, 0.0, 0.0]])
+    for bad in (np.zeros((2, 4)), np.array([[np.inf, 0.0, 0.0, 0.0]])):
+        with pytest.raises(ConfigError) as exc:
+            ctrl.applied(0.0, good, measured=bad)
+        assert exc.value.field == "applied.measured"
 
 
 @pytest.mark.parametrize("name", ["geotrack", "robor", "mpc"])

@@ -177,3 +177,31 @@ def test_the_page_lists_a_registered_type_and_flies_it(ellipse):
             assert c.post("/api/stop").status_code == 200
     finally:
         live.close()
+
+
+@pytest.mark.parametrize(
+    ("spec", "field"),
+    [
+        (
+            {"type": "circle", "center": [0, 0], "radius": 1.0, "motion": {"scale_rate": "fast"}},
+            "shape.motion.scale_rate",
+        ),
+        ({"type": "circle", "center": [0, 0], "radius": 1.0, "motion": {"t0": [1]}}, "shape.motion.t0"),
+        ({"type": "circle", "center": [0, 0], "radius": 1.0, "motion": {"t0": float("nan")}}, "shape.motion.t0"),
+        (
+            {"type": "circle", "center": [0, 0], "radius": 1.0, "motion": {"scale_rate": True}},
+            "shape.motion.scale_rate",
+        ),
+        ({"type": "polygon", "vertices": [[0, 0], [1, 0], [0, 1]], "corner_radius": "round"}, "shape.corner_radius"),
+        ({"type": "polygon", "vertices": [[0, 0], [1, 0], [0, 1]], "corner_radius": -0.1}, "shape.corner_radius"),
+    ],
+)
+def test_a_motion_or_corner_value_of_the_wrong_type_is_refused_by_name(spec, field):
+    # These came straight into float() (a string raised ValueError deep inside): now a ConfigError naming
+    # the field, as for every other value of a shape.
+    from rotorswarm.errors import ConfigError
+    from rotorswarm.formation.specs import shape_from_spec
+
+    with pytest.raises(ConfigError) as exc:
+        shape_from_spec(spec)
+    assert exc.value.field == field

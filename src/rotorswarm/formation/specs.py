@@ -83,6 +83,14 @@ def positive(spec: dict, key: str, where: str) -> float:
     return float(val)
 
 
+def number(spec: dict, key: str, where: str, default: float) -> float:
+    """``spec[key]`` (``default`` if absent) as a finite number, or ConfigError naming ``where.key``."""
+    val = spec.get(key, default)
+    if not isinstance(val, (int, float)) or isinstance(val, bool) or not math.isfinite(val):
+        raise ConfigError(f"{where}.{key}", f"must be a finite number, got {val!r}")
+    return float(val)
+
+
 def _z(altitude: float | None) -> float:
     return 0.0 if altitude is None else float(altitude)
 
@@ -251,10 +259,8 @@ def shape_from_spec(
         if not isinstance(motion, dict):
             raise ConfigError(f"{where}.motion", "must be an object")
         vel = vector(motion, "velocity", (3,), f"{where}.motion") if "velocity" in motion else np.zeros(3)
-        rate = float(motion.get("scale_rate", 0.0))
-        t0 = float(motion.get("t0", 0.0))
-        if not (math.isfinite(rate) and math.isfinite(t0)):
-            raise ConfigError(f"{where}.motion", "scale_rate and t0 must be finite")
+        rate = number(motion, "scale_rate", f"{where}.motion", 0.0)
+        t0 = number(motion, "t0", f"{where}.motion", 0.0)
         if until is not None:
             box = swept_box(box, _own_center(shape), vel, rate, until - t0)
         shape = _moving(kind, shape, vel, rate, t0)
@@ -393,8 +399,10 @@ def _points_box(pts: np.ndarray) -> np.ndarray:
 
 def _build_polygon(spec: dict, where: str, altitude: float | None) -> tuple[Shape, np.ndarray]:
     pts, flat = _curve_points(spec, "vertices", where, altitude)
-    cr = spec.get("corner_radius")
-    return polygon(flat, None if cr is None else float(cr)), _points_box(pts)
+    cr = None if spec.get("corner_radius") is None else number(spec, "corner_radius", where, 0.0)
+    if cr is not None and cr < 0:
+        raise ConfigError(f"{where}.corner_radius", f"must be >= 0 (0 keeps the corners sharp), got {cr:g}")
+    return polygon(flat, cr), _points_box(pts)
 
 
 def _build_curve(spec: dict, where: str, altitude: float | None) -> tuple[Shape, np.ndarray]:

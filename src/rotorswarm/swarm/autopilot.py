@@ -35,8 +35,6 @@ from rotorswarm.errors import ConfigError
 from rotorswarm.geometry import yaw_of
 from rotorswarm.vehicle.allocation import Allocator
 
-LAND_HEIGHT_M = 0.005  # a descending vehicle this close to the ground (by its estimate) stops its motors
-
 
 class Flight(IntEnum):
     """Who flies a vehicle."""
