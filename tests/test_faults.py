@@ -16,7 +16,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from rotorswarm.formation.case import grid_start
 from rotorswarm.formation.metrics import min_separation
+from rotorswarm.swarm.launch import number_along_shape
 from test_swarm_runtime import RT_HZ, _config, _finish, _wait_started, swarm_factory  # noqa: F401 (a fixture)
 
 TILT_BOUND_DEG = 35.0  # issue #20: no vehicle tilts past 35°
@@ -110,3 +112,46 @@ def test_a_world_stopped_for_0_6_s_lands_nobody_and_the_swarm_flies_on(swarm_fac
     assert world["shape_error_m"] < SHAPE_BOUND_M and world["balance_error"] < BALANCE_BOUND, world
     assert all(res[f"agent-{i}"]["reason"] == "the world ended the run" for i in range(cfg.n)), res
     assert (sw.run / "COMPLETE").exists()
+
+
+def _hog(seconds: float) -> None:  # a bounded busy loop: a CPU hog that cannot outlive its time
+    end = time.monotonic() + seconds
+    x = 0
+    while time.monotonic() < end:
+        x += 1
+
+
+@pytest.mark.hog
+def test_sixteen_agents_fly_a_minute_beside_a_cpu_hog(swarm_factory):  # noqa: F811
+    """16 agent processes and a world at 50 Hz on this 2-core machine, with a busy-loop process beside them for
+    the whole flight (issue #20): no vehicle is lost (flipped, crashed, landed or left the fence), and the
+    deadlines missed are reported (printed: the worst agent's fraction, late commands per agent)."""
+    import multiprocessing as mp
+
+    n, flight_s = 16, 60.0
+    spec = {"type": "circle", "center": [0, 0], "radius": 0.2 * n}
+    start = number_along_shape(spec, grid_start(n, 1.0, spacing=1.0))
+    cfg = _config(n, shape=spec, start=start.tolist(), duration=flight_s, control_hz=RT_HZ)
+    hog = mp.get_context("spawn").Process(target=_hog, args=(flight_s + 30.0,), daemon=True)
+    hog.start()
+    try:
+        sw = swarm_factory(cfg)
+        sw.start()
+        _wait_started(sw, 120)
+        res, world = _finish(sw, flight_s + 150)
+    finally:
+        hog.terminate()
+        hog.join(5)
+    agents = [res[f"agent-{i}"] for i in range(n) if f"agent-{i}" in res]
+    missed = [a["missed_fraction"] for a in agents]
+    print(
+        f"16 agents beside a CPU hog: worst agent missed {100 * max(missed):.2f} % of its deadlines "
+        f"(median {100 * float(np.median(missed)):.2f} %); late commands per agent {world.get('late_commands')}; "
+        f"world late ticks {world.get('late_ticks')}; shape {world.get('shape_error_m')} m; events {world['events']}"
+    )
+    assert len(agents) == n
+    assert world["lost"] == [], world["events"]
+    assert world["flying"] == list(range(n)), world["events"]
+    assert not [e for e in world["events"] if e["event"] in ("flipped", "crashed", "landed")], world["events"]
+    log = _record(sw)
+    assert log["tilt"].max() < 90.0 and log["position"][:, :, 2].min() > 0.2
