@@ -354,8 +354,11 @@ class Agent:
                     if now - last_hello > 0.1:  # "I am here", at 10 Hz, before the start
                         self._send_state(HELLO_STAMP, np.zeros(3), np.zeros(3))
                         last_hello = now
-                elif action.thrust is not None:  # hover, descend, or motors off
-                    self._send_motor(self.last_t, self.node.open_loop(action.thrust))
+                elif action.thrust is not None:  # hold, land, or done: the failsafe's own actions
+                    # No motor command: an open-loop guess of hover thrust from the agent's nominal model
+                    # (which may be the wrong mass) would override the vehicle's autopilot, which has the
+                    # true state and holds the vehicle level, then lands it physically (swarm/autopilot.py),
+                    # as a flight controller does when its offboard computer goes silent.
                     if action == Action.STOP:
                         self.reason = self.failsafe.reason
                         break

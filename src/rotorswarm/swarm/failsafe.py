@@ -6,9 +6,16 @@ network or a clock. The agent process asks it, each time it wakes, what to do (:
 * before the first own sensor sample, STARTING: announce itself;
 * on each new sample: run the control step (STARTING becomes FLYING; the onboard node then decides
   between FLYING and HOLDING from its ring, 5.4 with erratum 14, see :meth:`Failsafe.follow`);
-* own sensor data missing for ``sensor_timeout`` → HOLDING: open-loop hover, for at most ``hold_time``;
-* then LANDING (also on the operator's land command): open loop below hover thrust, motors off after
-  ``landing_time`` → LANDED, and the process ends.
+* own sensor data missing for ``sensor_timeout`` → HOLDING, for at most ``hold_time``;
+* then LANDING (also on the operator's land command), LANDED after ``landing_time``, and the process ends.
+
+In HOLDING and LANDING the agent sends **no** motor command: the vehicle's autopilot (the world's,
+``swarm/autopilot.py``, on simulation time and with the true state) holds it level 50 ms after its last
+command and lands it physically after ``command_timeout``, as a flight controller does when its offboard
+computer goes silent. (Until 2026-12-17 the agent flew these modes itself, open loop at its *nominal*
+hover thrust and 0.8 of it; with a model lighter than the vehicle that open-loop descent hit the ground at
+2.2 m/s when a flood of forged messages and a CPU hog starved one agent of its sensor data.) The
+``thrust`` of each action is kept as what these modes would ask of a vehicle without that layer.
 """
 
 from __future__ import annotations

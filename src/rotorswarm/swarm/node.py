@@ -338,10 +338,6 @@ class OnboardNode:
         self.mode = Mode.HOLDING if holding else Mode.FLYING
         self.reason = "no live neighbour on one side of the ring" if holding else ""
 
-    def open_loop(self, thrust: float) -> np.ndarray:
-        """Equal rotor speeds giving ``thrust`` × the hover thrust (the failsafe's hover and descent)."""
-        return np.full(self.n_rotors, self.hover_speed * np.sqrt(thrust))
-
     def warm_up(self) -> None:
         """Three steps of the stack on a made-up hover, then a reset: compiled kernels and the QP solver are
         loaded before the first real sample, so that the first steps meet their deadlines."""
