@@ -35,8 +35,8 @@ class Action(Enum):
     ANNOUNCE = "announce"  # no sensor data yet: say "I am here"
     STEP = "step"  # a new sample: run the control step
     WAIT = "wait"  # nothing new, and not yet time to hold
-    HOVER = "hover"  # own sensor data lost: open-loop hover
-    DESCEND = "descend"  # landing: open loop below hover thrust
+    HOVER = "hover"  # own sensor data lost: no motor command, the autopilot holds the vehicle
+    DESCEND = "descend"  # landing: no motor command, the autopilot lands the vehicle
     STOP = "stop"  # landed: motors off, the loop ends
 
     @property

@@ -201,7 +201,6 @@ class OnboardNode:
         case = case_of(cfg)
         self.model, self.allocator = onboard_model(case)
         self.n_rotors = self.allocator.B.shape[1]
-        self.hover_speed = float(np.sqrt(self.model.mass * self.model.gravity / self.allocator.B[0].sum()))
         self.stack = OnboardFormation(
             self.model,
             1,
@@ -262,7 +261,7 @@ class OnboardNode:
         -------
         speeds, mode
             The rotor-speed command ``(M,)`` (None when an operator's land command was taken: the failsafe
-            lands open loop), and the node's mode.
+            lands, and the vehicle's autopilot flies it down), and the node's mode.
         """
         self.new_changes = []
         while self._schedule and t + 1e-9 >= self._schedule[0][0]:  # the mission's next shape is due
