@@ -8,7 +8,6 @@ from rotorswarm.control.base import Reference, StateEstimate, VehicleModel
 from rotorswarm.control.mpc import lqr_gain, tube_tightening
 from rotorswarm.errors import ConfigError
 from rotorswarm.experiments import mpc_square
-from rotorswarm.mpc import linear
 from rotorswarm.mpc.condensed import condensed, double_integrator
 from rotorswarm.mpc.limits import MPCLimits
 from rotorswarm.mpc.linear import AxisMPC, BlockMPC
@@ -164,9 +163,9 @@ def test_solve_batch_screening_agrees_with_daqp():
 def test_first_inputs_are_solve_batchs_first_plans_and_daqps():
     """The swarm's fast path :meth:`BlockMPC.first_inputs` gives ``solve_batch``'s ``plan[0]`` and ``ok``
     exactly, and DAQP's optimum to rounding, with unconstrained, constrained and failing vehicles, over
-    more vehicles than one matrix-product block."""
+    a couple of hundred vehicles."""
     rng = np.random.default_rng(7)
-    V = 3 * linear.BATCH_ROWS + 5
+    V = 197
     for axes in ((AxisMPC(DT, 15, 0.05, (0.0, 20.0)),) * 3, AxisMPC(DT, 12, 0.05, (60.0, 12.0))):
         block = BlockMPC(axes, *MPCLimits().bounds(9.81))
         lo, hi = np.array([-2.0, -2.0, 0.5]), np.array([2.0, 2.0, 3.0])
@@ -183,16 +182,20 @@ def test_first_inputs_are_solve_batchs_first_plans_and_daqps():
         assert not ok[:3].any() and (first[:3] == 0).all()
         for f, e in zip(first[ok], np.array(exact)[ok], strict=True):
             np.testing.assert_allclose(f, e.plan[0], atol=1e-8)
-        # The screen itself: blocks of rows give the products of one product of all rows, to rounding (BLAS
-        # may order a block's sums by its size).
+        # The screen itself against its definition: x = −H⁻¹f with f of (4.4), inside = every constraint holds.
         plans, inside = block._screen(xi0, target)
-        old, linear.BATCH_ROWS = linear.BATCH_ROWS, 10 * V
-        try:
-            plans1, inside1 = block._screen(xi0, target)
-        finally:
-            linear.BATCH_ROWS = old
-        np.testing.assert_allclose(plans, plans1, rtol=0, atol=1e-12)
-        np.testing.assert_array_equal(inside, inside1)
+        for v in range(V):
+            free = xi0[v] @ block._PsiT
+            f = np.einsum("am,amn->an", free - np.tile(target[v], (1, block.n)), block._PhiTW_T).ravel()
+            x = -np.linalg.solve(block.H, f)
+            np.testing.assert_allclose(plans[v], x.reshape(3, block.n).T, rtol=1e-9, atol=1e-9)
+            states = block.A @ x + free.ravel()
+            ok = (x <= block._u_hi + 1e-7).all() and (x >= block._u_lo - 1e-7).all()
+            ok &= (states <= block._hi.ravel() + 1e-7).all() and (states >= block._lo.ravel() - 1e-7).all()
+            strict = (x <= block._u_hi - 1e-7).all() and (x >= block._u_lo + 1e-7).all()
+            strict &= (states <= block._hi.ravel() - 1e-7).all() and (states >= block._lo.ravel() + 1e-7).all()
+            assert inside[v] == ok or ok != strict  # the same verdict, away from a bound's rounding
+        assert inside.any() and not inside.all()
 
 
 def test_an_infeasible_block_qp_is_a_failed_result_not_none():

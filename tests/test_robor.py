@@ -264,3 +264,36 @@ def test_vee_of_s_is_the_attitude_error():
     R = rot_x(0.3)
     s = vee(R_ref.T @ R - R.T @ R_ref)
     np.testing.assert_allclose(s, [2 * np.sin(0.3), 0, 0])
+
+
+def _printed_torque(J, R, w, R_ref, w_ref, dw_ref, k_rot, k_w, b_tau):
+    """(3.21)/(3.42) in erratum 5's form, written as the matrix products of the module docstring."""
+    T = lambda M: np.swapaxes(M, -1, -2)  # noqa: E731
+    S = T(R_ref) @ R - T(R) @ R_ref
+    dR, dR_ref = R @ hat(w), R_ref @ hat(w_ref)
+    dS = T(dR_ref) @ R + T(R_ref) @ dR - T(dR) @ R_ref - T(R) @ dR_ref
+    e_w = w - (-0.5 * k_rot * vee(S) + w_ref)
+    alpha = -0.5 * k_rot * vee(dS) + dw_ref - k_w * e_w - vee(S)
+    Jm = np.broadcast_to(J, R.shape)
+    return np.einsum("nij,nj->ni", Jm, alpha) + np.cross(w, np.einsum("nij,nj->ni", Jm, w)) - b_tau, e_w
+
+
+@pytest.mark.parametrize("per_vehicle_inertia", [False, True])
+def test_compiled_attitude_torque_is_the_printed_law(per_vehicle_inertia):
+    rng = np.random.default_rng(11)
+    n = 64
+    R = expm_so3(rng.normal(0, 1.5, (n, 3)))
+    R_ref = expm_so3(rng.normal(0, 1.5, (n, 3)))
+    w, w_ref, dw_ref, b_tau = (rng.normal(0, 3, (n, 3)) for _ in range(4))
+    J = np.diag([0.02, 0.025, 0.04]) + 0.002 * np.ones((3, 3))
+    if per_vehicle_inertia:
+        J = J * rng.uniform(0.5, 2.0, (n, 1, 1))
+    k_w = np.array([14.0, 13.0, 8.0])
+    tau, e_w = attitude_torque(J, R, w, R_ref, w_ref, dw_ref, 12.0, k_w, b_tau)
+    tau0, e_w0 = _printed_torque(J, R, w, R_ref, w_ref, dw_ref, 12.0, k_w, b_tau)
+    np.testing.assert_allclose(tau, tau0, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(e_w, e_w0, rtol=1e-12, atol=1e-12)
+    one, _ = attitude_torque(
+        J[0] if per_vehicle_inertia else J, R[0], w[0], R_ref[0], w_ref[0], dw_ref[0], 12.0, k_w, b_tau[0]
+    )
+    np.testing.assert_allclose(one, tau[0], rtol=1e-12, atol=1e-12)

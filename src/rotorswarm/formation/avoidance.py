@@ -39,7 +39,7 @@ from rotorswarm.errors import ConfigError
 
 _SLACK_LINEAR = 100.0  # w₁: above any multiplier of a feasible (A.3), so s = 0 whenever it can be
 _SLACK_QUAD = 1.0  # w₂
-_H = np.diag([2.0, 2.0, 2.0, 2.0 * _SLACK_QUAD])
+_H = np.diag([2.0 * _SLACK_QUAD, 2.0, 2.0, 2.0])  # the variables are (s, v)
 _DAQP_OK = (1, 2)
 
 
@@ -162,23 +162,31 @@ def safe_velocity(
     unsafe = np.einsum("pk,pk->p", G, v_nom[owner]) < b - 1e-12
     hit = np.unique(owner[unsafe])  # only agents whose law velocity breaks a constraint
     # Each agent's rows in their order in ``owner``, found once (a stable sort) rather than by a scan of
-    # every row per agent, which grew as agents × pairs in a swarm of thousands.
+    # every row per agent, which grew as agents × pairs in a swarm of thousands. The QP's variables are
+    # (s, v): DAQP takes s ≥ 0 as a simple bound on the first variable, and each agent's rows [1, g] are
+    # one contiguous block of the sorted rows, handed over without a copy.
     order = np.argsort(owner, kind="stable")
     starts = np.searchsorted(owner[order], hit, side="left")
     ends = np.searchsorted(owner[order], hit, side="right")
+    rows_all = np.empty((len(order), 4))
+    rows_all[:, 0] = 1.0
+    rows_all[:, 1:] = G[order]
+    b_sorted = b[order]
+    upper = np.full(len(order) + 1, 1e30)
+    f = np.array([_SLACK_LINEAR, 0.0, 0.0, 0.0])
     for a, lo, hi in zip(hit, starts, ends, strict=True):
-        rows = order[lo:hi]
-        Ga, ba = G[rows], b[rows]
         counts["filtered"] += 1
-        A = np.vstack([np.column_stack([Ga, np.ones(len(ba))]), [0.0, 0.0, 0.0, 1.0]])
-        bl = np.append(ba, 0.0)
-        f = np.array([*(-2.0 * v_nom[a]), _SLACK_LINEAR])
-        sol, _, flag, _ = daqp.solve(_H, f, np.ascontiguousarray(A), np.full(len(bl), 1e30), bl)
+        bl = np.empty(hi - lo + 1)
+        bl[0] = 0.0
+        bl[1:] = b_sorted[lo:hi]
+        f[1:] = -2.0 * v_nom[a]
+        sol, _, flag, _ = daqp.solve(_H, f, rows_all[lo:hi], upper[: hi - lo + 1], bl)
         sol = np.asarray(sol)
         if flag in _DAQP_OK and np.isfinite(sol).all():
-            v[a] = sol[:3]
-            counts["slack"] += int(sol[3] > 1e-9)
+            v[a] = sol[1:]
+            counts["slack"] += int(sol[0] > 1e-9)
         else:
             counts["failed"] += 1
+            Ga, ba = rows_all[lo:hi, 1:], b_sorted[lo:hi]
             v[a] = v_nom[a] + np.sum(Ga * np.maximum(ba - Ga @ v_nom[a], 0.0)[:, None], axis=0)
     return v, counts

@@ -17,26 +17,32 @@ from scipy.linalg import block_diag
 from rotorswarm.mpc.condensed import condensed
 from rotorswarm.mpc.result import SolveResult, solve_qp
 
-BATCH_ROWS = 64  # vehicles per matrix product in BlockMPC.solve_batch (keeps OpenBLAS single-threaded)
-
 
 @nb.njit(cache=True, error_model="numpy")
-def _inside(x, Ax, free, u_lo, u_hi, lo, hi, tol, out):  # pragma: no cover - compiled
-    """``out[v]``: row v of ``x`` lies in the input box and ``Ax`` in the state box shifted by the free
-    response (``lo − free ≤ Ax ≤ hi − free``), within ``tol``; the same comparisons of the same numbers as
-    the numpy expression, without its (V, 6N) temporaries."""
-    for v in range(x.shape[0]):
+def _screen_kernel(xi0, target, G, C, u_lo, u_hi, lo, hi, tol, x, inside):  # pragma: no cover - compiled
+    """Every vehicle's unconstrained minimiser ``x[v, :, a]`` = −H_a⁻¹ f_a, and ``inside[v]``: it lies in the
+    input box and its predicted states ξ = Ψ ξ₀ + Φ x in the state box ``[lo, hi]``, within ``tol``.
+
+    Both are linear in the four numbers (p₀, v₀, p_ref, v_ref) of each axis: ``G (3, 4, N)`` maps them to
+    the minimiser and ``C (3, 4, 2N)`` to the predicted states (:meth:`BlockMPC.__init__`), so a vehicle
+    costs 3·4·3N products instead of the (3·2N × N) + (3N)² + (6N × 3N) of forming f, −H⁻¹f and Φx."""
+    n, m = G.shape[2], C.shape[2]
+    for v in range(xi0.shape[0]):
         ok = True
-        for k in range(x.shape[1]):
-            if not (x[v, k] <= u_hi[k] + tol and x[v, k] >= u_lo[k] - tol):
-                ok = False
-                break
-        if ok:
-            for k in range(Ax.shape[1]):
-                if not (Ax[v, k] <= (hi[k] - free[v, k]) + tol and Ax[v, k] >= (lo[k] - free[v, k]) - tol):
+        for a in range(3):
+            p0, v0, pr, vr = xi0[v, a, 0], xi0[v, a, 1], target[v, a, 0], target[v, a, 1]
+            for k in range(n):
+                u = p0 * G[a, 0, k] + v0 * G[a, 1, k] + pr * G[a, 2, k] + vr * G[a, 3, k]
+                x[v, k, a] = u
+                if not (u <= u_hi[a] + tol and u >= u_lo[a] - tol):
                     ok = False
-                    break
-        out[v] = ok
+            if ok:
+                for k in range(m):
+                    s = p0 * C[a, 0, k] + v0 * C[a, 1, k] + pr * C[a, 2, k] + vr * C[a, 3, k]
+                    if not (s <= hi[a, k] + tol and s >= lo[a, k] - tol):
+                        ok = False
+                        break
+        inside[v] = ok
 
 
 class AxisMPC:
@@ -91,14 +97,23 @@ class BlockMPC:
         self.n = n
         self.H = np.ascontiguousarray(block_diag(*(a.H for a in axes)))
         self.A = np.ascontiguousarray(block_diag(*(a.A for a in axes)))
-        self._Hinv = np.linalg.inv(self.H)
         # Per axis the map from (free response − reference) to the linear term, (3, 2n, n).
         self._PhiTW_T = np.stack([np.ascontiguousarray((2.0 * a.Phi.T * a.W[None, :]).T) for a in axes])
         self._PsiT = np.ascontiguousarray(self.axis.Psi.T)
+        # The screen's linear maps (_screen_kernel), per axis: with f = 2ΦᵀW(Ψξ₀ − 1ξ_ref) and x = −H⁻¹f,
+        # x = −(Ψξ₀ − 1ξ_ref)ᵀM with M = (2ΦᵀW)ᵀH⁻ᵀ, i.e. G = [−ΨᵀM; 1ᵀM]; the states are Ψξ₀ + Φx, C = G Φᵀ + [Ψᵀ; 0].
+        G, C = np.empty((3, 4, n)), np.empty((3, 4, 2 * n))
+        ones = np.tile(np.eye(2), (n, 1))  # (2n, 2): the reference repeated at every step
+        for a, ax in enumerate(axes):
+            M = self._PhiTW_T[a] @ np.linalg.inv(ax.H).T  # (2n, n)
+            G[a, :2], G[a, 2:] = -ax.Psi.T @ M, ones.T @ M
+            C[a, :2], C[a, 2:] = ax.Psi.T + G[a, :2] @ ax.Phi.T, G[a, 2:] @ ax.Phi.T
+        self._G, self._C = G, C
         self._hi = np.tile(np.stack([p_hi, v_max], axis=1), (1, n))  # (3, 2n)
         self._lo = np.tile(np.stack([p_lo, -v_max], axis=1), (1, n))
         self._u_hi = np.repeat(a_hi, n)
         self._u_lo = np.repeat(a_lo, n)
+        self._u_hi3, self._u_lo3 = np.asarray(a_hi, float), np.asarray(a_lo, float)
         self.feasible_box = bool((a_lo <= a_hi).all() and (p_lo <= p_hi).all() and (v_max > 0).all())
 
     def solve(self, xi0: np.ndarray, target: np.ndarray) -> SolveResult:
@@ -114,29 +129,14 @@ class BlockMPC:
 
     def _screen(self, xi0: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The unconstrained minimisers −H⁻¹f of all vehicles, ``(V, N, 3)``, and whether each satisfies
-        every constraint ``(V,)``."""
-        V, n = len(xi0), self.n
-        free = np.einsum("vam,mk->vak", xi0, self._PsiT)  # (V, 3, 2n)
-        err = free - np.tile(target, (1, 1, n))
-        big = V > BATCH_ROWS
-        # The linear terms: a swarm's by three BLAS products per block of rows (10,000 vehicles: 15 instead
-        # of 38 ms for the whole screen); a few vehicles' (every thesis case) by the einsum, whose sums are
-        # rounded otherwise, so that their flights stay those of the reference runs to the last digit.
-        f = np.empty((V, 3, n)) if big else np.einsum("vam,amn->van", err, self._PhiTW_T)
-        x = np.empty((V, 3 * n))
-        Ax = np.empty((V, self.A.shape[0]))  # (V, 6n) state rows
-        for lo in range(0, V, BATCH_ROWS):
-            # Row blocks small enough that BLAS stays on one thread: a threaded GEMM of a few thousand rows
-            # competes with the plant and the other processes for the cores, and took 10 times as long
-            # (2-core machine, 1,000 vehicles).
-            hi = min(lo + BATCH_ROWS, V)
-            for a in range(3 if big else 0):
-                np.matmul(err[lo:hi, a], self._PhiTW_T[a], out=f[lo:hi, a])
-            np.matmul(-f[lo:hi].reshape(hi - lo, 3 * n), self._Hinv.T, out=x[lo:hi])
-            np.matmul(x[lo:hi], self.A.T, out=Ax[lo:hi])
+        every constraint ``(V,)``: one compiled pass over the vehicles (:func:`_screen_kernel`)."""
+        V = len(xi0)
+        x = np.empty((V, self.n, 3))
         inside = np.empty(V, bool)
-        _inside(x, Ax, free.reshape(V, -1), self._u_lo, self._u_hi, self._lo.ravel(), self._hi.ravel(), 1e-9, inside)
-        return x.reshape(V, 3, n).transpose(0, 2, 1), inside
+        xi0 = np.ascontiguousarray(xi0, float)
+        target = np.ascontiguousarray(target, float)
+        _screen_kernel(xi0, target, self._G, self._C, self._u_lo3, self._u_hi3, self._lo, self._hi, 1e-9, x, inside)
+        return x, inside
 
     def solve_batch(self, xi0: np.ndarray, target: np.ndarray, screen: bool = True) -> list[SolveResult]:
         """Solve the QPs of many vehicles: ``xi0`` and ``target`` are ``(V, 3, 2)``; one result per vehicle.
