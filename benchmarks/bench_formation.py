@@ -9,15 +9,19 @@
    and 10,000 hexarotors on a circle: real-time factor (median of 3 runs), and where the time goes (the
    share of each part in one more run under cProfile). The two big swarms are logged at 10 Hz (a 10,000
    vehicle log at 100 Hz holds 50 MB per second of flight).
+4. The swarm's two batched kernels alone (the attitude law (3.21) and the formation MPC's screen) at 1,000
+   and 10,000 vehicles: time per call.
 Baseline in the same run: 100 agents, to show the scaling.
 
-Run: ``python benchmarks/bench_formation.py`` (or ``make bench``); ``--swarm`` runs part 3 only (it also
-runs against an older checkout with ``PYTHONPATH``, for before/after figures).
+Run: ``python benchmarks/bench_formation.py`` (or ``make bench``); ``--swarm`` runs part 3 only and
+``--kernels`` part 4 only (both also run against an older checkout with ``PYTHONPATH``, for before/after
+figures).
 """
 
 from __future__ import annotations
 
 import cProfile
+import functools
 import pstats
 import sys
 import time
@@ -115,6 +119,37 @@ def swarm_rows(runs: int = 3) -> dict:
     return out
 
 
+def kernel_rows(repeats: int = 30) -> dict:
+    """Per-call time (p50, p99) of the swarm's two batched kernels at 1,000 and 10,000 vehicles on random
+    states: the attitude law (3.21) and the formation MPC's screen (the unconstrained minimisers and their
+    check). Run it with ``PYTHONPATH`` on another copy of the code for a baseline."""
+    from rotorswarm.control.robor import attitude_torque
+    from rotorswarm.formation.stack import FORMATION_VELOCITY
+    from rotorswarm.geometry import expm_so3
+    from rotorswarm.mpc.limits import MPCLimits
+    from rotorswarm.mpc.linear import AxisMPC, BlockMPC
+
+    rng = np.random.default_rng(0)
+    vel, alt = AxisMPC(0.02, 15, 0.05, (0.0, 20.0)), AxisMPC(0.02, 15, 0.05, (20.0, 20.0))
+    lim = MPCLimits(velocity=FORMATION_VELOCITY, position_min=(-5000, -5000, 0.2), position_max=(5000, 5000, 10))
+    block = BlockMPC((vel, vel, alt), *lim.bounds(9.81))
+    out = {}
+    for n in (1000, 10_000):
+        R, R_ref = expm_so3(rng.normal(0, 0.3, (n, 3))), expm_so3(rng.normal(0, 0.3, (n, 3)))
+        w, zero = rng.normal(0, 1, (n, 3)), np.zeros((n, 3))
+        J, k_w = np.diag([0.02, 0.02, 0.04]), np.array([14.0, 14.0, 8.0])
+        ts = timed(functools.partial(attitude_torque, J, R, w, R_ref, zero, zero, 12.0, k_w, zero), repeats)
+        out[f"attitude_torque_{n}"] = {"ms_p50": 1e3 * pct(ts, 50), "ms_p99": 1e3 * pct(ts, 99)}
+        xi0 = np.stack([rng.uniform(-100, 100, (n, 3)), rng.uniform(-1, 1, (n, 3))], axis=2)
+        target = np.stack([np.zeros((n, 3)), rng.uniform(-1, 1, (n, 3))], axis=2)
+        xi0[:, 2, 0] = target[:, 2, 0] = 1.0
+        ts = timed(functools.partial(block._screen, xi0, target), repeats)
+        out[f"mpc_screen_{n}"] = {"ms_p50": 1e3 * pct(ts, 50), "ms_p99": 1e3 * pct(ts, 99)}
+    for k, v in out.items():
+        print(f"- {k}: p50 {v['ms_p50']:.3f} ms, p99 {v['ms_p99']:.3f} ms per call", flush=True)
+    return out
+
+
 def main() -> dict:
     rng = np.random.default_rng(0)
     t = np.linspace(0, 2 * np.pi, 200, endpoint=False)
@@ -133,6 +168,7 @@ def main() -> dict:
         x = rng.normal(size=(n, 3)) * 5
         ts = timed(lambda x=x: swarm_velocity(sph, x), 7)
         out[f"sphere_complete_{n}"] = {"ms_p50": 1e3 * pct(ts, 50), "ms_p99": 1e3 * pct(ts, 99)}
+    out.update(kernel_rows())
     out.update(swarm_rows())
     print("## formation law (bench_formation.py)")
     for k, v in out.items():
@@ -145,7 +181,10 @@ def main() -> dict:
 
 
 if __name__ == "__main__":
-    if "--swarm" in sys.argv:  # ``--swarm [RESULT_NAME]``
+    if "--kernels" in sys.argv:  # ``--kernels [RESULT_NAME]``
+        rest = sys.argv[sys.argv.index("--kernels") + 1 :]
+        save(rest[0] if rest else "bench_formation_kernels", kernel_rows())
+    elif "--swarm" in sys.argv:  # ``--swarm [RESULT_NAME]``
         rest = sys.argv[sys.argv.index("--swarm") + 1 :]
         save(rest[0] if rest else "bench_formation_swarm", swarm_rows())
     else:
