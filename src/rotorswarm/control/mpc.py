@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
@@ -49,6 +50,37 @@ from rotorswarm.mpc.linear import AxisMPC, BlockMPC
 from rotorswarm.mpc.result import SolveResult
 
 
+class AttitudeSetpoint(NamedTuple):
+    """What a position loop hands an attitude loop (a flight controller's attitude-setpoint input).
+
+    thrust : ndarray, shape (N,)
+        Collective thrust ``T = ‖F'‖`` (N).
+    attitude : ndarray, shape (N, 3, 3)
+        The reference attitude ``R_ref`` (body to world).
+    rate : ndarray, shape (N, 3)
+        The reference body rates ``ω_ref`` (rad/s).
+    """
+
+    thrust: np.ndarray
+    attitude: np.ndarray
+    rate: np.ndarray
+
+
+def attitude_setpoint(
+    model, accel: np.ndarray, est: StateEstimate, yaw_ref: np.ndarray, b_force: np.ndarray
+) -> AttitudeSetpoint:
+    """The MPC's net acceleration as an attitude setpoint: ``F' = m (ū[0]) − b̂_F`` with ū[0] = a + g e3
+    (4.5)/(4.24)/(5.19), ``T = ‖F'‖``, R_ref by Gram–Schmidt (4.6)–(4.7), ``ω_ref = (0, 0, ψ_ref − ψ)`` (4.8)."""
+    m, g = model.mass, model.gravity
+    F = m * (accel + np.array([0.0, 0.0, g])) - b_force
+    F[:, 2] = np.maximum(F[:, 2], 0.05 * m * g)
+    T = np.linalg.norm(F, axis=1)
+    R_ref = gram_schmidt_reference(F / T[:, None], est.attitude)
+    w_ref = np.zeros((len(T), 3))
+    w_ref[:, 2] = wrap_angle(yaw_ref - yaw_of(est.attitude))
+    return AttitudeSetpoint(T, R_ref, w_ref)
+
+
 def acceleration_to_command(
     model,
     accel: np.ndarray,
@@ -58,25 +90,23 @@ def acceleration_to_command(
     k_w: np.ndarray,
     b_force: np.ndarray,
     b_torque: np.ndarray,
-) -> tuple[Command, np.ndarray]:
-    """The MPC's net acceleration to thrust and torque, shared by chapters 4 and 5.
-
-    ``F' = m (ū[0]) − b̂_F`` with ū[0] = a + g e3 (4.5)/(4.24)/(5.19), ``T = ‖F'‖``, R_ref by Gram–Schmidt
-    (4.6)–(4.7), and the SO(3) attitude law with ``ω_ref = (0, 0, ψ_ref − ψ)`` (4.8)/(4.25)/(5.21).
-    Returns the command and R_ref.
-    """
-    m, g = model.mass, model.gravity
-    F = m * (accel + np.array([0.0, 0.0, g])) - b_force
-    F[:, 2] = np.maximum(F[:, 2], 0.05 * m * g)
-    T = np.linalg.norm(F, axis=1)
-    R_ref = gram_schmidt_reference(F / T[:, None], est.attitude)
-    n = len(T)
-    w_ref = np.zeros((n, 3))
-    w_ref[:, 2] = wrap_angle(yaw_ref - yaw_of(est.attitude))
+) -> tuple[Command, AttitudeSetpoint]:
+    """The MPC's net acceleration to thrust and torque, shared by chapters 4 and 5: the
+    :func:`attitude_setpoint`, then the SO(3) attitude law (4.8)/(4.25)/(5.21) with the torque estimate.
+    Returns the command and the setpoint."""
+    sp = attitude_setpoint(model, accel, est, yaw_ref, b_force)
     torque, _ = attitude_torque(
-        model.inertia, est.attitude, est.angular_velocity, R_ref, w_ref, np.zeros((n, 3)), k_rot, k_w, b_torque
+        model.inertia,
+        est.attitude,
+        est.angular_velocity,
+        sp.attitude,
+        sp.rate,
+        np.zeros_like(sp.rate),
+        k_rot,
+        k_w,
+        b_torque,
     )
-    return Command(T, torque), R_ref
+    return Command(sp.thrust, torque), sp
 
 
 def lqr_gain(dt: float, q: tuple[float, float], r: float) -> np.ndarray:
@@ -283,9 +313,9 @@ class MPCPosition(Controller):
         if self._tick % self._every == 0:
             self._mpc_step(est, ref)
         self._tick += 1
-        cmd, R_ref = acceleration_to_command(self.model, self._acc, est, ref.yaw, self._krot, self._kw, bF, bT)
+        cmd, sp = acceleration_to_command(self.model, self._acc, est, ref.yaw, self._krot, self._kw, bF, bT)
         self.telemetry = {
-            "attitude_ref": R_ref,
+            "attitude_ref": sp.attitude,
             "force_estimate": bF.copy(),
             "torque_estimate": bT.copy(),
             "mpc_accel": self._acc.copy(),

@@ -21,7 +21,7 @@ from typing import ClassVar
 import numpy as np
 
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
-from rotorswarm.control.mpc import acceleration_to_command
+from rotorswarm.control.mpc import AttitudeSetpoint, acceleration_to_command
 from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.avoidance import Separation, safe_velocity
@@ -136,6 +136,7 @@ class FormationController(Controller):
         self.failures = 0
         self.avoidance = {"filtered": 0, "slack": 0, "failed": 0}  # agent-steps the safety filter changed
         self.v_des = np.zeros((self.n, 3))
+        self.setpoint: AttitudeSetpoint | None = None  # the last step's thrust, R_ref and ω_ref
         self._est: StateEstimate | None = None
         if self.obs is not None:
             self.obs.reset()
@@ -210,9 +211,9 @@ class FormationController(Controller):
                 self.failures += int((~ok).sum())
                 self._acc[~ok] = np.clip(-2.0 * est.velocity[~ok], -3.0, 3.0)  # hold: brake to a stop
         self._tick += 1
-        cmd, _ = acceleration_to_command(
+        cmd, self.setpoint = acceleration_to_command(
             self.model, self._acc, est, ref.yaw, self.k_rot, self._kw, bF, bT
-        )  # (5.19)–(5.24)
+        )  # (5.19)–(5.24); the setpoint is what an agent in attitude mode sends its vehicle's autopilot
         self.telemetry = {"v_des": self.v_des.copy()}
         return cmd
 

@@ -151,6 +151,8 @@ class Simulation:
         The rotor speeds commanded (rad/s).
     before_control, after_control : list of callable
         Hooks called with ``t`` at each control instant, before the controller and after its command.
+    fast_loops : list of (str, float, callable)
+        Loops ``(name, rate_hz, fn(t))`` at rates of their own, run after the controller when both are due.
     """
 
     def __init__(
@@ -183,6 +185,9 @@ class Simulation:
         # apply an operator's request, or to stop the run by raising), and after the command is out.
         self.before_control: list[Callable[[float], None]] = []
         self.after_control: list[Callable[[float], None]] = []
+        # Loops of their own rate that run after the controller at an instant where both are due, as
+        # ``(name, rate_hz, fn(t))``: e.g. the swarm world's autopilot inner loop (swarm/world.py).
+        self.fast_loops: list[tuple[str, float, Callable[[float], None]]] = []
         # Where the rotor-speed commands come from: the controller and the allocator (None, the default),
         # or e.g. the swarm's world process, which sends the sensor data to the agents and returns their
         # commands. The controller then only names the control rate, and the logged command is the wrench
@@ -265,6 +270,7 @@ class Simulation:
             tasks.append(_Task("planner", self.trajectory.rate_hz, self._plan, dt))
         self._control_index = len(tasks)
         tasks.append(_Task("control", self.controller.rate_hz, self._control_instant, dt))
+        tasks.extend(_Task(name, rate, fn, dt) for name, rate, fn in self.fast_loops)
         self._logger = None
         if log_duration is not None:
             logger = _Logger(self.plant, self.allocator, int(log_duration * self.log_rate_hz) + 2)

@@ -266,9 +266,11 @@ class Agent:
         body = state_body(position, velocity, self.failsafe.mode)
         self.state_pub.put(encode(Kind.STATE, self.i, self.seq, t, time.time(), self.nonce, body))
 
-    def _send_motor(self, t: float, speeds: np.ndarray) -> None:
+    def _send_motor(self, t: float, body: np.ndarray) -> None:
+        """The command on the motor key: rotor speeds (MOTOR) or, in attitude mode, a SETPOINT."""
         self.seq += 1
-        self.motor_pub.put(encode(Kind.MOTOR, self.i, self.seq, t, time.time(), self.nonce, speeds))
+        kind = Kind.SETPOINT if self.cfg.command_mode == "attitude" else Kind.MOTOR
+        self.motor_pub.put(encode(kind, self.i, self.seq, t, time.time(), self.nonce, body))
 
     def _report_ring(self, changes: list[dict[str, Any]]) -> None:
         for c in changes:

@@ -5,20 +5,30 @@ Betaflight) flies the airframe; when the companion's setpoints stop, the flight 
 holds, then lands. The world gives each simulated vehicle that layer, on the *simulation's* clock
 (the stamp of the sample a command answers, never the wall clock):
 
-* a command that answers a sample at most ``hold_after_s`` old is applied as it is (the thesis's mode:
-  the agent commands rotor speeds);
+* a command that answers a sample at most ``hold_after_s`` old is flown. It is either rotor speeds (the
+  thesis's mode, ``command_mode = "rotor_speeds"``: the agent closes every loop, over the network, and
+  the speeds are applied as they are) or an **attitude setpoint** (``"attitude"``: thrust, R_ref and
+  ω_ref, :class:`~rotorswarm.control.mpc.AttitudeSetpoint`, as PX4's offboard attitude input): the
+  autopilot's **inner loop** then closes the attitude loop next to the vehicle at ``inner_hz`` (≥ 500 Hz),
+  with the SO(3) law (3.21)/(3.42) (:func:`~rotorswarm.control.robor.attitude_torque`) on its own
+  sensing and its own torque-disturbance estimate b̂_τ (the 6D observer of (3.35)–(3.40) at the inner rate,
+  fed the wrench it commands). The agent's position loop then tolerates network delay and loss: a
+  late setpoint is still a level, closed-loop attitude, where a late rotor command is an open-loop push;
 * an older one is not held open loop (a stale rotor command flips a vehicle within a second): the
-  vehicle **holds** the position where the hold began, level, closed loop at every control instant —
-  the net acceleration ``a = k_p (p_hold − p) − k_v v`` through the attitude law shared with the
-  formation stack (:func:`~rotorswarm.control.mpc.acceleration_to_command`, (4.5)–(4.8));
+  vehicle **holds** the position where the hold began, level — the net acceleration
+  ``a = k_p (p_hold − p) − k_v v`` at every control instant as an attitude setpoint
+  (:func:`~rotorswarm.control.mpc.attitude_setpoint`, (4.5)–(4.8)), flown by the inner loop;
 * after ``land_after_s`` without a fresh command it **descends** at ``descent_m_s`` over the hold point
   (``final_descent_m_s`` for the last ``final_height_m``, as PX4's landing does; an integral on the
   vertical velocity error takes up a wrong mass) until the plant's ground stops it (vehicle/dynamics.py: a physical touchdown, its speed recorded), and
   then stops its motors (**landed**);
-* a fresh command takes the vehicle back (``agent``), from the air or from the ground.
+* a fresh command takes the vehicle back (``agent``), from the air or from the ground, **bumplessly**:
+  over ``handback_s`` the rotor speeds pass linearly from the autopilot's own (its hold, still computed)
+  to those of the agent's command, so the hand-back is no step in thrust or torque. (A vehicle its
+  agent has never flown is handed over at once: the first command at t = 0 is the flight itself.)
 
-Pure maths and a small state machine, vectorised over the vehicles; the world (:mod:`.world`) calls it
-at each control instant.
+Pure maths and a small state machine, vectorised over the vehicles. The world (:mod:`.world`) calls
+:meth:`Autopilot.decide` at each control instant and :meth:`Autopilot.inner` at ``inner_hz``.
 """
 
 from __future__ import annotations
@@ -29,8 +39,10 @@ from enum import IntEnum
 import numpy as np
 
 from rotorswarm.control.base import StateEstimate, VehicleModel
-from rotorswarm.control.mpc import acceleration_to_command
+from rotorswarm.control.mpc import AttitudeSetpoint, attitude_setpoint
+from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.control.pid import wrap_angle
+from rotorswarm.control.robor import attitude_torque
 from rotorswarm.errors import ConfigError
 from rotorswarm.geometry import yaw_of
 from rotorswarm.vehicle.allocation import Allocator
@@ -73,6 +85,12 @@ class AutopilotSettings:
         Attitude gain of the SO(3) law (as the formation stack's).
     k_omega : tuple of float
         Rate gains of the SO(3) law.
+    inner_hz : float
+        Rate of the inner (attitude) loop (Hz, simulation time); at least the agents' control rate.
+    handback_s : float
+        Hand-back to the agent: the blend's length (s); 0 hands back at once.
+    k_torque : float
+        Gain of the inner loop's torque-disturbance observer (1/s; ``k_torque / inner_hz < 2``).
     """
 
     hold_after_s: float = 0.015
@@ -86,9 +104,15 @@ class AutopilotSettings:
     max_accel_m_s2: float = 4.0
     k_rot: float = 12.0
     k_omega: tuple[float, float, float] = (14.0, 14.0, 8.0)
+    inner_hz: float = 500.0
+    handback_s: float = 0.25
+    k_torque: float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ("hold_after_s", "descent_m_s", "final_descent_m_s", "k_p", "k_v", "max_accel_m_s2", "k_rot"):
+        if not (np.isfinite(self.handback_s) and self.handback_s >= 0):
+            raise ConfigError("autopilot.handback_s", f"must be ≥ 0, got {self.handback_s!r}")
+        names = ("hold_after_s", "descent_m_s", "final_descent_m_s", "k_p", "k_v", "max_accel_m_s2", "k_rot")
+        for name in (*names, "inner_hz", "k_torque"):
             val = getattr(self, name)
             if not (np.isfinite(val) and val > 0):
                 raise ConfigError(f"autopilot.{name}", f"must be > 0, got {val!r}")
@@ -99,26 +123,48 @@ class AutopilotSettings:
 class Autopilot:
     """The autopilot of ``n`` vehicles that the software believes are ``model`` (allocated by ``allocator``).
 
+    ``attitude``: the agents send attitude setpoints (:class:`~rotorswarm.control.mpc.AttitudeSetpoint`)
+    instead of rotor speeds.
+
     Attributes
     ----------
     flight : ndarray of Flight, shape (N,)
         Who flies each vehicle.
     hold_point : ndarray, shape (N, 3)
         Where a holding or descending vehicle holds (m).
+    torque_estimate : ndarray, shape (N, 3)
+        The inner loop's b̂_τ (N·m, body).
     """
 
-    def __init__(self, model: VehicleModel, allocator: Allocator, n: int, settings: AutopilotSettings) -> None:
+    def __init__(
+        self, model: VehicleModel, allocator: Allocator, n: int, settings: AutopilotSettings, attitude: bool = False
+    ) -> None:
         self.model, self.allocator, self.n, self.s = model, allocator, n, settings
+        self.attitude = bool(attitude)
         self.flight = np.full(n, Flight.HOLD)  # before its agent's first command a vehicle holds
         self.hold_point = np.full((n, 3), np.nan)
         self._kw = np.asarray(settings.k_omega, float)
         self._iz = np.zeros(n)  # the integral of the vertical velocity error (m/s)
-        self._t = None
+        self._t: float | None = None
+        self.own = AttitudeSetpoint(np.zeros(n), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)))  # the hold's
+        self.flown = np.zeros(n, bool)  # its agent has flown it (the hand-back blends only then)
+        self.handback_from = np.full(n, -np.inf)  # when the last hand-back to the agent began (s)
+        self.observer = WrenchObserver(
+            model, n, settings.inner_hz, k_force=settings.k_torque, k_torque=settings.k_torque
+        )
+        self.torque_estimate = np.zeros((n, 3))
 
     def __call__(
-        self, t: float, est: StateEstimate, agent_cmd: np.ndarray, answered: np.ndarray, on_ground: np.ndarray
+        self, t: float, est: StateEstimate, agent_cmd, answered: np.ndarray, on_ground: np.ndarray
     ) -> tuple[np.ndarray, list[tuple[int, Flight, Flight]]]:
-        """The rotor speeds ``(N, M)`` at control instant ``t`` and the changes of who flies.
+        """:meth:`decide` then :meth:`inner` at one instant: the rotor speeds ``(N, M)`` and the changes."""
+        changes = self.decide(t, est, answered, on_ground)
+        return self.inner(t, est, agent_cmd), changes
+
+    def decide(
+        self, t: float, est: StateEstimate, answered: np.ndarray, on_ground: np.ndarray
+    ) -> list[tuple[int, Flight, Flight]]:
+        """Who flies each vehicle from control instant ``t`` on, and the hold's setpoints; the changes.
 
         Parameters
         ----------
@@ -126,8 +172,6 @@ class Autopilot:
             The control instant (s, simulation time).
         est : StateEstimate
             The vehicles' estimated state (what the flight controller senses).
-        agent_cmd : ndarray, shape (N, M)
-            Each agent's newest rotor-speed command (rad/s).
         answered : ndarray, shape (N,)
             The simulation time of the sample each newest command answers (−inf: none yet).
         on_ground : ndarray of bool, shape (N,)
@@ -135,8 +179,7 @@ class Autopilot:
 
         Returns
         -------
-        speeds : ndarray, shape (N, M)
-        changes : list of (vehicle, from, to)
+        list of (vehicle, from, to)
         """
         age = t - np.asarray(answered, float)
         want = np.where(
@@ -153,18 +196,63 @@ class Autopilot:
         entering = (want != Flight.AGENT) & ((self.flight == Flight.AGENT) | ~np.isfinite(self.hold_point).all(axis=1))
         self.hold_point[entering] = est.position[entering]
         self._iz[entering] = 0.0
+        # From a hold or a descent; a landed vehicle's motors are off and spin up with the agent's command.
+        back = (want == Flight.AGENT) & ((self.flight == Flight.HOLD) | (self.flight == Flight.DESCEND)) & self.flown
+        self.handback_from[back] = t
+        self.flown |= want == Flight.AGENT
         dt = 0.0 if self._t is None else max(0.0, t - self._t)
         self._t = t
         self.flight = want.astype(int)
-        speeds = np.array(agent_cmd, float, copy=True)
-        own = np.flatnonzero((want == Flight.HOLD) | (want == Flight.DESCEND))
+        # The hold's setpoint for every vehicle the autopilot flies, or hands back and still blends from.
+        blending = (want == Flight.AGENT) & (t - self.handback_from < self.s.handback_s)
+        own = np.flatnonzero((want == Flight.HOLD) | (want == Flight.DESCEND) | blending)
         if len(own):
-            speeds[own] = self._fly(est, own, want[own] == Flight.DESCEND, dt)
-        speeds[want == Flight.LANDED] = 0.0
-        return speeds, changes
+            sp = self._hold(est, own, want[own] == Flight.DESCEND, dt)
+            self.own.thrust[own], self.own.attitude[own], self.own.rate[own] = sp
+        return changes
 
-    def _fly(self, est: StateEstimate, idx: np.ndarray, descend: np.ndarray, dt: float) -> np.ndarray:
-        """Hold (or descend over) the hold point, level: rotor speeds of vehicles ``idx``."""
+    def inner(self, t: float, est: StateEstimate, agent_cmd) -> np.ndarray:
+        """The rotor speeds ``(N, M)`` at inner-loop instant ``t``: the agents' (rotor speeds as they are, or
+        their attitude setpoints flown by the SO(3) law), the hold's for the vehicles the autopilot flies,
+        a blend of both during a hand-back, and zero for the landed."""
+        self.torque_estimate = self.observer.update(t, est)[1]
+        agent = self.flight == Flight.AGENT
+        if self.attitude:
+            speeds = np.zeros((self.n, self.allocator.B.shape[1]))
+            idx = np.flatnonzero(agent)
+            if len(idx):
+                speeds[idx] = self._fly(est, idx, AttitudeSetpoint(*(np.asarray(a)[idx] for a in agent_cmd)))
+        else:
+            speeds = np.array(agent_cmd, float, copy=True)
+        blend = np.clip((t - self.handback_from) / max(self.s.handback_s, 1e-12), 0.0, 1.0)
+        own = np.flatnonzero(~agent | (blend < 1.0))
+        if len(own):
+            mine = self._fly(est, own, AttitudeSetpoint(*(a[own] for a in self.own)))
+            w = np.where(agent[own], blend[own], 0.0)[:, None]  # the agent's share: 0 while held, rising in a blend
+            speeds[own] = w * speeds[own] + (1.0 - w) * mine
+        speeds[self.flight == Flight.LANDED] = 0.0
+        self.observer.applied(t, est, self.allocator.speeds_to_wrench(speeds))
+        return speeds
+
+    def _fly(self, est: StateEstimate, idx: np.ndarray, sp: AttitudeSetpoint) -> np.ndarray:
+        """Rotor speeds of vehicles ``idx`` flying the attitude setpoints ``sp``: (3.21)/(3.42) with b̂_τ."""
+        J = self.model.inertia if np.ndim(self.model.inertia) == 2 else self.model.inertia[idx]
+        zeros = np.zeros((len(idx), 3))
+        torque, _ = attitude_torque(
+            J,
+            est.attitude[idx],
+            est.angular_velocity[idx],
+            sp.attitude,
+            sp.rate,
+            zeros,
+            self.s.k_rot,
+            self._kw,
+            self.torque_estimate[idx],
+        )
+        return self.allocator(sp.thrust, torque)
+
+    def _hold(self, est: StateEstimate, idx: np.ndarray, descend: np.ndarray, dt: float) -> AttitudeSetpoint:
+        """Hold (or descend over) the hold point, level: the attitude setpoints of vehicles ``idx``."""
         s = self.s
         p, v = est.position[idx], est.velocity[idx]
         target_v = np.zeros((len(idx), 3))
@@ -180,6 +268,4 @@ class Autopilot:
         a = a * np.minimum(1.0, s.max_accel_m_s2 / np.maximum(norm, 1e-12))
         sub = StateEstimate(p, v, est.attitude[idx], est.angular_velocity[idx], None)
         yaw = yaw_of(est.attitude[idx])
-        zeros = np.zeros((len(idx), 3))
-        cmd, _ = acceleration_to_command(self.model, a, sub, wrap_angle(yaw), s.k_rot, self._kw, zeros, zeros)
-        return self.allocator(cmd.thrust, cmd.torque)
+        return attitude_setpoint(self.model, a, sub, wrap_angle(yaw), np.zeros((len(idx), 3)))

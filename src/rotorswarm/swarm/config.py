@@ -21,6 +21,8 @@ from rotorswarm.formation.spread import DEFAULT_SPACING_S, check_spacing
 from rotorswarm.swarm.ring import FULL_LINKS_MAX
 from rotorswarm.vehicle.airframe import DEFAULT_SWARM_AIRFRAME
 
+COMMAND_MODES = ("rotor_speeds", "attitude")  # SwarmConfig.command_mode
+
 
 @dataclass
 class Geofence:
@@ -69,6 +71,11 @@ class SwarmConfig:
     hold_time: float = 1.0
     deadline: float = 1.0  # real time: an agent's command must reach the world within this part of a period
     command_timeout: float = 0.5  # world: a vehicle whose agent is silent this long is landed (failsafe)
+    # What an agent sends its vehicle (swarm/autopilot.py): "rotor_speeds" (the thesis's mode: the agent
+    # closes every loop, over the network) or "attitude" (thrust, attitude and rate setpoints; the
+    # vehicle's autopilot closes the attitude loop at inner_hz next to the vehicle, as PX4's offboard mode).
+    command_mode: str = "rotor_speeds"
+    inner_hz: float = 500.0  # the autopilot's attitude loop (Hz, simulation time)
     loss: float = 0.0  # injected loss on agent-to-agent messages, probability
     delay: tuple = (0.0, 0.0)  # injected delay range (s) on agent-to-agent messages
     seed: int = 0
@@ -117,6 +124,13 @@ class SwarmConfig:
             val = getattr(self, key)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
                 raise ConfigError(key, f"must be > 0, got {val!r}")
+        if self.command_mode not in COMMAND_MODES:
+            raise ConfigError("command_mode", f"must be one of {', '.join(COMMAND_MODES)}, got {self.command_mode!r}")
+        ok = isinstance(self.inner_hz, (int, float)) and not isinstance(self.inner_hz, bool)
+        if not (ok and math.isfinite(self.inner_hz) and self.control_hz <= self.inner_hz <= 2000.0):
+            raise ConfigError(
+                "inner_hz", f"must lie between control_hz ({self.control_hz:g}) and 2000 Hz, got {self.inner_hz!r}"
+            )
         if not 1024 <= self.base_port <= 65535 - self.n - 1:
             raise ConfigError("base_port", f"must leave room for {self.n + 1} ports, got {self.base_port}")
         self._check_security()

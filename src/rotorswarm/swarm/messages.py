@@ -17,13 +17,16 @@ SENSOR     world → agent i      position 3, velocity 3, attitude R 9 (row-majo
                                 (body), acceleration 3 (world, gravity removed)           = 21
 STATE      agent i → neighbours  position 3, velocity 3, mode 1                            = 7
 MOTOR      agent i → world      rotor speed commands (rad/s) × M                          = M
+SETPOINT   agent i → world      thrust 1 (N), attitude quaternion 4 (w, x, y, z; body to
+           (the motor key)      world), body rates 3 (rad/s): autopilot mode               = 8
 CONTROL    world → all          code 1 (1 start, 2 stop)                                  = 1
 =========  ==================  ========================================================================
 
 :func:`decode` checks the size first (more than :data:`MAX_MESSAGE_BYTES` is refused unread), then
 rejects a wrong magic, an unknown schema version or kind, a truncated or over-long payload, a bad
 checksum, non-finite or implausibly large numbers, a STATE whose mode is not a :class:`Mode`, a CONTROL
-code that is not start or stop, and negative rotor speeds: each with a :class:`MessageError` whose
+code that is not start or stop, negative rotor speeds, and a SETPOINT with a negative thrust or a
+quaternion whose norm is not within [0.5, 2] (one near 1 is normalised by :func:`split_setpoint`): each with a :class:`MessageError` whose
 ``reason`` is one short category (what receivers count) and whose text says the details.
 
 :class:`ReplayWindow` is the receivers' per-sender sequence check ([swarm-safety] 3): from one process
@@ -58,6 +61,7 @@ class Kind(IntEnum):
     STATE = 2
     MOTOR = 3
     CONTROL = 4
+    SETPOINT = 5
 
 
 class Mode(IntEnum):
@@ -71,7 +75,7 @@ class Mode(IntEnum):
 
 
 # Fixed body lengths (None: variable, e.g. MOTOR has one value per rotor).
-_BODY = {Kind.SENSOR: 21, Kind.STATE: 7, Kind.MOTOR: None, Kind.CONTROL: 1}
+_BODY = {Kind.SENSOR: 21, Kind.STATE: 7, Kind.MOTOR: None, Kind.CONTROL: 1, Kind.SETPOINT: 8}
 MAX_ROTORS = 12
 MAX_MESSAGE_BYTES = _HEADER.size + 8 * max(21, MAX_ROTORS) + _CRC.size  # the largest message (a SENSOR)
 MAX_ABS = 1e6  # no number on the control path is this large (m, m/s, rad/s, s of world time)
@@ -162,6 +166,12 @@ def decode(data: bytes) -> Message:
         raise MessageError(f"CONTROL from {sender}: code {float(body[0])!r} is neither start nor stop", "unknown code")
     if kind == Kind.MOTOR and body.min() < 0:
         raise MessageError(f"MOTOR from {sender}: negative rotor speed", "out of range")
+    if kind == Kind.SETPOINT:
+        if body[0] < 0:
+            raise MessageError(f"SETPOINT from {sender}: negative thrust", "out of range")
+        q = float(np.sqrt(np.sum(body[1:5] ** 2)))
+        if not 0.5 <= q <= 2.0:
+            raise MessageError(f"SETPOINT from {sender}: attitude quaternion of norm {q:.3g}", "bad quaternion")
     return Message(kind, sender, seq, stamp, sent, nonce, body)
 
 
@@ -256,6 +266,22 @@ def sensor_body(position, velocity, attitude, angular_velocity, acceleration) ->
 def state_body(position, velocity, mode: Mode) -> np.ndarray:
     """A STATE body: position, velocity and the sender's mode."""
     return np.concatenate([np.ravel(position), np.ravel(velocity), [float(mode)]])
+
+
+def setpoint_body(thrust: float, attitude: np.ndarray, rate: np.ndarray) -> np.ndarray:
+    """A SETPOINT body: thrust (N), the attitude as a unit quaternion (w, x, y, z) and body rates (rad/s)."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(np.asarray(attitude, float)).as_quat(scalar_first=True)
+    return np.concatenate([[float(thrust)], q, np.ravel(rate)])
+
+
+def split_setpoint(body: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(thrust, R, ω) from a SETPOINT body (the quaternion normalised: :func:`decode` has bounded its norm)."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_quat(np.asarray(body[1:5], float), scalar_first=True).as_matrix()
+    return float(body[0]), R, np.asarray(body[5:8], float)
 
 
 def split_sensor(body: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -33,7 +33,7 @@ from rotorswarm.formation.metrics import holds_altitude, shape_at, uses_cycle
 from rotorswarm.formation.shapes import Shape
 from rotorswarm.formation.stack import FormationController, formation_limits
 from rotorswarm.swarm.config import SwarmConfig
-from rotorswarm.swarm.messages import Message, Mode, split_sensor
+from rotorswarm.swarm.messages import Message, Mode, setpoint_body, split_sensor
 from rotorswarm.swarm.operator import DEFAULT_OPERATOR, OperatorCommand
 from rotorswarm.swarm.ring import FULL_LINKS_MAX, RingRecord, arc_neighbours, live_states, ring_neighbours, wanted
 
@@ -259,9 +259,11 @@ class OnboardNode:
 
         Returns
         -------
-        speeds, mode
-            The rotor-speed command ``(M,)`` (None when an operator's land command was taken: the failsafe
-            lands, and the vehicle's autopilot flies it down), and the node's mode.
+        command, mode
+            The command body: rotor speeds ``(M,)`` in the swarm's ``rotor_speeds`` mode, the SETPOINT
+            body (thrust, attitude quaternion, rates: :func:`~rotorswarm.swarm.messages.setpoint_body`) in
+            its ``attitude`` mode; None when an operator's land command was taken (the failsafe lands, and
+            the vehicle's autopilot flies it down). And the node's mode.
         """
         self.new_changes = []
         while self._schedule and t + 1e-9 >= self._schedule[0][0]:  # the mission's next shape is due
@@ -281,6 +283,9 @@ class OnboardNode:
         out = self.stack.safe_update(t, est, Reference.hold(p[None], 0.0))
         speeds = self.allocator(out.thrust, out.torque)
         self.stack.applied(t, self.allocator.speeds_to_wrench(speeds))
+        if self.cfg.command_mode == "attitude":
+            sp = self.stack.setpoint
+            return setpoint_body(sp.thrust[0], sp.attitude[0], sp.rate[0]), self.mode
         return speeds[0], self.mode
 
     def _set_shape(self, shape: Shape, altitude: float | None) -> None:

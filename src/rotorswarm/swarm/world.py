@@ -39,7 +39,8 @@ from typing import Any
 
 import numpy as np
 
-from rotorswarm.control.base import Reference, StateEstimate
+from rotorswarm.control.base import Command, Reference, StateEstimate
+from rotorswarm.control.mpc import AttitudeSetpoint
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.case import onboard_model
 from rotorswarm.formation.metrics import formation_metrics
@@ -49,7 +50,16 @@ from rotorswarm.sim.formation import formation_parts
 from rotorswarm.sim.runner import Simulation
 from rotorswarm.swarm.autopilot import Autopilot, AutopilotSettings, Flight
 from rotorswarm.swarm.config import SwarmConfig
-from rotorswarm.swarm.messages import CONTROL_STOP, Kind, Message, MessageError, ReplayWindow, encode, sensor_body
+from rotorswarm.swarm.messages import (
+    CONTROL_STOP,
+    Kind,
+    Message,
+    MessageError,
+    ReplayWindow,
+    encode,
+    sensor_body,
+    split_setpoint,
+)
 from rotorswarm.swarm.node import CommandGate, case_of
 from rotorswarm.swarm.operator import MAX_COMMAND_BYTES, parse_command
 from rotorswarm.swarm.process import Status
@@ -61,6 +71,12 @@ from rotorswarm.trajectory import Hover
 # periods of a stale command cannot tip a vehicle over, while taking over at the first late instant made
 # the formation jitter under the ordinary deadline misses of a loaded machine.
 HOLD_AFTER_S = 0.05
+# An attitude setpoint is flown closed loop by the autopilot's inner loop, so one this old still flies the
+# vehicle level and on course (PX4 leaves offboard mode after 0.5 s): it rides out network delay and loss.
+SETPOINT_HOLD_AFTER_S = 0.25
+# A setpoint's thrust above this multiple of the vehicle's largest, or body rates above this (rad/s), are
+# not a command but a forgery.
+MAX_SETPOINT_RATE = 20.0
 # An agent's rotor speeds above this multiple of the plant's largest are not a command but a forgery.
 MAX_SPEED_FACTOR = 2.0
 # A vehicle tilted past this is upside down (the single-vehicle metrics' rule, sim/metrics.py): "flipped".
@@ -92,17 +108,30 @@ class World(Simulation):
         self.landed = np.zeros(n, bool)
         self.ever_commanded = np.zeros(n, bool)
         model, allocator = onboard_model(self.case)  # what the vehicle's flight controller believes
+        self.attitude_mode = cfg.command_mode == "attitude"
+        hold_after = SETPOINT_HOLD_AFTER_S if self.attitude_mode else HOLD_AFTER_S
         self.autopilot = Autopilot(
             model,
             allocator,
             n,
-            AutopilotSettings(hold_after_s=HOLD_AFTER_S, land_after_s=max(cfg.command_timeout, HOLD_AFTER_S)),
+            AutopilotSettings(
+                hold_after_s=hold_after, land_after_s=max(cfg.command_timeout, hold_after), inner_hz=cfg.inner_hz
+            ),
+            attitude=self.attitude_mode,
         )
+        self.max_thrust = self.allocator.speeds_to_wrench(self.omega_max)[:, 0]  # (N,) at every rotor's largest
+        if self.attitude_mode and est is not None:
+            # The flight controller's gyro feeds its inner loop: sampled at least at the loop's rate.
+            est.imu.rate_hz = max(est.imu.rate_hz, cfg.inner_hz)
+        self.fast_loops.append(("autopilot", cfg.inner_hz, self._inner))
+        self._inner_t = -1.0
         self.held_instants = np.zeros(n, int)  # control instants a vehicle was flown by its autopilot
         self.flipped = np.zeros(n, bool)  # past FLIP_TILT_DEG (reported once, again only after it righted)
         self.crashed = np.zeros(n, bool)  # a touchdown faster than CRASH_SPEED_M_S, until it flies again
         self._touchdowns = plant.touchdowns.copy()
-        self.agent_cmd = self.rotor_cmd.copy()  # each agent's newest rotor-speed command
+        self.agent_cmd = self.rotor_cmd.copy()  # each agent's newest rotor-speed command (rotor-speed mode)
+        # Each agent's newest attitude setpoint (attitude mode): thrust, R_ref, ω_ref.
+        self.agent_sp = AttitudeSetpoint(np.zeros(n), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)))
         self.last_cmd_stamp = np.full(n, -np.inf)
         self.last_cmd_wall = np.full(n, -np.inf)
         self.agent_nonce: dict[int, int] = {}
@@ -150,15 +179,19 @@ class World(Simulation):
 
     # -- message checks ------------------------------------------------------------------------------
     def _accept_motor(self, msg: Message) -> str | tuple[str, str] | None:
-        if msg.kind != Kind.MOTOR:
-            return f"{msg.kind.name} on a motor key"
+        want = Kind.SETPOINT if self.attitude_mode else Kind.MOTOR
+        if msg.kind != want:
+            return f"{msg.kind.name} on a motor key (the swarm's command mode is {self.cfg.command_mode})"
         i = msg.sender
         if i >= self.cfg.n:
             return f"unknown agent id {i} (the swarm has {self.cfg.n})"
-        if len(msg.body) != self.n_rotors:
-            return f"agent {i}: {len(msg.body)} rotor speeds for a {self.n_rotors}-rotor vehicle"
-        if (msg.body > MAX_SPEED_FACTOR * self.omega_max[i]).any():
-            return "out of range", f"agent {i}: rotor speeds beyond {MAX_SPEED_FACTOR:g} × the largest"
+        if want == Kind.MOTOR:
+            if len(msg.body) != self.n_rotors:
+                return f"agent {i}: {len(msg.body)} rotor speeds for a {self.n_rotors}-rotor vehicle"
+            if (msg.body > MAX_SPEED_FACTOR * self.omega_max[i]).any():
+                return "out of range", f"agent {i}: rotor speeds beyond {MAX_SPEED_FACTOR:g} × the largest"
+        elif msg.body[0] > MAX_SPEED_FACTOR**2 * self.max_thrust[i] or np.abs(msg.body[5:8]).max() > MAX_SETPOINT_RATE:
+            return "out of range", f"agent {i}: a setpoint's thrust or rates beyond what the vehicle can fly"
         # A command answers a sample the world has sent: a stamp ahead of the world's clock is forged (it
         # would count as an answer to every instant until then).
         if msg.stamp > self._t + 2.0 / self.cfg.control_hz:
@@ -269,11 +302,16 @@ class World(Simulation):
             got = self.motors.get(i)
             if got is not None:
                 self.ever_commanded[i] = True
-                self.agent_cmd[i] = got[0].body
+                if self.attitude_mode:
+                    T, R, w = split_setpoint(got[0].body)
+                    self.agent_sp.thrust[i], self.agent_sp.attitude[i], self.agent_sp.rate[i] = T, R, w
+                else:
+                    self.agent_cmd[i] = got[0].body
         p = self.plant
         # A vehicle whose agent has not spoken yet counts its silence from the start (t = 0).
         answered = np.where(np.isfinite(self.last_cmd_stamp), self.last_cmd_stamp, 0.0)
-        speeds, changes = self.autopilot(t, est, self.agent_cmd, answered, p.on_ground)
+        changes = self.autopilot.decide(t, est, answered, p.on_ground)
+        speeds = self._inner_at(t, est)
         for i, before, now in changes:
             if now == Flight.LANDED:
                 speed = p.touchdown_speed[i]
@@ -291,6 +329,19 @@ class World(Simulation):
         self.landed = self.autopilot.flight == Flight.LANDED
         self.held_instants += (self.autopilot.flight != Flight.AGENT) & self.ever_commanded
         return speeds
+
+    def _inner_at(self, t: float, est: StateEstimate) -> np.ndarray:
+        """The autopilot's inner loop at ``t`` (once per instant): the rotor speeds it sends."""
+        self._inner_t = t
+        return self.autopilot.inner(t, est, self.agent_sp if self.attitude_mode else self.agent_cmd)
+
+    def _inner(self, t: float) -> None:
+        """The inner-loop task between control instants (at a control instant it has already run)."""
+        if t == self._inner_t:
+            return
+        self.rotor_cmd = self._inner_at(t, self._estimated(t))
+        w = self.allocator.speeds_to_wrench(self.rotor_cmd)
+        self.command = Command(w[:, 0], w[:, 1:])
 
     def _watch(self) -> None:
         """Flips and crashes, from the true state, as events: the world's record of a vehicle lost."""
