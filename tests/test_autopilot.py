@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from rotorswarm.control.base import StateEstimate
+from rotorswarm.control.mpc import AttitudeSetpoint
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.case import FormationCase, grid_start, onboard_model
 from rotorswarm.formation.shapes import Circle
+from rotorswarm.geometry import rot_x, rotation_angle
 from rotorswarm.swarm.autopilot import Autopilot, AutopilotSettings, Flight
 from rotorswarm.vehicle.airframe import load_airframe
 from rotorswarm.vehicle.allocation import Allocator
@@ -91,4 +93,106 @@ def test_a_vehicle_never_commanded_holds_where_it_is():
 def test_bad_settings_name_the_field(kw, field):
     with pytest.raises(ConfigError) as e:
         AutopilotSettings(**kw)
+    assert e.value.field == field
+
+
+INNER = 500.0
+
+
+def _setpoint(n: int, thrust: np.ndarray, R: np.ndarray) -> AttitudeSetpoint:
+    return AttitudeSetpoint(np.asarray(thrust, float), np.broadcast_to(R, (n, 3, 3)).copy(), np.zeros((n, 3)))
+
+
+def test_attitude_mode_the_inner_loop_flies_the_agents_attitude_setpoint():
+    """Attitude mode: the agent's (thrust, R_ref) is flown by the autopilot's 500 Hz SO(3) loop on the plant:
+    a 15° roll setpoint is reached (< 1° after 0.4 s), with the thrust commanded, and no NaN on the way."""
+    plant, _, af = _setup(1)
+    model, _ = onboard_model(FormationCase("ap", Circle((0, 0, 1.0), 1.0), grid_start(1, 1.5), realistic=False))
+    ap = Autopilot(model, Allocator(af), 1, AutopilotSettings(inner_hz=INNER), attitude=True)
+    R_d = rot_x(np.deg2rad(15.0))
+    hover = model.mass * model.gravity
+    sp = _setpoint(1, [hover / np.cos(np.deg2rad(15.0))], R_d)
+    err = []
+    for k in range(int(0.6 * INNER)):
+        t = k / INNER
+        if k % 5 == 0:  # the agents' control rate, 100 Hz
+            ap.decide(t, _est(plant), np.array([t]), plant.on_ground)
+        speeds = ap.inner(t, _est(plant), sp)
+        assert np.isfinite(speeds).all()
+        plant.step(speeds, 2)
+        err.append(np.degrees(rotation_angle(R_d.T @ plant.attitude[0])))
+    assert ap.flight[0] == Flight.AGENT
+    assert max(err[int(0.4 * INNER) :]) < 1.0, max(err[int(0.4 * INNER) :])
+    thrust = Allocator(af).speeds_to_wrench(speeds)[0, 0]
+    assert abs(thrust - sp.thrust[0]) < 0.02 * sp.thrust[0]
+
+
+@pytest.mark.parametrize("attitude", [False, True])
+def test_the_hand_back_after_a_hold_is_bumpless(attitude):
+    """An agent silent for 0.3 s (a hold) whose next command differs from the hold: the rotor speeds pass
+    from the autopilot's to the agent's over handback_s, each 2 ms step at most its share of the difference,
+    and end exactly on the agent's command (rotor-speed mode). Without the blend they would jump at once."""
+    plant, _, af = _setup(1)
+    model, _ = onboard_model(FormationCase("ap", Circle((0, 0, 1.0), 1.0), grid_start(1, 1.5), realistic=False))
+    settings = AutopilotSettings(inner_hz=INNER, handback_s=0.25)
+    ap = Autopilot(model, Allocator(af), 1, settings, attitude=attitude)
+    hover = model.mass * model.gravity
+    if attitude:
+        cmd = _setpoint(1, [1.15 * hover], np.eye(3))  # the agent asks for 15 % more thrust, level
+    else:
+        cmd = np.full((1, af.n_rotors), 1.07 * af.hover_speed())
+    answered, out = np.array([0.0]), []
+    for k in range(int(1.2 * INNER)):
+        t = k / INNER
+        if t < 0.2 or t >= 0.5:
+            answered[:] = t
+        if k % 5 == 0:
+            ap.decide(t, _est(plant), answered, plant.on_ground)
+        speeds = ap.inner(t, _est(plant), cmd)
+        plant.step(speeds, 2)
+        out.append((t, ap.flight[0], speeds[0].copy()))
+    t = np.array([o[0] for o in out])
+    flight = np.array([o[1] for o in out])
+    speeds = np.array([o[2] for o in out])
+    assert (flight[(t > 0.3) & (t < 0.45)] == Flight.HOLD).all()  # held while silent
+    back = int(np.flatnonzero((t >= 0.5) & (flight == Flight.AGENT))[0])
+    assert ap.handback_from[0] == pytest.approx(t[back])
+    step = np.abs(np.diff(speeds[back - 1 : back + int(0.25 * INNER) + 1], axis=0)).max()
+    jump = np.abs(speeds[back - 1] - (cmd[0] if not attitude else speeds[back + int(0.3 * INNER)])).max()
+    assert jump > 5.0 * step, (jump, step)  # a jump spread over the blend, not taken at once
+    if not attitude:
+        assert np.array_equal(speeds[back + int(0.26 * INNER)], cmd[0])  # the agent's command, exactly, after it
+
+
+def test_attitude_setpoint_messages_are_checked():
+    from rotorswarm.swarm.messages import Kind, MessageError, decode, encode, setpoint_body, split_setpoint
+
+    R = rot_x(0.4)
+    body = setpoint_body(9.0, R, [0.0, 0.1, -0.2])
+    T, R2, w = split_setpoint(decode(encode(Kind.SETPOINT, 1, 1, 0.5, 0.0, 7, body)).body)
+    assert T == 9.0 and np.allclose(R2, R, atol=1e-12) and np.allclose(w, [0.0, 0.1, -0.2])
+    for bad, reason in (
+        (np.r_[-1.0, body[1:]], "out of range"),
+        (np.r_[body[:1], 0, 0, 0, 0.1, body[5:]], "bad quaternion"),
+    ):
+        with pytest.raises(MessageError) as e:
+            decode(encode(Kind.SETPOINT, 1, 1, 0.5, 0.0, 7, bad))
+        assert e.value.reason == reason
+    with pytest.raises(MessageError):
+        encode(Kind.SETPOINT, 1, 1, 0.5, 0.0, 7, body[:7])  # 8 numbers
+
+
+@pytest.mark.parametrize(
+    "kw, field",
+    [
+        ({"command_mode": "thrust"}, "command_mode"),
+        ({"inner_hz": 20.0}, "inner_hz"),
+        ({"inner_hz": "fast"}, "inner_hz"),
+    ],
+)
+def test_a_bad_command_mode_or_inner_rate_is_refused_naming_the_field(kw, field):
+    from rotorswarm.swarm.config import SwarmConfig
+
+    with pytest.raises(ConfigError) as e:
+        SwarmConfig(n=3, shape={"type": "circle", "center": [0, 0], "radius": 1.0}, start=grid_start(3, 1.0).tolist(), **kw)
     assert e.value.field == field

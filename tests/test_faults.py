@@ -60,13 +60,18 @@ def _flown_safely(cfg, world, log) -> None:
     assert sep >= cfg.min_separation - 0.05, sep
 
 
-@pytest.mark.parametrize("stall_s", [0.3, 1.0])
-def test_a_stopped_agent_s_vehicle_is_held_level_by_the_autopilot_then_resumes(swarm_factory, stall_s):  # noqa: F811
+@pytest.mark.parametrize(
+    "stall_s, mode",
+    [(0.3, "rotor_speeds"), (1.0, "rotor_speeds"), (1.0, "attitude")],
+    ids=["0.3s", "1.0s", "1.0s-attitude"],
+)
+def test_a_stopped_agent_s_vehicle_is_held_level_by_the_autopilot_then_resumes(swarm_factory, stall_s, mode):  # noqa: F811
     """SIGSTOP of agent 2 for 0.3 s or 1.0 s: its vehicle's autopilot (in the world, on simulation time) holds
-    it level from 50 ms after its last command; past command_timeout (0.5 s, the 1.0 s stall) it begins its
-    descent, and when the agent goes on it takes its vehicle back in the air ("resumed", no landing). No
-    vehicle tilts past 35°, none is lost or lands, and the six form the circle again."""
-    cfg = _config(duration=22.0, control_hz=RT_HZ)
+    it level from 50 ms after its last command (250 ms of its last attitude setpoint in attitude mode); past
+    command_timeout (0.5 s, the 1.0 s stall) it begins its descent, and when the agent goes on it takes its
+    vehicle back in the air ("resumed", no landing) through the hand-back blend. No vehicle tilts past 35°,
+    none is lost or lands, and the six form the circle again."""
+    cfg = _config(duration=22.0, control_hz=RT_HZ, command_mode=mode)
     sw = swarm_factory(cfg)
     sw.start()
     _wait_started(sw)
