@@ -159,10 +159,39 @@ def test_failsafe_holds_then_lands_without_sensor_data():
     assert fs.update(2.2, sample=False) == Action.HOVER
     assert fs.update(2.22, sample=False) == Action.DESCEND and fs.mode == Mode.LANDING
     assert fs.reason == "no sensor data for 1.20 s"
-    assert fs.update(2.5, sample=True) == Action.DESCEND  # a late sample does not stop a landing
     assert fs.update(2.22 + LANDING_TIME_S + 0.01, sample=False) == Action.STOP and fs.mode == Mode.LANDED
     assert events == ["holding", "landing", "landed"]
     assert Action.HOVER.thrust == 1.0 and Action.STOP.thrust == 0.0 and Action.STEP.thrust is None
+
+
+@pytest.mark.parametrize("back_at", [2.5, 2.22 + LANDING_TIME_S + 3.0])
+def test_an_agent_that_lost_its_link_rejoins_when_it_returns(back_at):
+    """Sensor data back while landing for their loss, or landed within rejoin_s: the agent flies on (no
+    restart); past rejoin_s on the ground the process ends."""
+    events = []
+    fs = Failsafe(sensor_timeout=0.2, hold_time=1.0, rejoin_s=5.0, on_event=lambda e, r: events.append(e))
+    fs.update(1.0, sample=True)
+    t = 1.0
+    while t < back_at - 1e-9:
+        t = round(t + 0.01, 2)
+        action = fs.update(t, sample=False)
+        assert action in (Action.WAIT, Action.HOVER, Action.DESCEND, Action.GROUNDED), action
+    assert fs.update(back_at + 0.01, sample=True) == Action.STEP and fs.mode == Mode.FLYING
+    assert events[-1] == "rejoined" and "landing" in events
+    assert fs.update(back_at + 0.1, sample=False) == Action.WAIT  # flying again, timers reset
+    late = Failsafe(sensor_timeout=0.2, hold_time=1.0, rejoin_s=5.0)
+    late.update(1.0, sample=True)
+    for k in range(1, 1000):
+        action = late.update(1.0 + 0.01 * k, sample=False)
+    assert action == Action.STOP  # 10 s without the link: 3.2 s to land, then 5 s of waiting, over
+
+
+def test_an_operator_land_is_final_even_when_data_return():
+    fs = Failsafe(sensor_timeout=0.2, hold_time=1.0, rejoin_s=5.0)
+    fs.update(0.0, sample=True)
+    assert fs.follow(0.1, Mode.LANDING, "the operator asked to land")
+    assert fs.update(0.5, sample=True) == Action.DESCEND
+    assert fs.update(0.2 + LANDING_TIME_S, sample=True) == Action.STOP and fs.mode == Mode.LANDED
 
 
 def test_failsafe_resumes_when_sensor_data_return_and_follows_the_node():

@@ -3,7 +3,7 @@
 The agent connects the onboard node (:mod:`.node`: the per-UAV stack of chapter 5 and the allocator,
 5.4) and the failsafe machine (:mod:`.failsafe`) to the world and the neighbours over Zenoh: it waits for
 its own sensor samples, feeds them and the newest neighbour states to the node, publishes the node's
-state and rotor-speed commands, follows the ring's subscriptions (:mod:`.ring`, erratum 14) and reports
+state and commands (rotor speeds, or attitude setpoints in the ``attitude`` command mode), follows the ring's subscriptions (:mod:`.ring`, erratum 14) and reports
 status, refusals and a summary.
 
 Control is triggered by each new sensor sample (100 Hz). The step never waits for the network in
@@ -17,8 +17,10 @@ healthy ring.
 Faults handled on board:
 
 * a neighbour's data missing or stale, with no live replacement → the law's velocity is zero: hold;
-* own sensor data stop for ``sensor_timeout`` → HOLDING (open-loop hover) for ``hold_time``, then
-  LANDING (thrust below hover, motors off after 2 s) and the process ends;
+* own sensor data stop for ``sensor_timeout`` → HOLDING for ``hold_time``, then LANDING (no command is
+  sent: the vehicle's autopilot holds it level and lands it physically); when the data return — while
+  landing, or within ``rejoin_timeout`` of the landing — the agent rejoins and flies on without a restart,
+  else the process ends;
 * bad messages (oversized — refused from their length —, schema version, truncation, checksum,
   non-finite numbers, an unknown mode, a replayed or far-future sequence number, unknown or unlinked
   sender, a second process with this agent's id, a CONTROL stop not from the world's process) are dropped,
@@ -78,7 +80,9 @@ class Agent:
         self.cfg, self.i, self.log = cfg, agent_id, log
         self.links = self.node.links
         self.nonce = int.from_bytes(os.urandom(4), "little")
-        self.failsafe = Failsafe(cfg.sensor_timeout, cfg.hold_time, on_event=self._on_failsafe)
+        self.failsafe = Failsafe(
+            cfg.sensor_timeout, cfg.hold_time, on_event=self._on_failsafe, rejoin_s=cfg.rejoin_timeout
+        )
         self.reason = ""  # why the run ended
         self.seq = 0
         self.last_sensor_seq = -1

@@ -69,6 +69,7 @@ class SwarmConfig:
     neighbour_timeout: float = 0.3  # s without a neighbour's state: it is taken as gone
     sensor_timeout: float = 0.2  # s without own sensor data: hold; after hold_time more: land
     hold_time: float = 1.0
+    rejoin_timeout: float = 5.0  # s on the ground after a landing for lost sensor data, waiting for the link
     deadline: float = 1.0  # real time: an agent's command must reach the world within this part of a period
     command_timeout: float = 0.5  # world: a vehicle whose agent is silent this long is landed (failsafe)
     # What an agent sends its vehicle (swarm/autopilot.py): "rotor_speeds" (the thesis's mode: the agent
@@ -120,6 +121,9 @@ class SwarmConfig:
             raise ConfigError("lockstep", "loss and delay injection need real-time mode")
         if not 0.05 <= self.deadline <= 1.0:
             raise ConfigError("deadline", f"must be 0.05..1 of a control period, got {self.deadline}")
+        ok = isinstance(self.rejoin_timeout, (int, float)) and not isinstance(self.rejoin_timeout, bool)
+        if not (ok and math.isfinite(self.rejoin_timeout) and 0 <= self.rejoin_timeout <= 600):
+            raise ConfigError("rejoin_timeout", f"must be 0..600 s, got {self.rejoin_timeout!r}")
         for key in ("duration", "control_hz", "state_hz", "neighbour_timeout", "sensor_timeout", "command_timeout"):
             val = getattr(self, key)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):

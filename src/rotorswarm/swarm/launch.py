@@ -117,10 +117,11 @@ class SwarmProcesses:
         (killed, crashed) leaves them without sensor data: each holds for ``sensor_timeout``, lands over
         ``hold_time``, stops its motors and exits (the agent's failsafe), which is what a vehicle without
         its link should do, rather than being stopped mid-air by a signal. ``timeout`` defaults to
-        ``sensor_timeout + hold_time + AGENT_LAND_GRACE_S``.
+        ``sensor_timeout + hold_time + rejoin_timeout + AGENT_LAND_GRACE_S`` (an agent waits ``rejoin_timeout``
+        on the ground for its link to return before it ends).
         """
         if timeout is None:
-            timeout = self.cfg.sensor_timeout + self.cfg.hold_time + AGENT_LAND_GRACE_S
+            timeout = self.cfg.sensor_timeout + self.cfg.hold_time + self.cfg.rejoin_timeout + AGENT_LAND_GRACE_S
         end = time.monotonic() + timeout
         while any(k != "world" for k in self.alive()):
             if time.monotonic() > end:
