@@ -60,7 +60,7 @@ from rotorswarm.swarm.node import OnboardNode
 from rotorswarm.swarm.operator import MAX_COMMAND_BYTES, parse_command
 from rotorswarm.swarm.process import Status, quiet_gc
 from rotorswarm.swarm.security import session_security
-from rotorswarm.swarm.transport import Inbox, count, guarded, key, open_session, payload_bytes
+from rotorswarm.swarm.transport import Inbox, count, guarded, key, open_session, payload_bytes, stream_publisher
 
 # The stamp of the "I am here" states before the start: before any instant of the world's clock, so that
 # in lock-step a neighbour's hello is never taken for its state of the first instant.
@@ -104,18 +104,18 @@ class Agent:
             "missed_at": [],
         }
         # -- network --
-        ends = [cfg.endpoint("world")] + [cfg.endpoint(j) for j in self.links]
+        ends = [e for who in ["world", *self.links] for e in cfg.connect_endpoints(who)]
         tls = session_security(cfg, agent_id)  # a missing key is reported as `keys`, not as a taken port
         try:
-            self.session = session or open_session(cfg.endpoint(agent_id), ends, tls)
+            self.session = session or open_session(cfg.listen_endpoints(agent_id), ends, tls)
         except Exception as e:
             raise ConfigError(
                 "id",
                 f"agent {agent_id} cannot listen on {cfg.endpoint(agent_id)} ({e}); is agent {agent_id} already running?",
             ) from None
         name = cfg.name
-        self.state_pub = self.session.declare_publisher(key(name, "state", agent_id), express=True)
-        self.motor_pub = self.session.declare_publisher(key(name, "motor", agent_id), express=True)
+        self.state_pub = stream_publisher(self.session, key(name, "state", agent_id))
+        self.motor_pub = stream_publisher(self.session, key(name, "motor", agent_id))
         self.status = Status(self.session, key(name, "status", f"agent-{agent_id}"), f"agent/{agent_id}", log)
         self.sensor = Inbox(
             self._accept_sensor,

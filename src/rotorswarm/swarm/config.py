@@ -22,6 +22,7 @@ from rotorswarm.swarm.ring import FULL_LINKS_MAX
 from rotorswarm.vehicle.airframe import DEFAULT_SWARM_AIRFRAME
 
 COMMAND_MODES = ("rotor_speeds", "attitude")  # SwarmConfig.command_mode
+TRANSPORTS = ("tcp", "tcp+udp")  # SwarmConfig.transport
 
 
 @dataclass
@@ -61,6 +62,14 @@ class SwarmConfig:
     host: str = "127.0.0.1"
     base_port: int = 7500  # world listens on base_port, agent i on base_port + 1 + i
     endpoints: dict = field(default_factory=dict)  # optional overrides: {"world": "tcp/...", "3": "tcp/..."}
+    # Where a process binds, when that differs from where the others reach it (NAT, a relay, 0.0.0.0):
+    # {"world": "tcp/0.0.0.0:7500", ...}; by default it listens on its endpoint.
+    listen: dict = field(default_factory=dict)
+    # "tcp": every stream on the reliable link (tcp/, or tls/ with security). "tcp+udp": a second, UDP
+    # link beside it for the control streams (sensor, state, motor: best effort, latest value), so that a
+    # lost packet is skipped instead of stalling the stream as TCP's resend does; declarations, commands
+    # and status stay on TCP.
+    transport: str = "tcp"
     reach: int = 2  # cycle graph: agent i links to i ± 1 … i ± reach (what healing a gap needs)
     lockstep: bool = False
     duration: float = 30.0
@@ -146,8 +155,14 @@ class SwarmConfig:
             raise ConfigError("keys", f"must be the path of a key folder, got {self.keys!r}")
         if not isinstance(self.endpoints, dict):
             raise ConfigError("endpoints", f"must map a process to its endpoint, got {self.endpoints!r}")
+        if self.transport not in TRANSPORTS:
+            raise ConfigError("transport", f"must be one of {', '.join(TRANSPORTS)}, got {self.transport!r}")
+        if self.transport == "tcp+udp" and self.security:
+            raise ConfigError("transport", "tcp+udp needs security off: Zenoh's udp/ links carry no TLS")
+        if not isinstance(self.listen, dict):
+            raise ConfigError("listen", f"must map a process to the endpoint it binds, got {self.listen!r}")
         scheme = "tls/" if self.security else "tcp/"
-        for who, end in self.endpoints.items():
+        for who, end in [*self.endpoints.items(), *self.listen.items()]:
             if not isinstance(end, str) or "/" not in end:
                 raise ConfigError(f"endpoints.{who}", f"must be an endpoint like {scheme}HOST:PORT, got {end!r}")
             if self.security and not end.startswith("tls/"):
@@ -202,6 +217,20 @@ class SwarmConfig:
             return self.endpoints[key]
         port = self.base_port if key == "world" else self.base_port + 1 + int(key)
         return f"{'tls' if self.security else 'tcp'}/{self.host}:{port}"
+
+    def _with_udp(self, end: str) -> list[str]:
+        if self.transport != "tcp+udp":
+            return [end]
+        return [end, "udp/" + end.split("/", 1)[1]]
+
+    def connect_endpoints(self, who: str | int) -> list[str]:
+        """The endpoints by which the others reach ``who``: its :meth:`endpoint`, and its UDP twin (same host
+        and port) with ``transport = "tcp+udp"``."""
+        return self._with_udp(self.endpoint(who))
+
+    def listen_endpoints(self, who: str | int) -> list[str]:
+        """The endpoints ``who`` binds: its ``listen`` entry (or its :meth:`endpoint`), and the UDP twin."""
+        return self._with_udp(self.listen.get(str(who), self.endpoint(who)))
 
     def links(self, i: int) -> list[int]:
         """The agents agent ``i`` talks to: every other agent for 3D shapes, and for closed curves in a swarm

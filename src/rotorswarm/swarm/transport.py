@@ -45,8 +45,13 @@ def key(swarm: str, *parts: object) -> str:
     return "/".join(["rs", swarm, *map(str, parts)])
 
 
-def open_session(listen: str | None, connect: Iterable[str], tls: TlsIdentity | None = None):
+def open_session(listen: str | Iterable[str] | None, connect: Iterable[str], tls: TlsIdentity | None = None):
     """A Zenoh peer on explicit endpoints: no multicast scouting, no gossip.
+
+    ``listen`` is one endpoint or several. With a ``udp/`` endpoint beside a ``tcp/`` one (the swarm's
+    ``transport = "tcp+udp"``), a session to a peer has two links: Zenoh sends best-effort traffic (the
+    :func:`stream_publisher` streams) on the UDP link and reliable traffic (declarations, commands, status)
+    on the TCP link.
 
     With ``tls`` (:func:`rotorswarm.swarm.security.session_security`), its links are Zenoh's mutual-TLS
     links (the endpoints must be ``tls/...``) and Zenoh's access control decides, by the peers' certificate
@@ -54,10 +59,14 @@ def open_session(listen: str | None, connect: Iterable[str], tls: TlsIdentity | 
     """
     import zenoh
 
+    listen = [listen] if isinstance(listen, str) else list(listen or [])
+    connect = sorted(set(connect))
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
-    conf.insert_json5("connect/endpoints", json.dumps(sorted(set(connect))))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if any(e.startswith("udp/") for e in [*listen, *connect]):
+        conf.insert_json5("transport/unicast/max_links", "2")  # one TCP and one UDP link per peer
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     # Fail at once if our own port is taken (e.g. a second agent with the same id).
@@ -65,6 +74,20 @@ def open_session(listen: str | None, connect: Iterable[str], tls: TlsIdentity | 
     for item, value in tls.zenoh_items() if tls is not None else ():
         conf.insert_json5(item, value)
     return zenoh.open(conf)
+
+
+def stream_publisher(session, key_expr: str):
+    """A publisher for a control stream (sensor, state, motor): express, best effort and dropping under
+    congestion — a late sample is worth less than the next one, so nothing waits for a lost or queued one
+    (on a ``udp/`` link a lost packet is skipped; the receivers keep the newest, :class:`Inbox`)."""
+    import zenoh
+
+    return session.declare_publisher(
+        key_expr,
+        express=True,
+        reliability=zenoh.Reliability.BEST_EFFORT,
+        congestion_control=zenoh.CongestionControl.DROP,
+    )
 
 
 def payload_bytes(sample, limit: int | None = None) -> bytes:

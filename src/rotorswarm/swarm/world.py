@@ -64,7 +64,7 @@ from rotorswarm.swarm.node import CommandGate, case_of
 from rotorswarm.swarm.operator import MAX_COMMAND_BYTES, parse_command
 from rotorswarm.swarm.process import Status
 from rotorswarm.swarm.security import session_security
-from rotorswarm.swarm.transport import Inbox, guarded, key, open_session, payload_bytes
+from rotorswarm.swarm.transport import Inbox, guarded, key, open_session, payload_bytes, stream_publisher
 from rotorswarm.trajectory import Hover
 
 # A rotor command answering a sample up to this old is applied as it is (zero-order hold): five control
@@ -136,7 +136,7 @@ class World(Simulation):
         self.last_cmd_wall = np.full(n, -np.inf)
         self.agent_nonce: dict[int, int] = {}
         self.events: list[dict[str, Any]] = []
-        self.session = session or open_session(cfg.endpoint("world"), [], session_security(cfg, "world"))
+        self.session = session or open_session(cfg.listen_endpoints("world"), [], session_security(cfg, "world"))
         # A second process under an agent's id is taken once the first has been silent (RESTART_AFTER_S).
         self.motors = Inbox(
             self._accept_motor,
@@ -156,7 +156,7 @@ class World(Simulation):
         self.commands = CommandGate()
         self.late_commands = np.zeros(n, int)
         self._t = 0.0
-        self.sensor_pubs = [self.session.declare_publisher(key(cfg.name, "sensor", i), express=True) for i in range(n)]
+        self.sensor_pubs = [stream_publisher(self.session, key(cfg.name, "sensor", i)) for i in range(n)]
         self.control_pub = self.session.declare_publisher(key(cfg.name, "control"))
         self.status = Status(self.session, key(cfg.name, "status", "world"), "world", log)
         self._subs.append(
