@@ -26,6 +26,7 @@ SERIAL_MODULES = frozenset(
         "test_hostile_messages",
         "test_mavlink",
         "test_swarm_runtime",
+        "test_swarm_netns",
         "test_swarm_security",
         "test_sweep",
         "test_sweep_ray",

@@ -194,5 +194,7 @@ def test_a_bad_command_mode_or_inner_rate_is_refused_naming_the_field(kw, field)
     from rotorswarm.swarm.config import SwarmConfig
 
     with pytest.raises(ConfigError) as e:
-        SwarmConfig(n=3, shape={"type": "circle", "center": [0, 0], "radius": 1.0}, start=grid_start(3, 1.0).tolist(), **kw)
+        SwarmConfig(
+            n=3, shape={"type": "circle", "center": [0, 0], "radius": 1.0}, start=grid_start(3, 1.0).tolist(), **kw
+        )
     assert e.value.field == field

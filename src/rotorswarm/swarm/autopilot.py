@@ -146,6 +146,7 @@ class Autopilot:
         self._kw = np.asarray(settings.k_omega, float)
         self._iz = np.zeros(n)  # the integral of the vertical velocity error (m/s)
         self._t: float | None = None
+        self._t0: float | None = None  # the first instant decided
         self.own = AttitudeSetpoint(np.zeros(n), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)))  # the hold's
         self.flown = np.zeros(n, bool)  # its agent has flown it (the hand-back blends only then)
         self.handback_from = np.full(n, -np.inf)  # when the last hand-back to the agent began (s)
@@ -173,7 +174,8 @@ class Autopilot:
         est : StateEstimate
             The vehicles' estimated state (what the flight controller senses).
         answered : ndarray, shape (N,)
-            The simulation time of the sample each newest command answers (−inf: none yet).
+            The simulation time of the sample each newest command answers (−inf: none yet; such a vehicle
+            holds, and lands after ``land_after_s`` from the first instant).
         on_ground : ndarray of bool, shape (N,)
             Whether each vehicle rests on the ground.
 
@@ -181,9 +183,15 @@ class Autopilot:
         -------
         list of (vehicle, from, to)
         """
-        age = t - np.asarray(answered, float)
+        answered = np.asarray(answered, float)
+        if self._t0 is None:
+            self._t0 = t
+        heard = np.isfinite(answered)
+        # A vehicle whose agent has never answered is not the agent's (its command is no command yet); its
+        # silence counts from the first instant.
+        age = t - np.where(heard, answered, self._t0)
         want = np.where(
-            age <= self.s.hold_after_s,
+            heard & (age <= self.s.hold_after_s),
             Flight.AGENT,
             np.where(age <= self.s.land_after_s, Flight.HOLD, Flight.DESCEND),
         )

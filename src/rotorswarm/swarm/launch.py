@@ -15,6 +15,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -56,8 +57,11 @@ def number_along_shape(spec: dict, start: np.ndarray) -> np.ndarray:
 class SwarmProcesses:
     """The world and agent processes of one run (used by ``swarm up`` and by the integration tests)."""
 
-    def __init__(self, cfg: SwarmConfig, run_dir: str | Path) -> None:
+    def __init__(self, cfg: SwarmConfig, run_dir: str | Path, wrap: Callable[[str], list[str]] | None = None) -> None:
+        """``wrap(name)``: a command prefix for process ``name`` ("world", "agent-3"), e.g. ``["ip", "netns",
+        "exec", "ns3"]`` to start it in a network namespace of its own (the multi-host test)."""
         self.cfg = cfg
+        self.wrap = wrap
         self.run = Path(run_dir)
         if cfg.security:  # every process's certificate and key must be there before anything starts
             from rotorswarm.swarm.security import roles, session_security
@@ -72,6 +76,8 @@ class SwarmProcesses:
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
         out = open(self.run / "logs" / f"{name}.out", "ab")
         cmd = [sys.executable, "-m", "rotorswarm.cli", *args, "--config", str(self.config_path), "--run", str(self.run)]
+        if self.wrap is not None:
+            cmd = [*self.wrap(name), *cmd]
         # One thread of numerical library per process: with many processes on few cores, idle BLAS or
         # numba worker threads spinning for work cost more than the tiny matrices they would split.
         env = dict(os.environ, PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")

@@ -4,18 +4,24 @@ This machine's kernel has no ``tc netem``, so links between processes (in networ
 or on one host) are impaired by relaying them: each :class:`Route` listens on an address and forwards to a
 target, over UDP or TCP, in both directions.
 
-* **UDP** (datagrams, as Zenoh's best-effort ``udp/`` links): each datagram is dropped with probability
-  ``loss`` and otherwise delivered after a uniform random delay in ``delay`` (so datagrams may overtake
-  each other, as on a real network). Each client of a route gets an upstream socket of its own, so the
-  target sees one peer per client.
+* **UDP** (datagrams, as Zenoh's ``udp/`` links): each datagram is dropped with probability ``loss`` and
+  otherwise delivered after a uniform random delay in ``delay``, but never before the datagram sent
+  before it on the same flow (one client, one direction): the delay varies as a path's queue does, and
+  the order is kept. (Independent delays per datagram would reorder datagrams sent 20 ms apart; Zenoh's
+  UDP sessions did not survive that here — with 20–40 ms of independent jitter and no loss, an agent
+  stayed deaf to the world for the whole run, 2 runs of 2 — where real single-path links rarely
+  reorder.) Each client of a route gets an upstream socket of its own, so the target sees one peer per
+  client.
 * **TCP** (a byte stream, as Zenoh's reliable ``tcp/`` links): bytes keep their order; each chunk read is
   delivered after the delay, and with probability ``loss`` a chunk waits ``tcp_resend_s`` more — what a
   lost segment costs a real TCP connection (its retransmission timeout), stalling everything after it.
-* **Partition**: while a route's ``tag`` is partitioned, its UDP datagrams are dropped and its TCP bytes
-  held back until the partition ends (TCP resends them then).
+* **Partition**: while a tag is partitioned — a route's ``tag`` (its listener), or the tag of the host a
+  client connects from — its UDP datagrams are dropped and its TCP bytes held back until the partition
+  ends (TCP resends them then).
 
-Run ``python -m rotorswarm.swarm.netem ROUTES.json`` (``--help``); the routes file lists
-``{"proto", "listen": [host, port], "target": [host, port], "tag"}``. Partitions are set by writing
+Run ``python -m rotorswarm.swarm.netem ROUTES.json`` (``--help``); the routes file is
+``{"routes": [{"proto", "listen": [host, port], "target": [host, port], "tag"}, ...], "hosts": {ip: tag}}``
+(or just the list of routes). Partitions are set by writing
 ``{"partition": [tag, ...]}`` to the ``--control`` file (read every 20 ms). The relay prints ``ready``
 once every route listens, and counts what it relayed and dropped per route in ``--stats`` on exit.
 """
@@ -58,7 +64,14 @@ class Impairment:
         self.delay, self.loss = delay, loss
         self.rng = random.Random(seed)
         self.partitioned: set[str] = set()
+        self.hosts: dict[str, str] = {}  # client ip → tag
         self.counts: Counter[str] = Counter()
+
+    def cut(self, route: Route, client_ip: str) -> bool:
+        """Whether traffic of ``route`` from or to the client at ``client_ip`` is partitioned now."""
+        return bool(self.partitioned) and (
+            route.tag in self.partitioned or self.hosts.get(client_ip, "") in self.partitioned
+        )
 
     def lag(self) -> float:
         return self.rng.uniform(*self.delay)
@@ -86,6 +99,7 @@ class _UdpRoute(asyncio.DatagramProtocol):
         self.route, self.imp, self.loop = route, imp, loop
         self.transport: asyncio.DatagramTransport | None = None
         self.clients: dict[tuple[str, int], _UdpClient] = {}
+        self._last: dict[tuple, float] = {}  # (client, way) → when its last datagram is released
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -100,13 +114,14 @@ class _UdpRoute(asyncio.DatagramProtocol):
 
     def forward(self, data: bytes, transport, addr, way: str, client: _UdpClient | None = None) -> None:
         tag = f"{self.route.tag or self.route.listen}:{way}"
-        if self.route.tag in self.imp.partitioned:
+        if self.imp.cut(self.route, (addr if client is None else client.client)[0]):
             self.imp.counts[f"{tag}:partitioned"] += 1
             return
         if self.imp.lost():
             self.imp.counts[f"{tag}:lost"] += 1
             return
         self.imp.counts[f"{tag}:sent"] += 1
+        self.imp.counts[f"{tag}:sent:{(addr if client is None else client.client)[0]}"] += 1
 
         def send() -> None:
             t = transport if client is None else client.transport
@@ -115,10 +130,15 @@ class _UdpRoute(asyncio.DatagramProtocol):
             elif not t.is_closing():
                 t.sendto(data, None if client is not None else addr)
 
-        self.loop.call_later(self.imp.lag(), send)
+        flow = (addr if client is None else client.client, way)
+        release = max(self._last.get(flow, 0.0), self.loop.time() + self.imp.lag())  # a flow keeps its order
+        self._last[flow] = release
+        self.loop.call_at(release, send)
 
 
-async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, route: Route, imp: Impairment, way: str):
+async def _pump(
+    reader: asyncio.StreamReader, writer: asyncio.StreamWriter, route: Route, imp: Impairment, way: str, client: str
+):
     """Copy one direction of a TCP stream, in order, each chunk after the delay (and a resend's wait)."""
     loop = asyncio.get_running_loop()
     queue: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue()
@@ -129,7 +149,7 @@ async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, rout
             release, data = await queue.get()
             while True:  # held back while partitioned, then in order
                 wait = release - loop.time()
-                if route.tag in imp.partitioned:
+                if imp.cut(route, client):
                     wait = max(wait, 0.02)
                 elif wait <= 0:
                     break
@@ -173,7 +193,10 @@ async def _serve(routes: list[Route], imp: Impairment, control: Path | None, rea
                 except OSError:
                     writer.close()
                     return
-                await asyncio.gather(_pump(reader, up_writer, r, imp, "out"), _pump(up_reader, writer, r, imp, "back"))
+                ip = writer.get_extra_info("peername")[0]
+                await asyncio.gather(
+                    _pump(reader, up_writer, r, imp, "out", ip), _pump(up_reader, writer, r, imp, "back", ip)
+                )
 
             await asyncio.start_server(handle, *r.listen)
     ready()
@@ -186,13 +209,17 @@ async def _serve(routes: list[Route], imp: Impairment, control: Path | None, rea
         await asyncio.sleep(0.02)
 
 
-def load_routes(path: str | Path) -> list[Route]:
-    return [
+def load_routes(path: str | Path) -> tuple[list[Route], dict[str, str]]:
+    """The routes and the client hosts' tags of a routes file."""
+    data = json.loads(Path(path).read_text())
+    items, hosts = (data, {}) if isinstance(data, list) else (data["routes"], dict(data.get("hosts", {})))
+    routes = [
         Route(
             r["proto"], (r["listen"][0], int(r["listen"][1])), (r["target"][0], int(r["target"][1])), r.get("tag", "")
         )
-        for r in json.loads(Path(path).read_text())
+        for r in items
     ]
+    return routes, hosts
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -205,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     imp = Impairment(tuple(args.delay), args.loss, args.seed)
-    routes = load_routes(args.routes)
+    routes, imp.hosts = load_routes(args.routes)
     loop = asyncio.new_event_loop()
     stop = loop.create_future()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -220,7 +220,7 @@ class Operator:
         if not _OPERATOR_ID.fullmatch(name):
             raise ConfigError("operator", f"must be 1-64 characters of A-Z a-z 0-9 _ . : @ / -, got {name!r}")
         self.cfg, self.name = cfg, name
-        ends = [e for who in ["world", *range(cfg.n)] for e in cfg.connect_endpoints(who)]
+        ends = [cfg.endpoint(who) for who in ["world", *range(cfg.n)]]
         self.session = open_session(None, ends, session_security(cfg, "operator"))
         self.pub = self.session.declare_publisher(key(cfg.name, "operator", "command"))
         self.status: dict[str, dict] = {}

@@ -64,7 +64,16 @@ from rotorswarm.swarm.node import CommandGate, case_of
 from rotorswarm.swarm.operator import MAX_COMMAND_BYTES, parse_command
 from rotorswarm.swarm.process import Status
 from rotorswarm.swarm.security import session_security
-from rotorswarm.swarm.transport import Inbox, guarded, key, open_session, payload_bytes, stream_publisher
+from rotorswarm.swarm.transport import (
+    REDECLARE_S,
+    Inbox,
+    Subscription,
+    guarded,
+    key,
+    open_session,
+    payload_bytes,
+    stream_publisher,
+)
 from rotorswarm.trajectory import Hover
 
 # A rotor command answering a sample up to this old is applied as it is (zero-order hold): five control
@@ -77,6 +86,8 @@ SETPOINT_HOLD_AFTER_S = 0.25
 # A setpoint's thrust above this multiple of the vehicle's largest, or body rates above this (rad/s), are
 # not a command but a forgery.
 MAX_SETPOINT_RATE = 20.0
+SENT_KEPT = 512  # sample send times kept to time the round trips (5 s at 100 Hz)
+MAX_ROUND_TRIPS = 200_000  # round trips kept per agent (33 min at 100 Hz)
 # An agent's rotor speeds above this multiple of the plant's largest are not a command but a forgery.
 MAX_SPEED_FACTOR = 2.0
 # A vehicle tilted past this is upside down (the single-vehicle metrics' rule, sim/metrics.py): "flipped".
@@ -136,7 +147,10 @@ class World(Simulation):
         self.last_cmd_wall = np.full(n, -np.inf)
         self.agent_nonce: dict[int, int] = {}
         self.events: list[dict[str, Any]] = []
-        self.session = session or open_session(cfg.listen_endpoints("world"), [], session_security(cfg, "world"))
+        self.session = session or open_session(cfg.listen_endpoint("world"), [], session_security(cfg, "world"))
+        # The control streams (sensor out, motor and state in): the UDP session, or the one session.
+        udp = cfg.stream_endpoint("world", listen=True)
+        self.streams = self.session if udp is None else open_session(udp, [])
         # A second process under an agent's id is taken once the first has been silent (RESTART_AFTER_S).
         self.motors = Inbox(
             self._accept_motor,
@@ -149,19 +163,23 @@ class World(Simulation):
             window=ReplayWindow(),
         )
         self.handler_errors: dict[str, int] = {}  # unexpected exceptions in the command handler, counted
-        self._subs = [self.session.declare_subscriber(key(cfg.name, "motor", "*"), self.motors)]
-        self.states_sub = self.session.declare_subscriber(key(cfg.name, "state", "*"), self.states)
+        self._streams = [Subscription(self.streams, key(cfg.name, "motor", "*"), self.motors)]
+        self.states_sub: Subscription | None = Subscription(self.streams, key(cfg.name, "state", "*"), self.states)
+        self._subs = list(self._streams)
+        self._refreshed = time.monotonic()
         self.shapes: list[dict[str, Any]] = [{"t": 0.0, "shape": cfg.shape, "altitude": cfg.altitude}]
         self._schedule = deque(cfg.schedule)  # the mission's shape changes (checked by the configuration)
         self.commands = CommandGate()
         self.late_commands = np.zeros(n, int)
+        self._sent_at: dict[float, float] = {}  # sample stamp → when it was published (monotonic, s)
+        self.round_trips: list[list[float]] = [[] for _ in range(n)]  # s: sample out → its command back
         self._t = 0.0
-        self.sensor_pubs = [stream_publisher(self.session, key(cfg.name, "sensor", i)) for i in range(n)]
+        self.sensor_pubs = [stream_publisher(self.streams, key(cfg.name, "sensor", i)) for i in range(n)]
         self.control_pub = self.session.declare_publisher(key(cfg.name, "control"))
         self.status = Status(self.session, key(cfg.name, "status", "world"), "world", log)
         self._subs.append(
-            self.session.declare_subscriber(
-                key(cfg.name, "operator", "command"), guarded(self._on_command, self.handler_errors, log)
+            Subscription(
+                self.session, key(cfg.name, "operator", "command"), guarded(self._on_command, self.handler_errors, log)
             )
         )
         # Ground stations: ROTORSWARM_MAVLINK=host:port[,host:port] shows every vehicle as a MAVLink system
@@ -206,6 +224,12 @@ class World(Simulation):
         if msg.stamp >= self.last_cmd_stamp[i] - 1e-9 or owner != msg.nonce:
             self.last_cmd_stamp[i] = msg.stamp
             self.last_cmd_wall[i] = time.monotonic()
+        out = self._sent_at.get(round(msg.stamp, 6))
+        if out is not None and len(self.round_trips[i]) < MAX_ROUND_TRIPS:
+            rtt = time.monotonic() - out
+            self.round_trips[i].append(rtt)
+            if self.attitude_mode and rtt > self.cfg.deadline / self.cfg.control_hz:
+                self.late_commands[i] += 1  # attitude mode does not wait for answers: late counted on arrival
         return None
 
     def _accept_state(self, msg: Message) -> str | None:
@@ -250,9 +274,25 @@ class World(Simulation):
         p.step(self.rotor_cmd, 1)
         p.state[:] = saved
 
+    def refresh_subscriptions(self, force: bool = False) -> None:
+        """With UDP links, declare the subscriptions again (at most every REDECLARE_S) while an agent is
+        unheard: its session's first declarations may have been lost (:class:`~.transport.Subscription`)."""
+        now = time.monotonic()
+        if self.cfg.transport != "tcp+udp" or now - self._refreshed < REDECLARE_S:
+            return
+        if force or (now - self.last_cmd_wall > 1.0).any():  # landed ones too: a lost declaration grounds them
+            for sub in [*self._streams, *([self.states_sub] if self.states_sub is not None else [])]:
+                sub.refresh()
+            self._refreshed = now
+
     def wait_for_agents(self, timeout: float = 60.0) -> list[int]:
         """Block until every agent has said it is there (its first STATE), or ``timeout``; returns the missing."""
-        ok = self.states.wait(lambda: len(self.states.latest) >= self.cfg.n, timeout)
+        end = time.monotonic() + timeout
+        ok = False
+        while not ok and time.monotonic() < end:
+            ok = self.states.wait(lambda: len(self.states.latest) >= self.cfg.n, min(1.0, end - time.monotonic()))
+            if not ok:
+                self.refresh_subscriptions(force=True)
         missing = [i for i in range(self.cfg.n) if i not in self.states.latest]
         if not ok:
             self.log.warning("starting without agents %s", missing)
@@ -277,10 +317,13 @@ class World(Simulation):
         vehicle holds, a silent one's lands)."""
         cfg = self.cfg
         self._watch()
+        self.refresh_subscriptions()
         self._publish(t, est)
         live = np.flatnonzero(~self.landed).tolist()
         if cfg.lockstep:
             self.motors.wait(lambda: all(self._answered(i, t) for i in live), cfg.command_timeout)
+        elif self.attitude_mode:
+            pass  # the autopilots close the fast loop: setpoints are taken as they come, nothing waits for them
         else:
             # Real time: the agents have until the deadline (by default one control period after the
             # sample went out) to answer this instant; the physics of the coming period then runs with the
@@ -308,9 +351,8 @@ class World(Simulation):
                 else:
                     self.agent_cmd[i] = got[0].body
         p = self.plant
-        # A vehicle whose agent has not spoken yet counts its silence from the start (t = 0).
-        answered = np.where(np.isfinite(self.last_cmd_stamp), self.last_cmd_stamp, 0.0)
-        changes = self.autopilot.decide(t, est, answered, p.on_ground)
+        # A vehicle whose agent has not spoken yet holds, and counts its silence from the start (t = 0).
+        changes = self.autopilot.decide(t, est, self.last_cmd_stamp, p.on_ground)
         speeds = self._inner_at(t, est)
         for i, before, now in changes:
             if now == Flight.LANDED:
@@ -366,6 +408,9 @@ class World(Simulation):
     def _publish(self, t: float, est: StateEstimate) -> None:
         acc = est.acceleration if est.acceleration is not None else np.zeros((self.cfg.n, 3))
         sent = time.time()
+        self._sent_at[round(t, 6)] = time.monotonic()  # the round trip is timed on the world's own clock
+        while len(self._sent_at) > SENT_KEPT:
+            self._sent_at.pop(next(iter(self._sent_at)))
         self.seq += 1
         for i, pub in enumerate(self.sensor_pubs):
             body = sensor_body(est.position[i], est.velocity[i], est.attitude[i], est.angular_velocity[i], acc[i])
@@ -382,6 +427,8 @@ class World(Simulation):
         try:
             self._control_msg(CONTROL_STOP)
             time.sleep(0.05)
+            if self.streams is not self.session:
+                self.streams.close()
             self.session.close()
         except Exception:
             pass
@@ -475,6 +522,7 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
         quiet_gc()
         missing = world.wait_for_agents()
         world.states_sub.undeclare()  # the states were needed for the roll call only
+        world.states_sub = None
         world._control_msg(1)
         log.info("started: %d of %d agents present", cfg.n - len(missing), cfg.n)
         res = world.run(cfg.duration, progress=record)
@@ -496,6 +544,13 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
         summary["realtime_factor"] = res.info["realtime_factor"]
         summary["late_ticks"] = world.late_ticks
         summary["late_commands"] = world.late_commands.tolist()
+        # The world's own clock, both ways: a sample published → the command answering it accepted (ms).
+        summary["round_trip_ms"] = [
+            {"p50": round(1e3 * float(np.percentile(r, 50)), 2), "p99": round(1e3 * float(np.percentile(r, 99)), 2)}
+            if r
+            else None
+            for r in world.round_trips
+        ]
         summary["autopilot_instants"] = world.held_instants.tolist()  # instants flown by the autopilot
         summary["control_instants"] = round(res.info["sim_time_s"] * cfg.control_hz) + 1
         summary["rejected"] = dict(
