@@ -198,3 +198,15 @@ def test_a_bad_command_mode_or_inner_rate_is_refused_naming_the_field(kw, field)
             n=3, shape={"type": "circle", "center": [0, 0], "radius": 1.0}, start=grid_start(3, 1.0).tolist(), **kw
         )
     assert e.value.field == field
+
+
+def test_a_fenced_vehicle_descends_whatever_its_agent_sends():
+    plant, ap, af = _setup(1)
+    cmd = np.full((1, af.n_rotors), 1.2 * af.hover_speed())  # the agent would climb
+    for k in range(int(8 * RATE)):
+        t = k / RATE
+        if k == 50:
+            ap.fenced[0] = True
+        speeds, _ = ap(t, _est(plant), cmd, np.array([t]), plant.on_ground)
+        plant.step(speeds, int(1000 / RATE))
+    assert ap.flight[0] == Flight.LANDED and plant.on_ground[0] and plant.impact_speed[0] < 0.5

@@ -208,3 +208,21 @@ def test_a_run_reports_what_went_wrong():
     assert any("not reached (shape error 0.310 m, balance 11.0%)" in x for x in lines)
     assert run_problems(cfg, dict(good, converged_at_s=None, interrupted=True)) == []  # stopped early: not judged
     assert "no summary" in run_problems(cfg, {})[0]
+
+
+def test_swarm_config_writes_a_multi_host_config(tmp_path):
+    """``rotorswarm swarm config --hosts …``: each process's endpoint on its host (world on the base port,
+    agent i on base + 1 + i), loadable by every process; a missing or unknown host is refused by name."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "swarm.json"
+    cmd = [sys.executable, "-m", "rotorswarm.cli", "swarm", "config", "--agents", "3", "--out", str(out)]
+    hosts = ["--hosts", "world=10.0.0.1", "0=10.0.0.2", "1=10.0.0.3", "2=10.0.0.3", "--command-mode", "attitude"]
+    done = subprocess.run(cmd + hosts, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    cfg = SwarmConfig.load(out)
+    assert cfg.endpoint("world") == "tcp/10.0.0.1:7500" and cfg.endpoint(2) == "tcp/10.0.0.3:7503"
+    assert cfg.command_mode == "attitude" and "rotorswarm agent --id 1" in done.stdout
+    bad = subprocess.run(cmd + ["--hosts", "world=10.0.0.1", "0=10.0.0.2"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "hosts" in bad.stderr + bad.stdout and "1, 2" in bad.stderr + bad.stdout

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from rotorswarm.geometry import euler_to_rotation
-from rotorswarm.swarm.config import SwarmConfig
+from rotorswarm.swarm.config import Geofence, SwarmConfig
 from rotorswarm.swarm.launch import run_problems
 from rotorswarm.swarm.world import CRASH_SPEED_M_S, World
 from rotorswarm.vehicle.airframe import load_airframe
@@ -26,6 +26,8 @@ def _watched(n: int = 3):
         crashed=np.zeros(n, bool),
         _touchdowns=plant.touchdowns.copy(),
         _event=lambda what, i, why: events.append((what, i, why)),
+        cfg=SimpleNamespace(geofence=Geofence()),  # ±5 m, z up to 4 m
+        autopilot=SimpleNamespace(fenced=np.zeros(n, bool)),
     )
     return w, plant, events
 
@@ -80,3 +82,17 @@ def test_swarm_up_reports_a_flip_and_a_crash_as_problems():
     problems = run_problems(cfg, world)
     assert any("vehicle 1 flipped at t = 3.50 s" in p for p in problems), problems
     assert any("vehicle 1 crashed at t = 4.10 s: hit the ground at 5.40 m/s" in p for p in problems), problems
+
+
+def test_a_vehicle_out_of_the_flight_area_is_landed_and_reported_once():
+    """More than FENCE_MARGIN_M beyond the geofence (true position): an event, the autopilot's ``fenced``
+    (it then descends whatever its agent sends: tests/test_autopilot.py), and a problem of the run."""
+    w, plant, events = _watched()
+    plant.state[2, 0:3] = [4.0, 0.0, 5.5]  # 1.5 m above the 4 m ceiling
+    World._watch(w)
+    World._watch(w)
+    assert [e[:2] for e in events] == [("left the flight area", 2)]
+    assert w.autopilot.fenced.tolist() == [False, False, True]
+    cfg = SwarmConfig(n=3, shape={"type": "circle", "center": [0, 0], "radius": 1.0}, start=[[0, 0, 1]] * 3)
+    summary = {"events": [{"t": 3.0, "event": events[0][0], "vehicle": 2, "reason": events[0][2]}], "converged_at_s": 1}
+    assert any("left the flight area" in line for line in run_problems(cfg, summary))

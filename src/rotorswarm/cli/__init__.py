@@ -105,12 +105,26 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
     sw = sub.add_parser(
         "swarm",
-        help="start (up) or stop (down) a world and N agent processes over Zenoh; make its keys (keys)",
+        help="start (up) or stop (down) a world and N agent processes over Zenoh; make its keys (keys) or a multi-host config (config)",
         description="swarm up: write the swarm's config, start the world and one process per agent, fly, "
         "print a summary; Ctrl-C stops every process. swarm down: stop the processes of a run. "
-        "swarm keys: make a swarm CA and one certificate per process (docs/swarm-security.md).",
+        "swarm keys: make a swarm CA and one certificate per process (docs/swarm-security.md). "
+        "swarm config --hosts world=IP 0=IP …: write a config for processes on several machines.",
     )
-    sw.add_argument("action", choices=["up", "down", "keys"])
+    sw.add_argument("action", choices=["up", "down", "keys", "config"])
+    sw.add_argument("--hosts", nargs="+", metavar="WHO=HOST", help="config: world=HOST and I=HOST for every agent")
+    sw.add_argument(
+        "--command-mode",
+        choices=["rotor_speeds", "attitude"],
+        default="rotor_speeds",
+        help="what agents send their vehicles: rotor speeds (the thesis) or attitude setpoints (default rotor_speeds)",
+    )
+    sw.add_argument(
+        "--transport",
+        choices=["tcp", "tcp+udp"],
+        default="tcp",
+        help="tcp+udp: the control streams on UDP (default tcp)",
+    )
     sw.add_argument("--run", default="runs/swarm", metavar="DIR", help="run folder: config, logs, results")
     sw.add_argument("--agents", type=int, default=6, help="number of UAVs (default 6)")
     add_shape_args(sw)

@@ -53,7 +53,11 @@ def add_security_args(p: argparse.ArgumentParser) -> None:
     """The options of ``swarm keys`` and ``swarm up --security`` (:mod:`rotorswarm.swarm.security`)."""
     p.add_argument("--security", action="store_true", help="up: mutual-TLS links and Zenoh access control")
     p.add_argument("--config", metavar="CFG", help="keys: the swarm's config.json")
-    p.add_argument("--out", metavar="DIR", help="keys: the key folder (default: the config's keys, or keys/ beside it)")
+    p.add_argument(
+        "--out",
+        metavar="PATH",
+        help="keys: the key folder (default: the config's keys, or keys/ beside it); config: the file (swarm.json)",
+    )
     p.add_argument("--days", type=int, default=365, help="keys: days the certificates are valid (default 365)")
 
 
@@ -66,6 +70,8 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         return 0
     if args.action == "keys":
         return _swarm_keys(args)
+    if args.action == "config":
+        return _swarm_config(args)
     return _swarm_up(args)
 
 
@@ -90,19 +96,15 @@ def _swarm_keys(args: argparse.Namespace) -> int:
     return 0
 
 
-def _swarm_up(args: argparse.Namespace) -> int:
-    from rich.progress import BarColumn, Progress, TextColumn
-
+def _build_config(args: argparse.Namespace, base: int, security: bool, keys: str = "", **extra: Any):
+    """The SwarmConfig the ``swarm up``/``swarm config`` options describe."""
     from rotorswarm.formation.case import grid_start
     from rotorswarm.swarm.config import SwarmConfig
-    from rotorswarm.swarm.launch import SwarmProcesses, free_base_port, number_along_shape, run_problems
+    from rotorswarm.swarm.launch import number_along_shape
 
     spec = shape_spec(args)
     start = grid_start(args.agents, args.altitude, seed=args.seed)
-    base = args.base_port or free_base_port(args.agents)
-    run = Path(args.run)
-    security = bool(getattr(args, "security", False))
-    cfg = SwarmConfig(
+    return SwarmConfig(
         n=args.agents,
         shape=spec,
         altitude=args.altitude,
@@ -116,8 +118,63 @@ def _swarm_up(args: argparse.Namespace) -> int:
         seed=args.seed,
         airframe=args.airframe,
         security=security,
-        keys=str((run / "keys").resolve()) if security else "",
+        keys=keys,
+        command_mode=args.command_mode,
+        transport=args.transport,
+        **extra,
     )
+
+
+def _swarm_config(args: argparse.Namespace) -> int:
+    """``swarm config --hosts world=IP 0=IP 1=IP … --out FILE``: a configuration for processes on several
+    machines (each process's endpoint on its host; world on ``--base-port``, agent i on ``base + 1 + i``)."""
+    from rotorswarm.errors import ConfigError
+
+    hosts: dict[str, str] = {}
+    for item in args.hosts or []:
+        who, sep, host = item.partition("=")
+        if not sep or not host or (who != "world" and not who.isdigit()):
+            raise ConfigError("hosts", f"each entry is world=HOST or I=HOST (an agent id), got {item!r}")
+        hosts[who] = host
+    missing = [w for w in ["world", *map(str, range(args.agents))] if w not in hosts]
+    if missing:
+        raise ConfigError("hosts", f"no host for {', '.join(missing)} (give world=HOST and I=HOST for each agent)")
+    extra = set(hosts) - {"world", *map(str, range(args.agents))}
+    if extra:
+        raise ConfigError("hosts", f"{', '.join(sorted(extra))}: not a process of a swarm of {args.agents}")
+    base = args.base_port or 7500
+    security = bool(getattr(args, "security", False))
+    scheme = "tls" if security else "tcp"
+    ports = {"world": base, **{str(i): base + 1 + i for i in range(args.agents)}}
+    endpoints = {w: f"{scheme}/{hosts[w]}:{ports[w]}" for w in ports}
+    keys = "keys" if security else ""
+    cfg = _build_config(args, base, security, keys=keys, endpoints=endpoints)
+    out = Path(args.out or "swarm.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cfg.save(out)
+    rows = [
+        (w, endpoints[w], f"rotorswarm {'world' if w == 'world' else 'agent --id ' + w} --config {out.name}")
+        for w in ports
+    ]
+    console.print(table(f"swarm {cfg.name}: {out}", ("process", "endpoint", "start it with"), rows))
+    note = f" Then `rotorswarm swarm keys --config {out}` and copy each machine its keys." if security else ""
+    console.print(
+        f"Copy {out} to every machine; each process needs its port open ({scheme}"
+        f"{' and udp' if cfg.transport == 'tcp+udp' else ''}).{note}",
+        markup=False,
+    )
+    return 0
+
+
+def _swarm_up(args: argparse.Namespace) -> int:
+    from rich.progress import BarColumn, Progress, TextColumn
+
+    from rotorswarm.swarm.launch import SwarmProcesses, free_base_port, run_problems
+
+    base = args.base_port or free_base_port(args.agents)
+    run = Path(args.run)
+    security = bool(getattr(args, "security", False))
+    cfg = _build_config(args, base, security, keys=str((run / "keys").resolve()) if security else "")
     if security:  # a fresh CA and certificates for this run (swarm/security.py)
         from rotorswarm.swarm.security import make_swarm_keys
 

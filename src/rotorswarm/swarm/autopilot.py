@@ -134,6 +134,9 @@ class Autopilot:
         Where a holding or descending vehicle holds (m).
     torque_estimate : ndarray, shape (N, 3)
         The inner loop's b̂_τ (N·m, body).
+    fenced : ndarray of bool, shape (N,)
+        Vehicles sent down whatever their agents command (the world sets it for a vehicle out of the
+        flight area).
     """
 
     def __init__(
@@ -149,6 +152,7 @@ class Autopilot:
         self._t0: float | None = None  # the first instant decided
         self.own = AttitudeSetpoint(np.zeros(n), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)))  # the hold's
         self.flown = np.zeros(n, bool)  # its agent has flown it (the hand-back blends only then)
+        self.fenced = np.zeros(n, bool)  # out of the flight area: landed whatever its agent sends
         self.handback_from = np.full(n, -np.inf)  # when the last hand-back to the agent began (s)
         self.observer = WrenchObserver(
             model, n, settings.inner_hz, k_force=settings.k_torque, k_torque=settings.k_torque
@@ -191,9 +195,9 @@ class Autopilot:
         # silence counts from the first instant.
         age = t - np.where(heard, answered, self._t0)
         want = np.where(
-            heard & (age <= self.s.hold_after_s),
+            heard & (age <= self.s.hold_after_s) & ~self.fenced,
             Flight.AGENT,
-            np.where(age <= self.s.land_after_s, Flight.HOLD, Flight.DESCEND),
+            np.where((age <= self.s.land_after_s) & ~self.fenced, Flight.HOLD, Flight.DESCEND),
         )
         want = np.where(
             (want == Flight.DESCEND) & (np.asarray(on_ground) | (self.flight == Flight.LANDED)), Flight.LANDED, want

@@ -205,7 +205,7 @@ SEPARATION_MARGIN_M = 0.05  # how far below min_separation two vehicles may come
 def run_problems(cfg: SwarmConfig, world: dict[str, Any]) -> list[str]:
     """What went wrong in a swarm run, one line each, from the world's summary (empty: nothing did).
 
-    A vehicle that flipped or crashed, a vehicle landed by the world's failsafe, two vehicles closer than ``min_separation`` − 5 cm, a world
+    A vehicle that flipped, crashed or left the flight area, a vehicle landed by the world's failsafe, two vehicles closer than ``min_separation`` − 5 cm, a world
     that wrote no summary, and — unless the run was stopped before its end (``swarm down``, Ctrl-C) — a
     formation that was not reached."""
     if not world:
@@ -217,7 +217,7 @@ def run_problems(cfg: SwarmConfig, world: dict[str, Any]) -> list[str]:
             "the log up to then is in world.parts/ (rotorswarm.sim.chunks.read_log)"
         )
     for e in world.get("events", []):
-        if e.get("event") in ("flipped", "crashed"):
+        if e.get("event") in ("flipped", "crashed", "left the flight area"):
             out.append(
                 f"vehicle {e.get('vehicle')} {e.get('event')} at t = {e.get('t', float('nan')):.2f} s: {e.get('reason')}"
             )

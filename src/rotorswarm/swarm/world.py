@@ -94,6 +94,8 @@ MAX_SPEED_FACTOR = 2.0
 FLIP_TILT_DEG = 90.0
 # A touchdown faster than this is not a landing but a crash (the autopilot lands at 0.25 m/s): "crashed".
 CRASH_SPEED_M_S = 1.0
+# A vehicle this far beyond the geofence is not in formation flight: its autopilot lands it.
+FENCE_MARGIN_M = 1.0
 
 
 class World(Simulation):
@@ -401,6 +403,17 @@ class World(Simulation):
                 self.crashed[i] = True
                 self._event("crashed", int(i), f"hit the ground at {speed:.2f} m/s")
         self.crashed &= p.on_ground
+        # Out of the flight area by more than FENCE_MARGIN_M (true position): the autopilot lands it where it
+        # is, whatever its agent sends, and the run reports it.
+        lo, hi = np.array(self.cfg.geofence.low), np.array(self.cfg.geofence.high)
+        lo[2] = -np.inf  # the ground is the floor; z_min is the formation's, not a wall
+        out = ((p.position < lo - FENCE_MARGIN_M) | (p.position > hi + FENCE_MARGIN_M)).any(axis=1)
+        for i in np.flatnonzero(out & ~self.autopilot.fenced):
+            where = np.round(p.position[i], 2).tolist()
+            self._event(
+                "left the flight area", int(i), f"at {where}, beyond the geofence by > {FENCE_MARGIN_M} m: landed"
+            )
+        self.autopilot.fenced |= out
 
     def _answered(self, i: int, t: float) -> bool:
         return self.last_cmd_stamp[i] >= t - 1e-9
@@ -536,8 +549,9 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
         world.close()
     summary: dict[str, Any] = {"interrupted": interrupted, "missing_at_start": missing, "events": world.events}
     if res is not None:
-        flying = ~world.landed & ~world.crashed & ~world.flipped
+        flying = ~world.landed & ~world.crashed & ~world.flipped & ~world.autopilot.fenced
         summary["lost"] = np.flatnonzero(world.crashed | world.flipped).tolist()  # at the end of the run
+        summary["left_area"] = np.flatnonzero(world.autopilot.fenced).tolist()
         last = world.shapes[-1]
         summary.update(swarm_metrics(cfg, res.log, flying, last["shape"], last["altitude"], since=last["t"]))
         summary["shapes"] = world.shapes
