@@ -253,6 +253,7 @@ def test_the_world_refuses_motor_commands_from_the_future_and_beyond_any_rotor()
     world.cfg, world.log, world.n_rotors, world._t = cfg, LOG, 4, 3.0
     world.omega_max = np.full((cfg.n, 4), 1000.0)
     world.agent_nonce, world.last_cmd_stamp, world.last_cmd_wall = {}, np.full(3, -np.inf), np.full(3, -np.inf)
+    world.attitude_mode, world._sent_at, world.round_trips = False, {}, [[] for _ in range(cfg.n)]
     box = Inbox(world._accept_motor, window=ReplayWindow(max_regress=1.0))
     box.push(encode(Kind.MOTOR, 1, 1, 3.0, time.time(), 5, np.full(4, 500.0)))
     box.push(encode(Kind.MOTOR, 1, 2, 1e5, time.time(), 5, np.full(4, 500.0)))  # answers every instant
