@@ -11,8 +11,8 @@ UDP, best effort) and ``command_mode = "attitude"`` (the vehicles' autopilots cl
 500 Hz next to them). Needs root and ``ip netns`` (CI runs as root); skipped otherwise.
 
 **Not in `make test`** (marker ``netns``; run it with ``pytest -m netns tests/test_swarm_netns.py``): on
-2026-12-18 it passed in 3 of the 20 runs made while it was built (0 of the last 4, with the final code). When it fails, one agent's UDP session to the world (or to a
-neighbour) does not come up for a minute or at all through the 5 % loss, although its TCP session does
+2026-12-18 it passed in 4 of about 30 runs made while it was built, across code versions (0 of the
+last 4). When it fails, one agent's UDP session to the world (or to a neighbour) does not come up for a minute or at all through the 5 % loss, although its TCP session does
 (re-declaring the subscriptions, one opener per pair, shorter handshake timeouts did not cure it); with
 the relay's delay fixed and no loss it passes, and with every stream on TCP instead the formation is
 0.3–0.8 m off (each lost segment stalls the stream 0.2 s). See docs/reliability.md, "Across hosts".
