@@ -10,12 +10,21 @@ waits a resend's 0.2 s instead). The swarm flies with ``transport = "tcp+udp"`` 
 UDP, best effort) and ``command_mode = "attitude"`` (the vehicles' autopilots close the attitude loop at
 500 Hz next to them). Needs root and ``ip netns`` (CI runs as root); skipped otherwise.
 
-**Not in `make test`** (marker ``netns``; run it with ``pytest -m netns tests/test_swarm_netns.py``): on
-2026-12-18 it passed in 4 of about 30 runs made while it was built, across code versions (0 of the
-last 4). When it fails, one agent's UDP session to the world (or to a neighbour) does not come up for a minute or at all through the 5 % loss, although its TCP session does
-(re-declaring the subscriptions, one opener per pair, shorter handshake timeouts did not cure it); with
-the relay's delay fixed and no loss it passes, and with every stream on TCP instead the formation is
-0.3–0.8 m off (each lost segment stalls the stream 0.2 s). See docs/reliability.md, "Across hosts".
+Two tests share one flight (module fixture ``flight``):
+
+* ``test_four_agents_fly_across_hosts_through_delay_loss_and_a_partition`` (in ``make test``, serial): no
+  vehicle lost or tilted past 35°, every agent's streams up, the partitioned agent held by its autopilot
+  and rejoining by itself, the others unaffected by the cut link (no hold, no descent, their round trips
+  bounded), shape error < 5 cm before the cut and at the end, separation kept;
+* ``test_across_hosts_the_formation_is_balanced_within_3_percent`` (marker ``netns``, **not in make
+  test**): the issue's balance bound, < 3 % before the cut and at the end. On 2026-12-18 it held in 2 of 5
+  runs: the balance wandered between 1.2 and 5.7 % in 2.5 s windows (1.2–2.5 % with the delay fixed at
+  30 ms), with 1–2 cm of tangential hover jitter under the scenario's wind and the 65 ms control loop
+  (docs/reliability.md, "Across hosts").
+
+Until 2026-12-18 the control streams had a ``udp/``-only Zenoh session of their own, and one agent's
+streams stayed deaf in most runs (a lost or reordered declaration is never resent on ``udp/``); now each
+pair of processes has a ``tcp/`` and a ``udp/`` link in one session (docs/swarm.md, "Across hosts").
 """
 
 from __future__ import annotations
@@ -44,7 +53,7 @@ LOSS = float(os.environ.get("RS_LOSS", "0.05"))  # RS_DELAY=0.03,0.03 RS_LOSS=0:
 PARTITION_S = 3.0
 
 pytestmark = [
-    pytest.mark.netns,  # not in `make test`: see the module docstring
+    pytest.mark.serial,
     pytest.mark.skipif(
         os.geteuid() != 0 or shutil.which("ip") is None, reason="needs root and iproute2 (network namespaces)"
     ),
@@ -91,7 +100,7 @@ class Namespaces:
         return ["ip", "netns", "exec", ns]
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def network():
     net = Namespaces(N + 1)
     try:
@@ -107,7 +116,10 @@ def _index(name: str) -> int:
     return 1 if name == "world" else int(name.split("-")[1]) + 2
 
 
-def test_four_agents_across_hosts_fly_through_delay_loss_and_a_partition(network, tmp_path):
+@pytest.fixture(scope="module")
+def flight(network, tmp_path_factory):
+    """Fly the world and 4 agents across the namespaces, through the relay, cutting agent 3 off for 3 s."""
+    tmp_path = tmp_path_factory.mktemp("netns")
     names = ["world", *(f"agent-{i}" for i in range(N))]
     who = {"world": "world", **{f"agent-{i}": str(i) for i in range(N)}}
     routes = [
@@ -160,41 +172,99 @@ def test_four_agents_across_hosts_fly_through_delay_loss_and_a_partition(network
         sw.start()
         _wait_started(sw, timeout=90)
         time.sleep(25.0)  # formed through the impaired links
+        cut = [time.time()]
         control.write_text(json.dumps({"partition": ["agent-3"]}))
         time.sleep(PARTITION_S)
         control.write_text("{}")
+        cut.append(time.time())
         res, world = _finish(sw, 90)
     finally:
         if sw is not None:
             sw.stop(grace=3.0)
         relay.terminate()
         relay.wait(10)
-    counts = json.loads((tmp_path / "relay.json").read_text())
+    log = _record(sw)
+    events = world["events"]
+    mine = [e for e in events if e["vehicle"] == 3]
+    # The cut-off agent's vehicle is held by its autopilot; its first event, "descending", comes
+    # command_timeout after the cut in the world's time (which a loaded machine lets slip behind the wall).
+    t_cut = mine[0]["t"] - cfg.command_timeout if mine else float("nan")
+    t_end = log["t"][-1]
+    flying = np.ones(N, bool)
+    out = {
+        "cfg": cfg,
+        "res": res,
+        "world": world,
+        "log": log,
+        "events": events,
+        "mine": mine,
+        "cut_wall": cut,
+        "relay": json.loads((tmp_path / "relay.json").read_text()),
+        "logs": {i: (sw.run / "logs" / f"agent-{i}.log").read_text() for i in range(N)},
+        "before": swarm_metrics(cfg, log, flying, since=t_cut - 5.0, until=t_cut - 0.2),
+        "after": swarm_metrics(cfg, log, flying, since=t_end - 6.0),
+    }
+    print(
+        "across hosts:",
+        {
+            k: {m: out[k][m] for m in ("shape_error_m", "balance_error", "min_separation_m")}
+            for k in ("before", "after")
+        },
+        "round trips (ms):",
+        world.get("round_trip_ms"),
+    )
+    return out
+
+
+def _holds_during(text: str, start: float, end: float) -> list[str]:
+    """The agent log's "holding" lines stamped (the log's local time of day) within [start, end]."""
+    day = time.strftime("%Y-%m-%d", time.localtime(start))
+    out = []
+    for line in text.splitlines():
+        if "holding" in line:
+            stamp = time.mktime(time.strptime(f"{day} {line[:8]}", "%Y-%m-%d %H:%M:%S")) + float(line[8:12])
+            if start <= stamp <= end:
+                out.append(line)
+    return out
+
+
+def test_four_agents_fly_across_hosts_through_delay_loss_and_a_partition(flight):
+    f = flight
+    cfg, world, events, mine, log = f["cfg"], f["world"], f["events"], f["mine"], f["log"]
+    counts = f["relay"]
     lost = sum(v for k, v in counts.items() if k.endswith(":lost"))
     sent = sum(v for k, v in counts.items() if k.endswith(":sent"))  # totals (":sent:<ip>" are per client)
     assert sent > 10_000 and 0.03 < lost / (lost + sent) < 0.07, counts  # the links really were lossy
     assert sum(v for k, v in counts.items() if k.endswith(":partitioned")) > 100, counts
+    # Every agent's streams ran on UDP: each agent's host sent datagrams through the relay.
+    for i in range(N):
+        ip = f"10.77.{_index(f'agent-{i}')}.2"
+        assert sum(v for k, v in counts.items() if k.endswith(f":sent:{ip}")) > 1000, (i, counts)
 
-    log = _record(sw)
-    events = world["events"]
-    agent3 = (sw.run / "logs" / "agent-3.log").read_text()
-    why = {"events": events, "agent-3": agent3[-3000:]}
+    why = {"events": events, "agent-3": f["logs"][3][-3000:]}
     assert not [e for e in events if e["event"] in ("flipped", "crashed", "left the flight area")], why
     assert world["flying"] == list(range(N)), why
     assert log["tilt"].max() < 35.0
-    flying = np.ones(N, bool)
-    # The cut-off agent's vehicle was held by its autopilot (its first event, "descending", comes
-    # command_timeout after the cut, in the world's time, which a loaded machine lets slip behind the
-    # wall clock) and the agent rejoined by itself, with no restart.
-    mine = [e for e in events if e["vehicle"] == 3]
+    # The cut-off agent's vehicle was held by its autopilot, and the agent rejoined by itself, no restart.
     assert mine and mine[0]["event"] == "descending" and mine[-1]["event"] in ("resumed", "took off"), why
-    assert "rejoined" in agent3 or mine[-1]["event"] == "resumed", why
-    t_cut = mine[0]["t"] - cfg.command_timeout
-    # Before the partition, through delay and loss only: the formation holds.
-    t_end = log["t"][-1]
-    before = swarm_metrics(cfg, log, flying, since=t_cut - 5.0, until=t_cut - 0.2)
-    assert before["shape_error_m"] < 0.05 and before["balance_error"] < 0.03, (before, why)
-    assert res["agent-3"]["reason"] == "the world ended the run", res["agent-3"]
-    after = swarm_metrics(cfg, log, flying, since=t_end - 6.0)
-    assert after["shape_error_m"] < 0.05 and after["balance_error"] < 0.03, (after, why)
-    assert after["min_separation_m"] >= cfg.min_separation - 0.05, after
+    assert "rejoined" in f["logs"][3] or mine[-1]["event"] == "resumed", why
+    assert f["res"]["agent-3"]["reason"] == "the world ended the run", f["res"]["agent-3"]
+    # A cut link to one agent stalls no other: while agent 3 was cut off, no other agent held for want of
+    # data, no other vehicle was held or landed, and their commands kept coming back within 0.2 s (p99).
+    start, end = f["cut_wall"]
+    for i in range(N - 1):
+        held = _holds_during(f["logs"][i], start, end + 0.5)
+        assert not held, (i, held)
+        assert world["round_trip_ms"][i]["p99"] < 200.0, world["round_trip_ms"]
+    assert not [e for e in events if e["vehicle"] != 3], events
+    # Through delay, jitter and loss the shape holds, before the cut and after the rejoin.
+    for when in ("before", "after"):
+        m = f[when]
+        assert m["shape_error_m"] < 0.05, (when, m, why)
+        assert m["min_separation_m"] >= cfg.min_separation - 0.05, (when, m)
+
+
+@pytest.mark.netns  # not in `make test`: see the module docstring
+def test_across_hosts_the_formation_is_balanced_within_3_percent(flight):
+    for when in ("before", "after"):
+        assert flight[when]["balance_error"] < 0.03, (when, flight[when])

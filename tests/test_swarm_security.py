@@ -384,8 +384,7 @@ def test_a_secure_swarm_does_not_start_without_every_process_key(tmp_path):
 def _used_keys(path: Path) -> dict[str, set[str]]:
     """The key expressions a module publishes on and subscribes to: ``key(swarm, ...)`` calls passed to
     ``declare_publisher``, ``stream_publisher``, ``put`` or ``Status`` (put) and to ``declare_subscriber``
-    or ``Subscription`` (read), with every
-    part that is not a literal taken as agent 0 (``i``, ``agent_id``, ``f"agent-{agent_id}"``)."""
+    (read), with every part that is not a literal taken as agent 0 (``i``, ``agent_id``, ``f"agent-{agent_id}"``)."""
     import ast
 
     def part(node) -> str:
@@ -406,7 +405,6 @@ def _used_keys(path: Path) -> dict[str, set[str]]:
             "put": "put",
             "Status": "put",
             "declare_subscriber": "read",
-            "Subscription": "read",
         }.get(name)
         for arg in node.args[:2] if kind else ():
             if isinstance(arg, ast.Call) and getattr(arg.func, "id", "") == "key":

@@ -61,9 +61,7 @@ from rotorswarm.swarm.operator import MAX_COMMAND_BYTES, parse_command
 from rotorswarm.swarm.process import Status, quiet_gc
 from rotorswarm.swarm.security import session_security
 from rotorswarm.swarm.transport import (
-    REDECLARE_S,
     Inbox,
-    Subscription,
     count,
     guarded,
     key,
@@ -114,19 +112,14 @@ class Agent:
             "missed_at": [],
         }
         # -- network --
-        ends = [cfg.endpoint(who) for who in ["world", *self.links]]
+        # With transport = "tcp+udp" every link has a udp/ twin for the control streams (one Zenoh session,
+        # two links per peer), and one side opens each pair's links: the higher id (the agents open theirs to
+        # the world), so that no pair ends with two tcp/ links and no udp/ one.
+        opens = ["world", *(j for j in self.links if cfg.transport == "tcp" or j < agent_id)]
         tls = session_security(cfg, agent_id)  # a missing key is reported as `keys`, not as a taken port
         try:
-            self.session = session or open_session(cfg.listen_endpoint(agent_id), ends, tls)
-            udp = cfg.stream_endpoint(agent_id, listen=True)  # the control streams' session, or the one session
-            self.streams = (
-                self.session
-                if udp is None
-                # One side opens each UDP session (to the world, and to the lower ids; the higher ids open
-                # theirs to us): two opened at once through a lossy link left half-open sessions here.
-                else open_session(
-                    udp, [cfg.stream_endpoint(w) for w in ["world", *(j for j in self.links if j < agent_id)]]
-                )
+            self.session = session or open_session(
+                cfg.listen_endpoints(agent_id), [e for who in opens for e in cfg.endpoints_of(who)], tls
             )
         except Exception as e:
             raise ConfigError(
@@ -134,8 +127,8 @@ class Agent:
                 f"agent {agent_id} cannot listen on {cfg.endpoint(agent_id)} ({e}); is agent {agent_id} already running?",
             ) from None
         name = cfg.name
-        self.state_pub = stream_publisher(self.streams, key(name, "state", agent_id))
-        self.motor_pub = stream_publisher(self.streams, key(name, "motor", agent_id))
+        self.state_pub = stream_publisher(self.session, key(name, "state", agent_id))
+        self.motor_pub = stream_publisher(self.session, key(name, "motor", agent_id))
         self.status = Status(self.session, key(name, "status", f"agent-{agent_id}"), f"agent/{agent_id}", log)
         self.sensor = Inbox(
             self._accept_sensor,
@@ -150,24 +143,23 @@ class Agent:
             on_reject=lambda w: log.warning("neighbour message rejected: %s", w),
             window=ReplayWindow(max_regress=RESTART_REGRESS_S),
         )
-        self._streams = [Subscription(self.streams, key(name, "sensor", agent_id), self.sensor)]
-        self._subs = list(self._streams)
-        self._refreshed = self._up = time.monotonic()
+        self._subs = [self.session.declare_subscriber(key(name, "sensor", agent_id), self.sensor)]
         import zenoh
 
         self._peer_subs: dict[int, Any] = {}
         self._listen_to(set(self.links))  # until the first neighbours are heard from
         # Our own key too, from other processes only: a second process with this id is noticed.
         self._subs.append(
-            Subscription(self.streams, key(name, "state", agent_id), self.peers, allowed_origin=zenoh.Locality.REMOTE)
-        )
-        self._streams.append(self._subs[-1])
-        self._subs.append(
-            Subscription(self.session, key(name, "control"), guarded(self._on_control, self.control_rejected, log))
+            self.session.declare_subscriber(
+                key(name, "state", agent_id), self.peers, allowed_origin=zenoh.Locality.REMOTE
+            )
         )
         self._subs.append(
-            Subscription(
-                self.session, key(name, "operator", "command"), guarded(self._on_command, self.control_rejected, log)
+            self.session.declare_subscriber(key(name, "control"), guarded(self._on_control, self.control_rejected, log))
+        )
+        self._subs.append(
+            self.session.declare_subscriber(
+                key(name, "operator", "command"), guarded(self._on_command, self.control_rejected, log)
             )
         )
 
@@ -259,25 +251,9 @@ class Agent:
     # -- subscriptions -------------------------------------------------------------------------------------
     def _listen_to(self, want: set[int]) -> None:
         for j in want - set(self._peer_subs):
-            self._peer_subs[j] = Subscription(self.streams, key(self.cfg.name, "state", j), self.peers)
+            self._peer_subs[j] = self.session.declare_subscriber(key(self.cfg.name, "state", j), self.peers)
         for j in set(self._peer_subs) - want:
             self._peer_subs.pop(j).undeclare()
-
-    def _refresh_subscriptions(self, now: float) -> None:
-        """With UDP links, declare the subscriptions again (at most every REDECLARE_S) in the first 10 s and
-        while the own samples or a linked neighbour stay unheard (:class:`~.transport.Subscription`)."""
-        if self.cfg.transport != "tcp+udp" or now - self._refreshed < REDECLARE_S:
-            return
-        wall = time.time()
-        heard = self.sensor.latest.get(self.i)
-        deaf = heard is None or wall - heard[1] > 1.0
-        for j in self._peer_subs:
-            got = self.peers.latest.get(j)
-            deaf = deaf or got is None or wall - got[1] > 1.0
-        if deaf or now - self._up < 10.0:
-            for sub in [*self._streams, *self._peer_subs.values()]:
-                sub.refresh()
-            self._refreshed = now
 
     def _neighbour_states(self) -> dict[int, Message]:
         return {j: got[0] for j in self.links if (got := self.peers.get(j)) is not None}
@@ -386,7 +362,6 @@ class Agent:
                 if self.stop.is_set():
                     break
                 now = time.monotonic()
-                self._refresh_subscriptions(now)
                 if self.duplicate and self.failsafe.mode == Mode.STARTING:
                     self.reason = f"another process already flies as agent {self.i}"
                     self.log.error("%s: refusing to fly", self.reason)
@@ -484,8 +459,6 @@ class Agent:
 
     def close(self) -> None:
         try:
-            if self.streams is not self.session:
-                self.streams.close()
             self.session.close()
         except Exception:
             pass

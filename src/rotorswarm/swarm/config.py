@@ -65,10 +65,11 @@ class SwarmConfig:
     # Where a process binds, when that differs from where the others reach it (NAT, a relay, 0.0.0.0):
     # {"world": "tcp/0.0.0.0:7500", ...}; by default it listens on its endpoint.
     listen: dict = field(default_factory=dict)
-    # "tcp": everything on the reliable links (tcp/, or tls/ with security). "tcp+udp": a second Zenoh
-    # session per process on udp/ links (same hosts and ports) for the control streams (sensor, state,
-    # motor: best effort, latest value), so that a lost packet is skipped instead of stalling the stream as
-    # TCP's resend does; commands, control and status stay on the TCP session.
+    # "tcp": everything on the reliable links (tcp/, or tls/ with security). "tcp+udp": each pair of
+    # processes also has a udp/ link (same hosts and ports) in the same Zenoh session, which carries the
+    # control streams (sensor, state, motor: best effort, latest value), so that a lost packet is skipped
+    # instead of stalling the stream as TCP's resend does; declarations, commands, control and status stay
+    # on the tcp/ link, where nothing is lost.
     transport: str = "tcp"
     reach: int = 2  # cycle graph: agent i links to i ± 1 … i ± reach (what healing a gap needs)
     lockstep: bool = False
@@ -222,13 +223,17 @@ class SwarmConfig:
         """The endpoint ``who`` binds: its ``listen`` entry, or its :meth:`endpoint`."""
         return self.listen.get(str(who), self.endpoint(who))
 
-    def stream_endpoint(self, who: str | int, listen: bool = False) -> str | None:
-        """With ``transport = "tcp+udp"``: the ``udp/`` twin (same host and port) of ``who``'s endpoint (of
-        the one it binds, with ``listen``) for the control streams' session; None otherwise."""
-        if self.transport != "tcp+udp":
-            return None
-        end = self.listen_endpoint(who) if listen else self.endpoint(who)
-        return "udp/" + end.split("/", 1)[1]
+    def endpoints_of(self, who: str | int) -> list[str]:
+        """Where the others reach ``who``: its :meth:`endpoint`, and with ``transport = "tcp+udp"`` its
+        ``udp/`` twin (same host and port) as well."""
+        return self._with_udp(self.endpoint(who))
+
+    def listen_endpoints(self, who: str | int) -> list[str]:
+        """What ``who`` binds: :meth:`listen_endpoint`, and with ``transport = "tcp+udp"`` its ``udp/`` twin."""
+        return self._with_udp(self.listen_endpoint(who))
+
+    def _with_udp(self, end: str) -> list[str]:
+        return [end] if self.transport != "tcp+udp" else [end, "udp/" + end.split("/", 1)[1]]
 
     def links(self, i: int) -> list[int]:
         """The agents agent ``i`` talks to: every other agent for 3D shapes, and for closed curves in a swarm

@@ -48,9 +48,12 @@ def key(swarm: str, *parts: object) -> str:
 def open_session(listen: str | Iterable[str] | None, connect: Iterable[str], tls: TlsIdentity | None = None):
     """A Zenoh peer on explicit endpoints: no multicast scouting, no gossip.
 
-    ``listen`` is one endpoint or several. A session on ``udp/`` endpoints (the swarm's ``transport =
-    "tcp+udp"``: the control streams' session, beside the TCP one) delivers nothing it loses, declarations
-    included (see :class:`Subscription`).
+    ``listen`` is one endpoint or several. With ``udp/`` endpoints beside the ``tcp/`` ones (the swarm's
+    ``transport = "tcp+udp"``) a peer's transport has two links: Zenoh sends the best-effort messages (the
+    control streams, :func:`stream_publisher`) on the ``udp/`` link and everything reliable — declarations
+    included — on the ``tcp/`` one. (On ``udp/`` links alone, a lost or reordered declaration is never sent
+    again: seen here through 5 % loss, one run in three had a peer's subscription, or the key expression it
+    refers to, never reach the publisher, which then never sent it anything.)
 
     With ``tls`` (:func:`rotorswarm.swarm.security.session_security`), its links are Zenoh's mutual-TLS
     links (the endpoints must be ``tls/...``) and Zenoh's access control decides, by the peers' certificate
@@ -65,6 +68,7 @@ def open_session(listen: str | Iterable[str] | None, connect: Iterable[str], tls
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     if any(e.startswith("udp/") for e in [*listen, *connect]):
+        conf.insert_json5("transport/unicast/max_links", "2")  # a tcp/ and a udp/ link per peer
         # A lost handshake datagram is tried again soon (the default waits 1, 2, then 4 s).
         conf.insert_json5(
             "connect/retry", '{"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}'
@@ -80,40 +84,6 @@ def open_session(listen: str | Iterable[str] | None, connect: Iterable[str], tls
     for item, value in tls.zenoh_items() if tls is not None else ():
         conf.insert_json5(item, value)
     return zenoh.open(conf)
-
-
-REDECLARE_S = 2.0  # s between two re-declarations of a process's subscriptions while a peer is unheard
-
-
-class Subscription:
-    """A Zenoh subscriber that can be declared again (:meth:`refresh`).
-
-    On ``udp/`` links Zenoh's declarations are datagrams too: one lost and the peer never learns of the
-    subscription, so it never sends (seen here: 1 start in 3 through 5 % loss left an agent deaf to the
-    world for the whole run). So the processes declare their stream subscriptions again while a peer
-    they expect stays silent, under an equivalent key expression (Zenoh would not send a second
-    declaration of the same one): the new subscriber is declared before the old one is undeclared, so
-    nothing is missed (a message delivered to both in that instant is refused by the :class:`Inbox`'s
-    replay window as "replayed/old").
-    """
-
-    def __init__(self, session, key_expr: str, handler, **kw: Any) -> None:
-        self._session, self._key, self._handler, self._kw = session, key_expr, handler, kw
-        self._sub = session.declare_subscriber(key_expr, handler, **kw)
-        self.refreshes = 0
-
-    def refresh(self) -> None:
-        # Zenoh sends a declaration once per key expression: declaring the same one again puts nothing on
-        # the wire. The expression alternates with its ``/**`` form, which matches the same keys (``**``
-        # matches zero chunks too), so each refresh is a new declaration.
-        self.refreshes += 1
-        key = self._key if self.refreshes % 2 == 0 else f"{self._key}/**"
-        new = self._session.declare_subscriber(key, self._handler, **self._kw)
-        old, self._sub = self._sub, new
-        old.undeclare()
-
-    def undeclare(self) -> None:
-        self._sub.undeclare()
 
 
 def stream_publisher(session, key_expr: str):

@@ -65,9 +65,7 @@ from rotorswarm.swarm.operator import MAX_COMMAND_BYTES, parse_command
 from rotorswarm.swarm.process import Status
 from rotorswarm.swarm.security import session_security
 from rotorswarm.swarm.transport import (
-    REDECLARE_S,
     Inbox,
-    Subscription,
     guarded,
     key,
     open_session,
@@ -149,10 +147,8 @@ class World(Simulation):
         self.last_cmd_wall = np.full(n, -np.inf)
         self.agent_nonce: dict[int, int] = {}
         self.events: list[dict[str, Any]] = []
-        self.session = session or open_session(cfg.listen_endpoint("world"), [], session_security(cfg, "world"))
-        # The control streams (sensor out, motor and state in): the UDP session, or the one session.
-        udp = cfg.stream_endpoint("world", listen=True)
-        self.streams = self.session if udp is None else open_session(udp, [])
+        # With transport = "tcp+udp" the session has a udp/ link beside each tcp/ one, for the control streams.
+        self.session = session or open_session(cfg.listen_endpoints("world"), [], session_security(cfg, "world"))
         # A second process under an agent's id is taken once the first has been silent (RESTART_AFTER_S).
         self.motors = Inbox(
             self._accept_motor,
@@ -165,10 +161,8 @@ class World(Simulation):
             window=ReplayWindow(),
         )
         self.handler_errors: dict[str, int] = {}  # unexpected exceptions in the command handler, counted
-        self._streams = [Subscription(self.streams, key(cfg.name, "motor", "*"), self.motors)]
-        self.states_sub: Subscription | None = Subscription(self.streams, key(cfg.name, "state", "*"), self.states)
-        self._subs = list(self._streams)
-        self._refreshed = time.monotonic()
+        self._subs = [self.session.declare_subscriber(key(cfg.name, "motor", "*"), self.motors)]
+        self.states_sub: Any = self.session.declare_subscriber(key(cfg.name, "state", "*"), self.states)
         self.shapes: list[dict[str, Any]] = [{"t": 0.0, "shape": cfg.shape, "altitude": cfg.altitude}]
         self._schedule = deque(cfg.schedule)  # the mission's shape changes (checked by the configuration)
         self.commands = CommandGate()
@@ -176,12 +170,12 @@ class World(Simulation):
         self._sent_at: dict[float, float] = {}  # sample stamp → when it was published (monotonic, s)
         self.round_trips: list[list[float]] = [[] for _ in range(n)]  # s: sample out → its command back
         self._t = 0.0
-        self.sensor_pubs = [stream_publisher(self.streams, key(cfg.name, "sensor", i)) for i in range(n)]
+        self.sensor_pubs = [stream_publisher(self.session, key(cfg.name, "sensor", i)) for i in range(n)]
         self.control_pub = self.session.declare_publisher(key(cfg.name, "control"))
         self.status = Status(self.session, key(cfg.name, "status", "world"), "world", log)
         self._subs.append(
-            Subscription(
-                self.session, key(cfg.name, "operator", "command"), guarded(self._on_command, self.handler_errors, log)
+            self.session.declare_subscriber(
+                key(cfg.name, "operator", "command"), guarded(self._on_command, self.handler_errors, log)
             )
         )
         # Ground stations: ROTORSWARM_MAVLINK=host:port[,host:port] shows every vehicle as a MAVLink system
@@ -276,25 +270,12 @@ class World(Simulation):
         p.step(self.rotor_cmd, 1)
         p.state[:] = saved
 
-    def refresh_subscriptions(self, force: bool = False) -> None:
-        """With UDP links, declare the subscriptions again (at most every REDECLARE_S) while an agent is
-        unheard: its session's first declarations may have been lost (:class:`~.transport.Subscription`)."""
-        now = time.monotonic()
-        if self.cfg.transport != "tcp+udp" or now - self._refreshed < REDECLARE_S:
-            return
-        if force or (now - self.last_cmd_wall > 1.0).any():  # landed ones too: a lost declaration grounds them
-            for sub in [*self._streams, *([self.states_sub] if self.states_sub is not None else [])]:
-                sub.refresh()
-            self._refreshed = now
-
     def wait_for_agents(self, timeout: float = 60.0) -> list[int]:
         """Block until every agent has said it is there (its first STATE), or ``timeout``; returns the missing."""
         end = time.monotonic() + timeout
         ok = False
         while not ok and time.monotonic() < end:
             ok = self.states.wait(lambda: len(self.states.latest) >= self.cfg.n, min(1.0, end - time.monotonic()))
-            if not ok:
-                self.refresh_subscriptions(force=True)
         missing = [i for i in range(self.cfg.n) if i not in self.states.latest]
         if not ok:
             self.log.warning("starting without agents %s", missing)
@@ -319,7 +300,6 @@ class World(Simulation):
         vehicle holds, a silent one's lands)."""
         cfg = self.cfg
         self._watch()
-        self.refresh_subscriptions()
         self._publish(t, est)
         live = np.flatnonzero(~self.landed).tolist()
         if cfg.lockstep:
@@ -440,8 +420,6 @@ class World(Simulation):
         try:
             self._control_msg(CONTROL_STOP)
             time.sleep(0.05)
-            if self.streams is not self.session:
-                self.streams.close()
             self.session.close()
         except Exception:
             pass
