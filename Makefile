@@ -46,7 +46,7 @@ sitl: $(STAMP)
 test: $(STAMP) browser lint sitl
 	$(BIN)/python -m rotorswarm.kernels  # one process compiles numba's caches before two workers load them
 	$(BIN)/python -m pytest -q -n 2 -m "not serial and not hog and not netns" --durations=15; a=$$?; \
-	$(BIN)/python -m pytest -q -m "serial and not hog and not netns" --durations=15; b=$$?; \
+	$(BIN)/python -m pytest -q -m "serial and not netns" --durations=15; b=$$?; \
 	test $$a -eq 0 -a $$b -eq 0
 
 bench: $(STAMP) browser

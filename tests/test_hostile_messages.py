@@ -102,7 +102,7 @@ def _payload(data: bytes):
         (_state()[:25], "truncated"),
         (_state()[:-12] + _state()[-4:], "bad length"),
         (_forge(Kind.STATE, [np.nan, 0, 0, 0, 0, 0, 1]), "non-finite"),
-        (_forge(Kind.SENSOR, [np.inf] + [0.0] * 20), "non-finite"),
+        (_forge(Kind.SENSOR, [np.inf] + [0.0] * 21), "non-finite"),
         (_forge(Kind.STATE, [1e300, 0, 0, 0, 0, 0, 1]), "out of range"),
         (_forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 7]), "unknown mode"),
         (_forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 1.5]), "unknown mode"),

@@ -251,3 +251,14 @@ def test_a_large_swarm_keeps_the_ring_of_ids():
     )
     node = OnboardNode(cfg, 1)
     assert not node.repairs and sorted(node.links) == [0, 2, 3, 39]
+
+
+def test_the_node_measures_its_loop_delay_on_the_world_s_clock(cfg):
+    """A SENSOR says which command its vehicle flies (the stamp of the sample it answered): the node's
+    loop delay is the sample's stamp minus that one; none is counted while the autopilot flies (−1)."""
+    node = OnboardNode(cfg, 0)
+    period = 0.02
+    for k, flown in enumerate([-1.0, -1.0, 0.0, 0.0, 0.04, 0.06]):
+        body = sensor_body(cfg.start[0], np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), flown)
+        node.step(k * period, body, {})
+    assert node.loop_delays == pytest.approx([0.04, 0.06, 0.04, 0.04])

@@ -10,7 +10,16 @@ import pytest
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.specs import shape_from_spec
 from rotorswarm.swarm.config import SwarmConfig
-from rotorswarm.swarm.messages import SCHEMA_VERSION, Kind, MessageError, decode, encode, sensor_body, split_sensor
+from rotorswarm.swarm.messages import (
+    SCHEMA_VERSION,
+    Kind,
+    MessageError,
+    decode,
+    encode,
+    sensor_body,
+    sensor_flown,
+    split_sensor,
+)
 from rotorswarm.swarm.operator import parse_command, shape_command
 from rotorswarm.swarm.ring import ring_neighbours
 from rotorswarm.swarm.transport import Inbox
@@ -22,13 +31,16 @@ def _state(sender=1, seq=1, stamp=0.5, nonce=7, body=(1.0, 2.0, 3.0, 0.0, 0.0, 0
 
 def test_messages_round_trip():
     R = np.eye(3)[[1, 2, 0]]
-    body = sensor_body([1, 2, 3], [4, 5, 6], R, [7, 8, 9], [0.1, 0.2, 0.3])
+    body = sensor_body([1, 2, 3], [4, 5, 6], R, [7, 8, 9], [0.1, 0.2, 0.3], flown=1.23)
     msg = decode(encode(Kind.SENSOR, 3, 42, 1.25, 1e9, 0xDEADBEEF, body))
+    assert (
+        sensor_flown(msg.body) == 1.23 and sensor_flown(sensor_body(*[np.zeros(3)] * 2, R, *[np.zeros(3)] * 2)) is None
+    )
     assert (msg.kind, msg.sender, msg.seq, msg.stamp, msg.nonce) == (Kind.SENSOR, 3, 42, 1.25, 0xDEADBEEF)
     p, v, R2, w, a = split_sensor(msg.body)
     assert np.array_equal(v, [4, 5, 6]) and np.array_equal(w, [7, 8, 9])
     assert np.array_equal(R2, R) and np.array_equal(p, [1, 2, 3]) and np.array_equal(a, [0.1, 0.2, 0.3])
-    assert len(encode(Kind.SENSOR, 3, 42, 1.25, 1e9, 1, body)) == 30 + 21 * 8 + 4  # compact: no JSON
+    assert len(encode(Kind.SENSOR, 3, 42, 1.25, 1e9, 1, body)) == 30 + 22 * 8 + 4  # compact: no JSON
 
 
 @pytest.mark.parametrize(
@@ -191,7 +203,7 @@ def test_a_moving_shape_is_fenced_over_its_whole_motion():
 def test_header_layout_is_what_the_docs_say():
     data = _state(sender=5, seq=9, stamp=2.5, nonce=11, sent=3.0)
     magic, version, kind, sender, seq, stamp, sent, nonce = struct.unpack_from("<2sBBHIddI", data)
-    assert (magic, version, kind, sender, seq, stamp, sent, nonce) == (b"RS", 1, 2, 5, 9, 2.5, 3.0, 11)
+    assert (magic, version, kind, sender, seq, stamp, sent, nonce) == (b"RS", 2, 2, 5, 9, 2.5, 3.0, 11)
 
 
 def test_a_run_reports_what_went_wrong():

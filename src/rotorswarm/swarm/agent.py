@@ -450,6 +450,8 @@ class Agent:
             "dropped_by_injection": self.peers.dropped,
             "neighbour_age_ms": _percentiles(ages),
             "step_ms": _percentiles(steps),
+            # Attitude mode: each sample's stamp minus that of the setpoint its vehicle flew (the world's clock).
+            "loop_delay_ms": _percentiles(1000.0 * np.asarray(self.node.loop_delays)),
             "rejected": self._rejected(),
             "rejected_by_reason": self._rejected_by_reason(),
             "mpc_failures": self.node.stack.failures,

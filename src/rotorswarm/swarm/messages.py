@@ -14,7 +14,9 @@ process with the same id, or a restarted one, can be told apart. Layouts (float6
 kind       key (see transport)  body
 =========  ==================  ========================================================================
 SENSOR     world → agent i      position 3, velocity 3, attitude R 9 (row-major), angular velocity 3
-                                (body), acceleration 3 (world, gravity removed)           = 21
+                                (body), acceleration 3 (world, gravity removed), flown 1
+                                (the stamp of the sample the command the vehicle flies
+                                answered; −1: the autopilot's own, or none)              = 22
 STATE      agent i → neighbours  position 3, velocity 3, mode 1                            = 7
 MOTOR      agent i → world      rotor speed commands (rad/s) × M                          = M
 SETPOINT   agent i → world      thrust 1 (N), attitude quaternion 4 (w, x, y, z; body to
@@ -50,7 +52,7 @@ from enum import IntEnum
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2 (2026-12-18): SENSOR carries the stamp of the command flown
 MAGIC = b"RS"
 _HEADER = struct.Struct("<2sBBHIddI")
 _CRC = struct.Struct("<I")
@@ -75,9 +77,9 @@ class Mode(IntEnum):
 
 
 # Fixed body lengths (None: variable, e.g. MOTOR has one value per rotor).
-_BODY = {Kind.SENSOR: 21, Kind.STATE: 7, Kind.MOTOR: None, Kind.CONTROL: 1, Kind.SETPOINT: 8}
+_BODY = {Kind.SENSOR: 22, Kind.STATE: 7, Kind.MOTOR: None, Kind.CONTROL: 1, Kind.SETPOINT: 8}
 MAX_ROTORS = 12
-MAX_MESSAGE_BYTES = _HEADER.size + 8 * max(21, MAX_ROTORS) + _CRC.size  # the largest message (a SENSOR)
+MAX_MESSAGE_BYTES = _HEADER.size + 8 * max(22, MAX_ROTORS) + _CRC.size  # the largest message (a SENSOR)
 MAX_ABS = 1e6  # no number on the control path is this large (m, m/s, rad/s, s of world time)
 STATE_MODE = 6  # index of the mode in a STATE body
 CONTROL_START, CONTROL_STOP = 1, 2
@@ -251,7 +253,11 @@ class ReplayWindow:
         return None if got is None else got[1]
 
 
-def sensor_body(position, velocity, attitude, angular_velocity, acceleration) -> np.ndarray:
+def sensor_body(position, velocity, attitude, angular_velocity, acceleration, flown: float = -1.0) -> np.ndarray:
+    """A SENSOR body. ``flown``: the stamp (simulation time) of the sample that the agent's command the
+    vehicle flies at this instant answered; −1 when the vehicle's autopilot flies it (a hold, a descent) or
+    no command came yet. It tells the agent its control loop's delay on the world's clock, and which of the
+    commands it sent are still on their way (:mod:`rotorswarm.control.delay`)."""
     return np.concatenate(
         [
             np.ravel(position),
@@ -259,6 +265,7 @@ def sensor_body(position, velocity, attitude, angular_velocity, acceleration) ->
             np.ravel(attitude),
             np.ravel(angular_velocity),
             np.ravel(acceleration),
+            [float(flown)],
         ]
     )
 
@@ -287,3 +294,9 @@ def split_setpoint(body: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
 def split_sensor(body: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(position, velocity, R, ω, acceleration) from a SENSOR body."""
     return body[0:3], body[3:6], body[6:15].reshape(3, 3), body[15:18], body[18:21]
+
+
+def sensor_flown(body: np.ndarray) -> float | None:
+    """The stamp of the sample answered by the command a SENSOR body's vehicle flies; None: not the agent's."""
+    s = float(body[21])
+    return s if s >= 0.0 else None

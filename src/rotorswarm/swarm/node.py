@@ -33,7 +33,7 @@ from rotorswarm.formation.metrics import holds_altitude, shape_at, uses_cycle
 from rotorswarm.formation.shapes import Shape
 from rotorswarm.formation.stack import FormationController, formation_limits
 from rotorswarm.swarm.config import SwarmConfig
-from rotorswarm.swarm.messages import Message, Mode, setpoint_body, split_sensor
+from rotorswarm.swarm.messages import Message, Mode, sensor_flown, setpoint_body, split_sensor
 from rotorswarm.swarm.operator import DEFAULT_OPERATOR, OperatorCommand
 from rotorswarm.swarm.ring import FULL_LINKS_MAX, RingRecord, arc_neighbours, live_states, ring_neighbours, wanted
 
@@ -227,6 +227,7 @@ class OnboardNode:
         self.commands = CommandGate()
         self._pending: deque[OperatorCommand] = deque(maxlen=1)  # written by the agent's network thread
         self._schedule = deque(cfg.scheduled_shapes())  # the mission's shape changes, by world time
+        self.loop_delays: list[float] = []  # s, world time: a sample's stamp minus that of the command flown
 
     # -- operator commands ------------------------------------------------------------------------------
     def offer(self, cmd: OperatorCommand, now: float | None = None) -> str | None:
@@ -280,6 +281,11 @@ class OnboardNode:
             self._law_inputs(t, p, neighbours)
         self.steps += 1
         est = StateEstimate(p[None], v[None], R[None], w[None], a[None])
+        flown = sensor_flown(sensor)
+        if flown is not None and t >= flown:  # the loop's delay on the world's clock: sample out → its command flown
+            self.loop_delays.append(t - flown)
+            if len(self.loop_delays) > 100_000:
+                del self.loop_delays[:50_000]
         out = self.stack.safe_update(t, est, Reference.hold(p[None], 0.0))
         speeds = self.allocator(out.thrust, out.torque)
         self.stack.applied(t, self.allocator.speeds_to_wrench(speeds))

@@ -144,6 +144,7 @@ class World(Simulation):
         # Each agent's newest attitude setpoint (attitude mode): thrust, R_ref, ω_ref.
         self.agent_sp = AttitudeSetpoint(np.zeros(n), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)))
         self.last_cmd_stamp = np.full(n, -np.inf)
+        self.flown_stamp = np.full(n, -np.inf)  # the sample answered by the command each vehicle's autopilot has
         self.last_cmd_wall = np.full(n, -np.inf)
         self.agent_nonce: dict[int, int] = {}
         self.events: list[dict[str, Any]] = []
@@ -323,15 +324,7 @@ class World(Simulation):
             for i in live:
                 if not self._answered(i, t) and self.ever_commanded[i]:
                     self.late_commands[i] += 1
-        for i in range(cfg.n):
-            got = self.motors.get(i)
-            if got is not None:
-                self.ever_commanded[i] = True
-                if self.attitude_mode:
-                    T, R, w = split_setpoint(got[0].body)
-                    self.agent_sp.thrust[i], self.agent_sp.attitude[i], self.agent_sp.rate[i] = T, R, w
-                else:
-                    self.agent_cmd[i] = got[0].body
+        self._take_commands()
         p = self.plant
         # A vehicle whose agent has not spoken yet holds, and counts its silence from the start (t = 0).
         changes = self.autopilot.decide(t, est, self.last_cmd_stamp, p.on_ground)
@@ -354,6 +347,19 @@ class World(Simulation):
         self.held_instants += (self.autopilot.flight != Flight.AGENT) & self.ever_commanded
         return speeds
 
+    def _take_commands(self) -> None:
+        """Each agent's newest command, as the vehicle's autopilot will fly it."""
+        for i in range(self.cfg.n):
+            got = self.motors.get(i)
+            if got is not None:
+                self.ever_commanded[i] = True
+                self.flown_stamp[i] = got[0].stamp
+                if self.attitude_mode:
+                    T, R, w = split_setpoint(got[0].body)
+                    self.agent_sp.thrust[i], self.agent_sp.attitude[i], self.agent_sp.rate[i] = T, R, w
+                else:
+                    self.agent_cmd[i] = got[0].body
+
     def _inner_at(self, t: float, est: StateEstimate) -> np.ndarray:
         """The autopilot's inner loop at ``t`` (once per instant): the rotor speeds it sends."""
         self._inner_t = t
@@ -363,6 +369,8 @@ class World(Simulation):
         """The inner-loop task between control instants (at a control instant it has already run)."""
         if t == self._inner_t:
             return
+        if self.attitude_mode:  # a setpoint is flown from the inner tick after it arrives, as a flight controller does
+            self._take_commands()
         self.rotor_cmd = self._inner_at(t, self._estimated(t))
         w = self.allocator.speeds_to_wrench(self.rotor_cmd)
         self.command = Command(w[:, 0], w[:, 1:])
@@ -405,8 +413,13 @@ class World(Simulation):
         while len(self._sent_at) > SENT_KEPT:
             self._sent_at.pop(next(iter(self._sent_at)))
         self.seq += 1
+        # Which of its agent's commands each vehicle flies now (the sample it answered), or −1: its autopilot's.
+        ours = (self.autopilot.flight == Flight.AGENT) & np.isfinite(self.flown_stamp)
+        flown = np.where(ours, self.flown_stamp, -1.0)
         for i, pub in enumerate(self.sensor_pubs):
-            body = sensor_body(est.position[i], est.velocity[i], est.attitude[i], est.angular_velocity[i], acc[i])
+            body = sensor_body(
+                est.position[i], est.velocity[i], est.attitude[i], est.angular_velocity[i], acc[i], flown[i]
+            )
             pub.put(encode(Kind.SENSOR, i, self.seq, t, sent, self.nonce, body))
 
     def _event(self, what: str, i: int, why: str) -> None:
