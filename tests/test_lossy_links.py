@@ -86,3 +86,41 @@ def test_the_streams_reach_both_ways_through_a_lossy_link_on_udp(tmp_path):
             assert gaps and max(gaps) < 0.18, (seed, side, max(gaps, default=None), relay)
         udp = sum(v for k, v in relay.items() if k.endswith(":sent"))  # UDP datagrams (TCP counts chunks)
         assert udp > 0.8 * 2 * (FLIGHT_S - 3.0) * RATE_HZ, relay  # the streams ran on the udp/ link
+
+
+def test_an_agent_whose_commands_are_not_flown_dials_again():
+    """transport = "tcp+udp": an agent that has sent commands for RECONNECT_AFTER_S while its samples say
+    the world flies none of them (or that has had no sample for DEAF_AFTER_S) closes its Zenoh session and
+    opens a new one, declarations and all; then waits twice as long before the next."""
+    import logging
+
+    import numpy as np
+
+    from rotorswarm.formation.case import grid_start
+    from rotorswarm.swarm.agent import DEAF_AFTER_S, RECONNECT_AFTER_S, Agent
+    from rotorswarm.swarm.config import SwarmConfig
+    from rotorswarm.swarm.launch import free_base_port
+
+    shape = {"type": "circle", "center": [0, 0], "radius": 1.0}
+    cfg = SwarmConfig(
+        n=3, shape=shape, start=grid_start(3, 1.0).tolist(), base_port=free_base_port(3), transport="tcp+udp"
+    )
+    agent = Agent(cfg, 1, logging.getLogger("test-agent"))
+    try:
+        first = agent.session
+        now = agent._connected_at
+        agent._check_link(now + 0.5 * DEAF_AFTER_S)
+        assert agent.reconnects == 0  # nothing is wrong yet
+        agent._send_motor(0.0, np.zeros(6))  # commanding, and no sample says these are flown
+        t = agent._commanding_since
+        agent._last_command_at = t + RECONNECT_AFTER_S + 0.1  # still commanding
+        agent._sample_at = agent._flown_at = t  # samples come, none with our command flown
+        agent._check_link(t + RECONNECT_AFTER_S + 0.2)
+        assert agent.reconnects == 1 and agent.session is not first
+        assert agent._reconnect_ok_at == pytest.approx(t + RECONNECT_AFTER_S + 0.2 + RECONNECT_AFTER_S)
+        agent._check_link(t + RECONNECT_AFTER_S + 1.0)  # within the back-off: no second dial
+        assert agent.reconnects == 1
+        agent._check_link(agent._connected_at + DEAF_AFTER_S + 2 * RECONNECT_AFTER_S + 0.1)  # deaf, and past it
+        assert agent.reconnects == 2
+    finally:
+        agent.close()

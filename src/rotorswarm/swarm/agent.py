@@ -54,6 +54,7 @@ from rotorswarm.swarm.messages import (
     ReplayWindow,
     decode,
     encode,
+    sensor_flown,
     state_body,
 )
 from rotorswarm.swarm.node import OnboardNode
@@ -70,6 +71,12 @@ from rotorswarm.swarm.transport import (
     stream_publisher,
 )
 
+# transport = "tcp+udp": an agent whose commands have not been the ones flown for this long (while it sent
+# them), or that has had no sample for DEAF_AFTER_S, dials again (Agent._reconnect); then waits twice as long
+# before the next, up to RECONNECT_MAX_S.
+RECONNECT_AFTER_S = 2.0
+DEAF_AFTER_S = 4.0
+RECONNECT_MAX_S = 30.0
 # The stamp of the "I am here" states before the start: before any instant of the world's clock, so that
 # in lock-step a neighbour's hello is never taken for its state of the first instant.
 HELLO_STAMP = -1.0
@@ -112,24 +119,6 @@ class Agent:
             "missed_at": [],
         }
         # -- network --
-        # With transport = "tcp+udp" every link has a udp/ twin for the control streams (one Zenoh session,
-        # two links per peer), and one side opens each pair's links: the higher id (the agents open theirs to
-        # the world), so that no pair ends with two tcp/ links and no udp/ one.
-        opens = ["world", *(j for j in self.links if cfg.transport == "tcp" or j < agent_id)]
-        tls = session_security(cfg, agent_id)  # a missing key is reported as `keys`, not as a taken port
-        try:
-            self.session = session or open_session(
-                cfg.listen_endpoints(agent_id), [e for who in opens for e in cfg.endpoints_of(who)], tls
-            )
-        except Exception as e:
-            raise ConfigError(
-                "id",
-                f"agent {agent_id} cannot listen on {cfg.endpoint(agent_id)} ({e}); is agent {agent_id} already running?",
-            ) from None
-        name = cfg.name
-        self.state_pub = stream_publisher(self.session, key(name, "state", agent_id))
-        self.motor_pub = stream_publisher(self.session, key(name, "motor", agent_id))
-        self.status = Status(self.session, key(name, "status", f"agent-{agent_id}"), f"agent/{agent_id}", log)
         self.sensor = Inbox(
             self._accept_sensor,
             on_reject=lambda w: log.warning("sensor message rejected: %s", w),
@@ -143,11 +132,37 @@ class Agent:
             on_reject=lambda w: log.warning("neighbour message rejected: %s", w),
             window=ReplayWindow(max_regress=RESTART_REGRESS_S),
         )
-        self._subs = [self.session.declare_subscriber(key(name, "sensor", agent_id), self.sensor)]
+        self._peer_subs: dict[int, Any] = {}
+        self.reconnects = 0
+        self._reconnect_wait = RECONNECT_AFTER_S
+        self._reconnect_ok_at = 0.0
+        try:
+            self._connect(session, set(self.links))  # every neighbour until the first are heard from
+        except Exception as e:
+            raise ConfigError(
+                "id",
+                f"agent {agent_id} cannot listen on {cfg.endpoint(agent_id)} ({e}); is agent {agent_id} already running?",
+            ) from None
+
+    def _connect(self, session, listen_to: set[int]) -> None:
+        """Open the Zenoh session (or take ``session``) and declare the publishers and subscriptions."""
         import zenoh
 
-        self._peer_subs: dict[int, Any] = {}
-        self._listen_to(set(self.links))  # until the first neighbours are heard from
+        cfg, agent_id, name, log = self.cfg, self.i, self.cfg.name, self.log
+        # With transport = "tcp+udp" every link has a udp/ twin for the control streams (one Zenoh session,
+        # two links per peer), and one side opens each pair's links: the higher id (the agents open theirs to
+        # the world), so that no pair ends with two tcp/ links and no udp/ one.
+        opens = ["world", *(j for j in self.links if cfg.transport == "tcp" or j < agent_id)]
+        tls = session_security(cfg, agent_id)  # a missing key is reported as `keys`, not as a taken port
+        self.session = session or open_session(
+            cfg.listen_endpoints(agent_id), [e for who in opens for e in cfg.endpoints_of(who)], tls
+        )
+        self.state_pub = stream_publisher(self.session, key(name, "state", agent_id))
+        self.motor_pub = stream_publisher(self.session, key(name, "motor", agent_id))
+        self.status = Status(self.session, key(name, "status", f"agent-{agent_id}"), f"agent/{agent_id}", log)
+        self._subs = [self.session.declare_subscriber(key(name, "sensor", agent_id), self.sensor)]
+        self._peer_subs = {}
+        self._listen_to(listen_to)
         # Our own key too, from other processes only: a second process with this id is noticed.
         self._subs.append(
             self.session.declare_subscriber(
@@ -162,6 +177,49 @@ class Agent:
                 key(name, "operator", "command"), guarded(self._on_command, self.control_rejected, log)
             )
         )
+        now = time.monotonic()
+        self._connected_at = self._flown_at = self._sample_at = now
+        self._commanding_since: float | None = None  # since when this agent has been sending commands
+        self._last_command_at = -np.inf
+
+    def _check_link(self, now: float) -> None:
+        """With ``transport = "tcp+udp"``: dial again (:meth:`_reconnect`) when the world has not flown this
+        agent's commands for RECONNECT_AFTER_S while it sent them, or no sample came for DEAF_AFTER_S."""
+        if self.cfg.transport != "tcp+udp" or now < self._reconnect_ok_at:
+            return
+        why = None
+        commanding = self._commanding_since is not None and now - self._last_command_at < 0.5
+        unflown = now - max(self._flown_at, self._commanding_since or now)
+        if commanding and unflown > RECONNECT_AFTER_S:
+            why = f"the world has not flown my commands for {unflown:.1f} s"
+        elif now - max(self._sample_at, self._connected_at) > DEAF_AFTER_S:
+            why = f"no sample for {now - max(self._sample_at, self._connected_at):.1f} s"
+        if why is not None:
+            self._reconnect(why)
+            self._reconnect_ok_at = now + self._reconnect_wait
+            self._reconnect_wait = min(2.0 * self._reconnect_wait, RECONNECT_MAX_S)
+
+    def _reconnect(self, why: str) -> None:
+        """Close the session and open a new one: new transports, on which every declaration is sent again.
+
+        With ``transport = "tcp+udp"`` a pair's ``udp/`` link can come up before its ``tcp/`` one, and the
+        declarations sent on it then are lost for good if a datagram is (Zenoh sends each once): one side
+        never learns of the other's subscription (seen about once in eight 4-agent runs through 5 % loss:
+        an agent's setpoints unheard for 9 s). The agent notices from its samples — its commands are not
+        the ones flown, or no sample comes — and dials again."""
+        self.reconnects += 1
+        self.log.warning("reconnecting (%d): %s", self.reconnects, why)
+        listen_to = set(self._peer_subs)
+        for sub in [*self._subs, *self._peer_subs.values()]:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+        try:
+            self.session.close()
+        except Exception:
+            pass
+        self._connect(None, listen_to)
 
     # -- message checks (Zenoh's thread) -----------------------------------------------------------
     def _accept_sensor(self, msg: Message) -> str | None:
@@ -286,6 +344,10 @@ class Agent:
     def _send_motor(self, t: float, body: np.ndarray) -> None:
         """The command on the motor key: rotor speeds (MOTOR) or, in attitude mode, a SETPOINT."""
         self.seq += 1
+        now = time.monotonic()
+        if self._commanding_since is None or now - self._last_command_at > 0.5:  # commanding again
+            self._commanding_since = now
+        self._last_command_at = now
         kind = Kind.SETPOINT if self.cfg.command_mode == "attitude" else Kind.MOTOR
         self.motor_pub.put(encode(kind, self.i, self.seq, t, time.time(), self.nonce, body))
 
@@ -312,6 +374,9 @@ class Agent:
             self.stats["skipped_samples"] += msg.seq - self.last_sensor_seq - 1
         self.world_nonce = msg.nonce
         self._taken = msg
+        self._sample_at = time.monotonic()
+        if sensor_flown(msg.body) is not None:
+            self._flown_at = self._sample_at
         self.last_sensor_seq = msg.seq
         self.last_t = msg.stamp
         return msg
@@ -371,6 +436,7 @@ class Agent:
                     self._report()
                     last_status = now
                 msg = self._take_sample() if got else None
+                self._check_link(now)
                 action = self.failsafe.update(now, got)
                 if action == Action.STEP:
                     assert msg is not None
@@ -452,6 +518,7 @@ class Agent:
             "step_ms": _percentiles(steps),
             # Attitude mode: each sample's stamp minus that of the setpoint its vehicle flew (the world's clock).
             "loop_delay_ms": _percentiles(1000.0 * np.asarray(self.node.loop_delays)),
+            "reconnects": self.reconnects,
             "rejected": self._rejected(),
             "rejected_by_reason": self._rejected_by_reason(),
             "mpc_failures": self.node.stack.failures,
