@@ -120,7 +120,11 @@ def test_an_agent_whose_commands_are_not_flown_dials_again():
         assert agent._reconnect_ok_at == pytest.approx(t + RECONNECT_AFTER_S + 0.2 + RECONNECT_AFTER_S)
         agent._check_link(t + RECONNECT_AFTER_S + 1.0)  # within the back-off: no second dial
         assert agent.reconnects == 1
-        agent._check_link(agent._connected_at + DEAF_AFTER_S + 2 * RECONNECT_AFTER_S + 0.1)  # deaf, and past it
+        late = agent._connected_at + DEAF_AFTER_S + 2 * RECONNECT_AFTER_S + 0.1  # no sample, past the back-off
+        agent._check_link(late)
+        assert agent.reconnects == 1  # … but the world has not started: no sample is due
+        agent.world_nonce = 7
+        agent._check_link(late)
         assert agent.reconnects == 2
     finally:
         agent.close()

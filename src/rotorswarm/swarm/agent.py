@@ -184,7 +184,8 @@ class Agent:
 
     def _check_link(self, now: float) -> None:
         """With ``transport = "tcp+udp"``: dial again (:meth:`_reconnect`) when the world has not flown this
-        agent's commands for RECONNECT_AFTER_S while it sent them, or no sample came for DEAF_AFTER_S."""
+        agent's commands for RECONNECT_AFTER_S while it sent them, or, once the world has started, no sample
+        came for DEAF_AFTER_S."""
         if self.cfg.transport != "tcp+udp" or now < self._reconnect_ok_at:
             return
         why = None
@@ -192,7 +193,8 @@ class Agent:
         unflown = now - max(self._flown_at, self._commanding_since or now)
         if commanding and unflown > RECONNECT_AFTER_S:
             why = f"the world has not flown my commands for {unflown:.1f} s"
-        elif now - max(self._sample_at, self._connected_at) > DEAF_AFTER_S:
+        elif self.world_nonce is not None and now - max(self._sample_at, self._connected_at) > DEAF_AFTER_S:
+            # (the world has started: its start, or its samples, came; before that no sample is due)
             why = f"no sample for {now - max(self._sample_at, self._connected_at):.1f} s"
         if why is not None:
             self._reconnect(why)
