@@ -210,3 +210,21 @@ def test_a_fenced_vehicle_descends_whatever_its_agent_sends():
         speeds, _ = ap(t, _est(plant), cmd, np.array([t]), plant.on_ground)
         plant.step(speeds, int(1000 / RATE))
     assert ap.flight[0] == Flight.LANDED and plant.on_ground[0] and plant.impact_speed[0] < 0.5
+
+
+def test_the_inner_loop_passes_through_only_while_it_changes_nothing():
+    """Rotor-speed mode with every vehicle on its agent's fresh command (and no hand-back blending): the
+    inner loop's output is the agents' speeds, so the world may skip its ticks between instants. Not while
+    one vehicle holds or blends back, and never in attitude mode (the inner loop flies the setpoint)."""
+    plant, ap, af = _setup(handback_s=0.25)
+    hover = np.full((2, af.n_rotors), af.hover_speed())
+    assert not ap.passes_through(0.0)  # never commanded: both hold
+    for k in range(20):
+        ap(k / RATE, _est(plant), hover, np.full(2, k / RATE), plant.on_ground)
+    assert ap.passes_through(0.195) and np.array_equal(ap.inner(0.195, _est(plant), hover), hover)
+    ap(0.2, _est(plant), hover, np.array([0.2, 0.0]), plant.on_ground)  # agent 1 late: its vehicle holds
+    assert ap.flight[1] == Flight.HOLD and not ap.passes_through(0.205)
+    ap(0.21, _est(plant), hover, np.array([0.21, 0.21]), plant.on_ground)  # back: blending for 0.25 s
+    assert not ap.passes_through(0.3) and ap.passes_through(0.47)
+    model, _ = onboard_model(FormationCase("ap", Circle((0, 0, 1.0), 1.0), grid_start(1, 1.5), realistic=False))
+    assert not Autopilot(model, Allocator(af), 1, AutopilotSettings(), attitude=True).passes_through(1.0)

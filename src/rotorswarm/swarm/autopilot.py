@@ -223,6 +223,16 @@ class Autopilot:
             self.own.thrust[own], self.own.attitude[own], self.own.rate[own] = sp
         return changes
 
+    def passes_through(self, t: float) -> bool:
+        """Whether the inner loop at ``t`` would only pass the agents' rotor speeds on: rotor-speed mode,
+        every vehicle flown by its agent (or landed, motors off) and no hand-back blending. Between control
+        instants its output is then the last instant's, and the caller may skip the tick; the torque
+        observer then integrates over the longer interval, with the same held wrench."""
+        if self.attitude:
+            return False
+        settled = t - self.handback_from >= self.s.handback_s
+        return bool(np.all(((self.flight == Flight.AGENT) & settled) | (self.flight == Flight.LANDED)))
+
     def inner(self, t: float, est: StateEstimate, agent_cmd) -> np.ndarray:
         """The rotor speeds ``(N, M)`` at inner-loop instant ``t``: the agents' (rotor speeds as they are, or
         their attitude setpoints flown by the SO(3) law), the hold's for the vehicles the autopilot flies,

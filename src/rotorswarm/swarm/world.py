@@ -78,6 +78,7 @@ from rotorswarm.trajectory import Hover
 # periods of a stale command cannot tip a vehicle over, while taking over at the first late instant made
 # the formation jitter under the ordinary deadline misses of a loaded machine.
 HOLD_AFTER_S = 0.05
+ANSWERING_PERIODS = 3  # real time: an agent that answered none of the last 3 samples is not waited for
 # An attitude setpoint is flown closed loop by the autopilot's inner loop, so one this old still flies the
 # vehicle level and on course (PX4 leaves offboard mode after 0.5 s): it rides out network delay and loss.
 SETPOINT_HOLD_AFTER_S = 0.25
@@ -317,10 +318,17 @@ class World(Simulation):
             # time: a world catching up after a stall of its own still gives every agent its period to
             # answer each sample (counted from the due time, a 40 ms stall left the agents no time at all
             # for two instants, and six vehicles flew open loop at once: 5 cm altitude bumps).
+            # Only the agents that are answering are waited for: one silent for more than ANSWERING_PERIODS
+            # instants (stopped, gone) would cost every instant its whole deadline, and the world's clock
+            # would slip for everyone (a 1.0 s stop of one agent let simulation time run 30 % slow); its
+            # first command after the silence answers a recent sample, and from the next instant on it is
+            # waited for again.
             assert isinstance(self.clock, WallClock)
             sent = time.monotonic()
             deadline = max(self.clock.wall_at(t), sent) + cfg.deadline / cfg.control_hz
-            self.motors.wait(lambda: all(self._answered(i, t) for i in live), max(0.0, deadline - time.monotonic()))
+            recent = t - ANSWERING_PERIODS / cfg.control_hz - 1e-9
+            waited = [i for i in live if self.last_cmd_stamp[i] >= recent]
+            self.motors.wait(lambda: all(self._answered(i, t) for i in waited), max(0.0, deadline - time.monotonic()))
             for i in live:
                 if not self._answered(i, t) and self.ever_commanded[i]:
                     self.late_commands[i] += 1
@@ -368,6 +376,8 @@ class World(Simulation):
     def _inner(self, t: float) -> None:
         """The inner-loop task between control instants (at a control instant it has already run)."""
         if t == self._inner_t:
+            return
+        if self.autopilot.passes_through(t):  # rotor-speed mode, all on their agents' commands: nothing changes
             return
         if self.attitude_mode:  # a setpoint is flown from the inner tick after it arrives, as a flight controller does
             self._take_commands()
