@@ -128,3 +128,29 @@ def test_an_agent_whose_commands_are_not_flown_dials_again():
         assert agent.reconnects == 2
     finally:
         agent.close()
+
+
+def test_a_session_that_will_not_close_is_not_waited_for():
+    """A process being stopped does not hang on its Zenoh session's close (a TCP close can linger)."""
+    import threading
+
+    from rotorswarm.swarm.transport import close_session
+
+    release = threading.Event()
+
+    class Stuck:
+        def close(self) -> None:
+            release.wait(30.0)
+
+    t0 = time.monotonic()
+    assert close_session(Stuck(), timeout=0.2) is False
+    assert time.monotonic() - t0 < 1.0
+    release.set()
+
+    class Fine:
+        closed = False
+
+        def close(self) -> None:
+            Fine.closed = True
+
+    assert close_session(Fine(), timeout=1.0) is True and Fine.closed

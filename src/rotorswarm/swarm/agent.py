@@ -63,6 +63,7 @@ from rotorswarm.swarm.process import Status, quiet_gc
 from rotorswarm.swarm.security import session_security
 from rotorswarm.swarm.transport import (
     Inbox,
+    close_session,
     count,
     guarded,
     key,
@@ -217,10 +218,7 @@ class Agent:
                 sub.undeclare()
             except Exception:
                 pass
-        try:
-            self.session.close()
-        except Exception:
-            pass
+        close_session(self.session, log=self.log)
         self._connect(None, listen_to)
 
     # -- message checks (Zenoh's thread) -----------------------------------------------------------
@@ -529,10 +527,7 @@ class Agent:
         }
 
     def close(self) -> None:
-        try:
-            self.session.close()
-        except Exception:
-            pass
+        close_session(self.session, log=self.log)
 
 
 def _percentiles(a: np.ndarray) -> dict[str, float] | None:

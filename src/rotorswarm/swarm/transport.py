@@ -86,6 +86,29 @@ def open_session(listen: str | Iterable[str] | None, connect: Iterable[str], tls
     return zenoh.open(conf)
 
 
+CLOSE_TIMEOUT_S = 1.5  # s: a process does not wait longer than this for its Zenoh session to close
+
+
+def close_session(session, timeout: float = CLOSE_TIMEOUT_S, log: logging.Logger | None = None) -> bool:
+    """Close ``session`` within ``timeout`` seconds; False (and a warning) if it had not closed by then.
+
+    A link close can block (a TCP close with unsent data lingers): a process that is being stopped must
+    still write its record and exit, so the close runs in a daemon thread and is not waited for longer."""
+
+    def close() -> None:
+        try:
+            session.close()
+        except Exception:  # closing a session whose peers are gone
+            pass
+
+    worker = threading.Thread(target=close, name="zenoh-close", daemon=True)
+    worker.start()
+    worker.join(timeout)
+    if worker.is_alive() and log is not None:
+        log.warning("the Zenoh session did not close within %.1f s; going on without it", timeout)
+    return not worker.is_alive()
+
+
 def stream_publisher(session, key_expr: str):
     """A publisher for a control stream (sensor, state, motor): express, best effort and dropping under
     congestion — a late sample is worth less than the next one, so nothing waits for a lost or queued one

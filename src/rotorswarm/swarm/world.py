@@ -66,6 +66,7 @@ from rotorswarm.swarm.process import Status
 from rotorswarm.swarm.security import session_security
 from rotorswarm.swarm.transport import (
     Inbox,
+    close_session,
     guarded,
     key,
     open_session,
@@ -443,9 +444,9 @@ class World(Simulation):
         try:
             self._control_msg(CONTROL_STOP)
             time.sleep(0.05)
-            self.session.close()
         except Exception:
             pass
+        close_session(self.session, log=self.log)  # bounded: the record is written after it
 
 
 def swarm_metrics(
