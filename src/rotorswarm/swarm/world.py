@@ -146,6 +146,7 @@ class World(Simulation):
         # Each agent's newest attitude setpoint (attitude mode): thrust, R_ref, ω_ref.
         self.agent_sp = AttitudeSetpoint(np.zeros(n), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)))
         self.last_cmd_stamp = np.full(n, -np.inf)
+        self._taken_cmd: list[Any] = [None] * n  # the message each vehicle's command was last taken from
         self.flown_stamp = np.full(n, -np.inf)  # the sample answered by the command each vehicle's autopilot has
         self.last_cmd_wall = np.full(n, -np.inf)
         self.agent_nonce: dict[int, int] = {}
@@ -360,7 +361,8 @@ class World(Simulation):
         """Each agent's newest command, as the vehicle's autopilot will fly it."""
         for i in range(self.cfg.n):
             got = self.motors.get(i)
-            if got is not None:
+            if got is not None and got[0] is not self._taken_cmd[i]:  # new since the last take (500 Hz in
+                self._taken_cmd[i] = got[0]  # attitude mode: each setpoint is decoded once)
                 self.ever_commanded[i] = True
                 self.flown_stamp[i] = got[0].stamp
                 if self.attitude_mode:
