@@ -126,6 +126,14 @@ def test_an_agent_whose_commands_are_not_flown_dials_again():
         agent.world_nonce = 7
         agent._check_link(late)
         assert agent.reconnects == 2
+        # Once the world has started, its silence counts from the start, not from before it: an agent that
+        # had waited a minute for it does not dial again at once.
+        agent._world_at = agent._sample_at = late + 60.0
+        agent._reconnect_ok_at = 0.0
+        agent._check_link(late + 60.0 + 0.5 * DEAF_AFTER_S)
+        assert agent.reconnects == 2
+        agent._check_link(late + 60.0 + DEAF_AFTER_S + 0.1)
+        assert agent.reconnects == 3
     finally:
         agent.close()
 

@@ -262,3 +262,59 @@ def test_the_node_measures_its_loop_delay_on_the_world_s_clock(cfg):
         body = sensor_body(cfg.start[0], np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), flown)
         node.step(k * period, body, {})
     assert node.loop_delays == pytest.approx([0.04, 0.06, 0.04, 0.04])
+
+
+@pytest.mark.parametrize(("lag", "slowed"), [(0.02, False), (0.1, True)])
+def test_the_node_slows_its_observer_for_the_loop_delay_it_measures(cfg, lag, slowed):
+    """A long loop delay (sample → command flown, on the world's clock) would take the position loop's phase
+    margin below 60° with the nominal observer gain (control/delay_margin.py): the node schedules the gain
+    down to the one that keeps it, bumplessly; a short one leaves it nominal."""
+    from rotorswarm.control.delay_margin import observer_gain_for_delay, phase_margin
+    from rotorswarm.swarm.node import DELAY_MARGIN_DEG, GAIN_EVERY
+
+    node = OnboardNode(cfg, 0)
+    period = 0.02
+    nominal = node.observer_gain
+    for k in range(GAIN_EVERY + 10):
+        t = k * period
+        body = sensor_body(cfg.start[0], np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), t - lag)
+        node.step(t, body, {})
+    k_v = node.stack.velocity_gain
+    if slowed:
+        assert node.observer_gain < nominal
+        assert node.observer_gain == pytest.approx(observer_gain_for_delay(nominal, k_v, lag))
+        assert phase_margin(node.observer_gain, k_v, lag) == pytest.approx(DELAY_MARGIN_DEG, abs=1e-6)
+        assert node.stack.obs._kf == pytest.approx(node.observer_gain)
+    else:
+        assert node.observer_gain == nominal and phase_margin(nominal, k_v, lag) > DELAY_MARGIN_DEG
+
+
+def test_after_its_autopilot_flew_the_vehicle_the_node_s_observer_reports_no_disturbance(cfg):
+    """A sample whose vehicle its autopilot flies (``flown`` = −1: a hold, a descent) rebases the observer:
+    the vehicle found 0.4 m lower and sinking at 0.5 m/s after a 1 s stop is not a 3.6 N "disturbance"
+    (docs/reliability.md, "Still wrong"), and the thrust asked for stays near the hover's."""
+    from rotorswarm.swarm.messages import split_setpoint
+
+    attitude = SwarmConfig(
+        **{**{k: getattr(cfg, k) for k in ("n", "shape", "altitude", "start")}, "command_mode": "attitude"}
+    )
+    out = {}
+    for flown_after in (-1.0, None):
+        node = OnboardNode(attitude, 0)
+        p = np.array(attitude.start[0], float)
+        p[2] = 1.0
+        for k in range(100):
+            t = 0.02 * k
+            node.step(t, sensor_body(p, np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), t - 0.02), {})
+        hover = node.stack.obs.force.copy()
+        t = 0.02 * 100 + 1.0
+        low = p - np.array([0.0, 0.0, 0.4])
+        flown = t - 0.02 if flown_after is None else flown_after
+        body, _ = node.step(
+            t, sensor_body(low, np.array([0.0, 0.0, -0.5]), np.eye(3), np.zeros(3), np.zeros(3), flown), {}
+        )
+        out[flown_after] = (np.linalg.norm(node.stack.obs.force - hover), split_setpoint(body)[0])
+    weight = node.model.mass * node.model.gravity
+    assert out[-1.0][0] < 0.05  # rebased: the estimate is the one from before
+    assert out[None][0] > 1.0  # told its own command was flown throughout, it sees a push
+    assert out[-1.0][1] < 1.35 * weight  # what the MPC asks to stop the sink, not a jolt

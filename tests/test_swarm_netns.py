@@ -15,11 +15,11 @@ Two tests share one flight (module fixture ``flight``):
 * ``test_four_agents_fly_across_hosts_through_delay_loss_and_a_partition`` (in ``make test``, serial): no
   vehicle lost or tilted past 35°, every agent's streams up, the partitioned agent held by its autopilot
   and rejoining by itself, the others unaffected by the cut link (no hold, no descent), shape error < 5 cm before the cut and at the end, separation kept;
-* ``test_across_hosts_the_formation_is_balanced_within_3_percent`` (marker ``netns``, **not in make
-  test**): the issue's balance bound, < 3 % before the cut and at the end. On 2026-12-18 it held in 2 of 5
-  runs: the balance wandered between 1.2 and 5.7 % in 2.5 s windows (1.2–2.5 % with the delay fixed at
-  30 ms), with 1–2 cm of tangential hover jitter under the scenario's wind and the 65 ms control loop
-  (docs/reliability.md, "Across hosts").
+* ``test_across_hosts_the_formation_is_balanced_within_3_percent`` (in ``make test`` too): the issue's
+  balance bound, < 3 % before the cut and at the end. Until 2026-12-18 it held in 4 of 10 runs (1–2 cm
+  of gap wander); it holds since the world plays each setpoint out at a fixed delay (swarm/playout.py)
+  and each agent schedules its observer's gain on the loop delay (control/delay_margin.py): 10 of 10
+  runs, balance 0.8–2.7 % (docs/reliability.md, "Across hosts").
 
 Until 2026-12-18 the control streams had a ``udp/``-only Zenoh session of their own, and one agent's
 streams stayed deaf in most runs (a lost or reordered declaration is never resent on ``udp/``); now each
@@ -268,7 +268,13 @@ def test_four_agents_fly_across_hosts_through_delay_loss_and_a_partition(flight)
         assert m["min_separation_m"] >= cfg.min_separation - 0.05, (when, m)
 
 
-@pytest.mark.netns  # not in `make test`: see the module docstring
 def test_across_hosts_the_formation_is_balanced_within_3_percent(flight):
+    # What holds it (docs/swarm.md, "Command modes"): each vehicle flies its setpoints a fixed delay after
+    # their samples (the playout buffer, 80–84 ms through these links), and each agent has slowed its
+    # observer for the loop delay it measured (to keep 60° of phase margin: 0.89 1/s at 100 ms).
+    world, res = flight["world"], flight["res"]
+    assert all(40.0 <= d <= 120.0 for d in world["playout_delay_ms"]), world["playout_delay_ms"]
+    gains = [res[f"agent-{i}"]["observer_gain"] for i in range(N)]
+    assert all(g < 5.0 for g in gains), gains
     for when in ("before", "after"):
         assert flight[when]["balance_error"] < 0.03, (when, flight[when])

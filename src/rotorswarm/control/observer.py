@@ -82,13 +82,36 @@ class WrenchObserver:
         self._last: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
         self.produced: np.ndarray | None = None  # (N, 4): the nominal motor model's output wrench
 
+    def rebase(self) -> None:
+        """Forget the interval since the last update and keep the estimate: the next update starts the
+        residual again from the momentum it sees, with b̂ as it is. For an interval whose wrench is not
+        the one recorded — a swarm vehicle flown by its autopilot meanwhile (a hold, a descent, the
+        ground), which its agent learns from its samples — integrating the recorded wrench over it would
+        show the difference as a disturbance (a 3.6 N "push" after a 1 s stop, docs/reliability.md)."""
+        self._int_p = None
+        self._last = None
+        self.produced = None
+
+    def set_force_gain(self, k: np.ndarray | float) -> None:
+        """Change the force gain K_I in flight, bumplessly: the residual's integral is shifted so that the
+        estimate b̂_F is the same just after as just before (r = K_I (p − p0 − ∫…) with the new K_I).
+        Used by the swarm's agents to keep the position loop's phase margin under a measured loop delay
+        (:mod:`rotorswarm.control.delay_margin`)."""
+        k = np.broadcast_to(np.asarray(k, float), (3,)).copy()
+        if not np.isfinite(k).all() or (k <= 0).any() or (k / self.rate_hz >= 2.0).any():
+            raise ConfigError("observer.k_force", f"gains must lie in (0, {2.0 * self.rate_hz:g}), got {k.tolist()}")
+        if self._int_p is not None:
+            self._int_p += self.force / self._kf - self.force / k  # p − p0 − ∫ = b̂_F / K_I, before and after
+        self._kf = k
+
     def update(self, t: float, est: StateEstimate) -> tuple[np.ndarray, np.ndarray]:
         """Advance to the state ``est`` at time ``t`` with the wrench recorded by :meth:`applied`."""
         m, g = self.model.mass_column, self.model.gravity
         p = m * est.velocity
         h = self.model.times_inertia(est.angular_velocity)
-        if self._int_p is None:
-            self._int_p = np.zeros((self.n, 3))
+        if self._int_p is None:  # the residual starts here, from the estimate held (zero after a reset)
+            self._int_p = -self.force / self._kf
+            self._int_h = -self.torque / self._kt
             self._p0, self._h0 = p.copy(), h.copy()
             return self.force, self.torque
         if self._last is not None:

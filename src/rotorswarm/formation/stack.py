@@ -94,6 +94,9 @@ class FormationController(Controller):
         self._every = max(1, round(self.rate_hz / self.mpc_rate_hz))
         vel = AxisMPC(self.dt, self.horizon, self.input_weight, (0.0, self.velocity_weight))
         alt = AxisMPC(self.dt, self.horizon, self.input_weight, (self.altitude_weight, self.velocity_weight))
+        self.velocity_gain = float(
+            vel.unconstrained_gain()[1]
+        )  # K_v (1/s): the MPC as a velocity loop (delay_margin.py)
         base = self.shape.shape if isinstance(self.shape, MovingShape) else self.shape
         self.cycle = isinstance(base, ClosedCurve)  # the cycle graph (erratum 14)
         self.planar = self.cycle and base.horizontal  # flown at an altitude; other curves follow their height

@@ -58,6 +58,13 @@ class AxisMPC:
         self.H = np.ascontiguousarray(0.5 * (H + H.T))
         self.A = np.ascontiguousarray(self.Phi)
 
+    def unconstrained_gain(self) -> np.ndarray:
+        """The first input's feedback on the state error, ``a[0] = −G (ξ0 − target)``, when no bound is
+        active: ``G (2,)`` (1/s², 1/s), from ``a = −H⁻¹ f`` with ``f = 2 Φᵀ W (Ψ ξ0 − ref)``. A state at the
+        target (a steady state of the double integrator) is held with zero input, so ``G`` acts on the error."""
+        ref_map = 2.0 * self.Phi.T @ (self.W[:, None] * self.Psi)  # f = ref_map ξ0 − 2 Φᵀ W ref
+        return np.linalg.solve(self.H, ref_map)[0]
+
     def solve(
         self, xi0: np.ndarray, target: np.ndarray, a_lo: float, a_hi: float, p_lo: float, p_hi: float, v_max: float
     ) -> SolveResult:

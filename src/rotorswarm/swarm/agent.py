@@ -137,6 +137,7 @@ class Agent:
         self.reconnects = 0
         self._reconnect_wait = RECONNECT_AFTER_S
         self._reconnect_ok_at = 0.0
+        self._world_at = -np.inf  # when the world's start (or its first sample) was learned (monotonic)
         try:
             self._connect(session, set(self.links))  # every neighbour until the first are heard from
         except Exception as e:
@@ -186,17 +187,20 @@ class Agent:
     def _check_link(self, now: float) -> None:
         """With ``transport = "tcp+udp"``: dial again (:meth:`_reconnect`) when the world has not flown this
         agent's commands for RECONNECT_AFTER_S while it sent them, or, once the world has started, no sample
-        came for DEAF_AFTER_S."""
+        came for DEAF_AFTER_S (counted from the start, the last sample or the last dial, whichever is
+        latest: counted from before the start, a world that had waited for another agent made every agent
+        dial again at t = 0)."""
         if self.cfg.transport != "tcp+udp" or now < self._reconnect_ok_at:
             return
         why = None
         commanding = self._commanding_since is not None and now - self._last_command_at < 0.5
         unflown = now - max(self._flown_at, self._commanding_since or now)
+        silent = now - max(self._sample_at, self._connected_at, self._world_at)
         if commanding and unflown > RECONNECT_AFTER_S:
             why = f"the world has not flown my commands for {unflown:.1f} s"
-        elif self.world_nonce is not None and now - max(self._sample_at, self._connected_at) > DEAF_AFTER_S:
+        elif self.world_nonce is not None and silent > DEAF_AFTER_S:
             # (the world has started: its start, or its samples, came; before that no sample is due)
-            why = f"no sample for {now - max(self._sample_at, self._connected_at):.1f} s"
+            why = f"no sample for {silent:.1f} s"
         if why is not None:
             self._reconnect(why)
             self._reconnect_ok_at = now + self._reconnect_wait
@@ -262,6 +266,7 @@ class Agent:
         code = int(msg.body[0])
         if code == CONTROL_START and msg.sender == 0 and self.world_nonce is None:
             self.world_nonce = msg.nonce  # the world as learned at the start
+            self._world_at = time.monotonic()
             return
         if code != CONTROL_STOP:
             return
@@ -518,6 +523,7 @@ class Agent:
             "step_ms": _percentiles(steps),
             # Attitude mode: each sample's stamp minus that of the setpoint its vehicle flew (the world's clock).
             "loop_delay_ms": _percentiles(1000.0 * np.asarray(self.node.loop_delays)),
+            "observer_gain": round(self.node.observer_gain, 3),  # the force gain the loop delay left (1/s)
             "reconnects": self.reconnects,
             "rejected": self._rejected(),
             "rejected_by_reason": self._rejected_by_reason(),

@@ -87,6 +87,10 @@ class SwarmConfig:
     # vehicle's autopilot closes the attitude loop at inner_hz next to the vehicle, as PX4's offboard mode).
     command_mode: str = "rotor_speeds"
     inner_hz: float = 500.0  # the autopilot's attitude loop (Hz, simulation time)
+    # Attitude mode: the setpoint answering sample s is flown from s + playout_delay (s), a jitter buffer
+    # (swarm/playout.py) that makes a link's varying delay a fixed one; "auto": per vehicle, the 95th
+    # percentile of its recent arrival delays (at most 0.12 s); 0: each setpoint on arrival.
+    playout_delay: float | str = "auto"
     loss: float = 0.0  # injected loss on agent-to-agent messages, probability
     delay: tuple = (0.0, 0.0)  # injected delay range (s) on agent-to-agent messages
     seed: int = 0
@@ -145,6 +149,11 @@ class SwarmConfig:
             raise ConfigError(
                 "inner_hz", f"must lie between control_hz ({self.control_hz:g}) and 2000 Hz, got {self.inner_hz!r}"
             )
+        pd = self.playout_delay
+        if pd != "auto" and not (
+            isinstance(pd, (int, float)) and not isinstance(pd, bool) and math.isfinite(pd) and 0 <= pd <= 1.0
+        ):
+            raise ConfigError("playout_delay", f"must be 'auto' or 0..1 s, got {pd!r}")
         if not 1024 <= self.base_port <= 65535 - self.n - 1:
             raise ConfigError("base_port", f"must leave room for {self.n + 1} ports, got {self.base_port}")
         self._check_security()

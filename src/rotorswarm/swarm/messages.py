@@ -256,8 +256,8 @@ class ReplayWindow:
 def sensor_body(position, velocity, attitude, angular_velocity, acceleration, flown: float = -1.0) -> np.ndarray:
     """A SENSOR body. ``flown``: the stamp (simulation time) of the sample that the agent's command the
     vehicle flies at this instant answered; −1 when the vehicle's autopilot flies it (a hold, a descent) or
-    no command came yet. It tells the agent its control loop's delay on the world's clock, and which of the
-    commands it sent are still on their way (:mod:`rotorswarm.control.delay`)."""
+    no command came yet. It tells the agent its control loop's delay on the world's clock, on which it
+    schedules its observer (:mod:`rotorswarm.control.delay_margin`)."""
     return np.concatenate(
         [
             np.ravel(position),

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from rotorswarm.control.base import Reference, StateEstimate
+from rotorswarm.control.delay_margin import observer_gain_for_delay
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.balancing import agent_velocity, arc_positions
 from rotorswarm.formation.case import FormationCase, onboard_model
@@ -45,6 +46,9 @@ UNSTAMPED_COMMAND = "command without a time stamp"
 COMMAND_WINDOW = 600_000  # ms: an operator's number may run ahead of its last (and of the clock) by 10 min
 COMMAND_MAX_AGE_S = 10.0  # s: a command older than this (or stamped this far ahead) is refused
 LISTEN_WIDE_S = 2.0  # s: the order repair listens to every agent this long after anything changes
+GAIN_EVERY = 50  # loop delays measured between two schedulings of the observer's gain
+GAIN_WINDOW = 250  # the loop delays (5 s at 50 Hz) whose median schedules it
+DELAY_MARGIN_DEG = 60.0  # the position loop's phase margin kept under the loop delay (control/delay_margin.py)
 
 
 def case_of(cfg: SwarmConfig) -> FormationCase:
@@ -228,6 +232,8 @@ class OnboardNode:
         self._pending: deque[OperatorCommand] = deque(maxlen=1)  # written by the agent's network thread
         self._schedule = deque(cfg.scheduled_shapes())  # the mission's shape changes, by world time
         self.loop_delays: list[float] = []  # s, world time: a sample's stamp minus that of the command flown
+        self.k_force = float(np.max(self.stack.k_force))  # the observer's nominal force gain (1/s)
+        self.observer_gain = self.k_force  # ... and the one it runs with (scheduled on the loop delay)
 
     # -- operator commands ------------------------------------------------------------------------------
     def offer(self, cmd: OperatorCommand, now: float | None = None) -> str | None:
@@ -282,10 +288,16 @@ class OnboardNode:
         self.steps += 1
         est = StateEstimate(p[None], v[None], R[None], w[None], a[None])
         flown = sensor_flown(sensor)
+        if flown is None and self.stack.obs is not None and self.steps > 1:
+            # The vehicle's autopilot flies it (a hold, a descent, the ground), not this node's commands: the
+            # observer learns nothing from the interval and keeps its estimate for when they are flown again.
+            self.stack.obs.rebase()
         if flown is not None and t >= flown:  # the loop's delay on the world's clock: sample out → its command flown
             self.loop_delays.append(t - flown)
             if len(self.loop_delays) > 100_000:
                 del self.loop_delays[:50_000]
+            if len(self.loop_delays) % GAIN_EVERY == 0:
+                self._schedule_observer()
         out = self.stack.safe_update(t, est, Reference.hold(p[None], 0.0))
         speeds = self.allocator(out.thrust, out.torque)
         self.stack.applied(t, self.allocator.speeds_to_wrench(speeds))
@@ -293,6 +305,19 @@ class OnboardNode:
             sp = self.stack.setpoint
             return setpoint_body(sp.thrust[0], sp.attitude[0], sp.rate[0]), self.mode
         return speeds[0], self.mode
+
+    def _schedule_observer(self) -> None:
+        """The observer's force gain for the loop delay measured (:mod:`rotorswarm.control.delay_margin`): the
+        nominal gain while the position loop keeps ``DELAY_MARGIN_DEG`` of phase margin, less when the delay
+        (the median of the last ``GAIN_WINDOW`` samples, sample to command flown) would take it below."""
+        obs = self.stack.obs
+        if obs is None or len(self.loop_delays) < GAIN_EVERY:
+            return
+        delay = float(np.median(self.loop_delays[-GAIN_WINDOW:]))
+        k = observer_gain_for_delay(self.k_force, self.stack.velocity_gain, delay, DELAY_MARGIN_DEG)
+        if abs(k - self.observer_gain) > 0.01 * self.k_force:
+            obs.set_force_gain(k)
+            self.observer_gain = k
 
     def _set_shape(self, shape: Shape, altitude: float | None) -> None:
         self.stack.set_shape(shape, altitude)

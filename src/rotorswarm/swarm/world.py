@@ -62,6 +62,7 @@ from rotorswarm.swarm.messages import (
 )
 from rotorswarm.swarm.node import CommandGate, case_of
 from rotorswarm.swarm.operator import MAX_COMMAND_BYTES, parse_command
+from rotorswarm.swarm.playout import Playout
 from rotorswarm.swarm.process import Status
 from rotorswarm.swarm.security import session_security
 from rotorswarm.swarm.transport import (
@@ -83,6 +84,7 @@ ANSWERING_PERIODS = 3  # real time: an agent that answered none of the last 3 sa
 # An attitude setpoint is flown closed loop by the autopilot's inner loop, so one this old still flies the
 # vehicle level and on course (PX4 leaves offboard mode after 0.5 s): it rides out network delay and loss.
 SETPOINT_HOLD_AFTER_S = 0.25
+PLAYOUT_MAX_S = 0.12  # s: the largest automatic playout delay (swarm/playout.py), half the setpoint hold
 # A setpoint's thrust above this multiple of the vehicle's largest, or body rates above this (rad/s), are
 # not a command but a forgery.
 MAX_SETPOINT_RATE = 20.0
@@ -137,6 +139,7 @@ class World(Simulation):
             # The flight controller's gyro feeds its inner loop: sampled at least at the loop's rate.
             est.imu.rate_hz = max(est.imu.rate_hz, cfg.inner_hz)
         self.fast_loops.append(("autopilot", cfg.inner_hz, self._inner))
+        self.playout = Playout(n, 1.0 / cfg.inner_hz, cfg.playout_delay, max_delay_s=PLAYOUT_MAX_S)
         self._inner_t = -1.0
         self.held_instants = np.zeros(n, int)  # control instants a vehicle was flown by its autopilot
         self.flipped = np.zeros(n, bool)  # past FLIP_TILT_DEG (reported once, again only after it righted)
@@ -334,10 +337,13 @@ class World(Simulation):
             for i in live:
                 if not self._answered(i, t) and self.ever_commanded[i]:
                     self.late_commands[i] += 1
-        self._take_commands()
+        self._take_commands(t)
         p = self.plant
         # A vehicle whose agent has not spoken yet holds, and counts its silence from the start (t = 0).
-        changes = self.autopilot.decide(t, est, self.last_cmd_stamp, p.on_ground)
+        # In attitude mode a vehicle is its agent's from the first setpoint flown (a received one may still
+        # wait in the playout buffer), and a setpoint's age is that of the one flown.
+        answered = self.flown_stamp if self.attitude_mode else self.last_cmd_stamp
+        changes = self.autopilot.decide(t, est, answered, p.on_ground)
         speeds = self._inner_at(t, est)
         for i, before, now in changes:
             if now == Flight.LANDED:
@@ -357,19 +363,24 @@ class World(Simulation):
         self.held_instants += (self.autopilot.flight != Flight.AGENT) & self.ever_commanded
         return speeds
 
-    def _take_commands(self) -> None:
-        """Each agent's newest command, as the vehicle's autopilot will fly it."""
+    def _take_commands(self, t: float) -> None:
+        """Each agent's newest command at ``t``, as the vehicle's autopilot will fly it: in rotor-speed mode
+        the newest that has arrived; in attitude mode the newest whose playout time has come (:mod:`.playout`:
+        the setpoint answering sample s is flown from s + D, a variable link delay made a fixed one)."""
         for i in range(self.cfg.n):
             got = self.motors.get(i)
             if got is not None and got[0] is not self._taken_cmd[i]:  # new since the last take (500 Hz in
                 self._taken_cmd[i] = got[0]  # attitude mode: each setpoint is decoded once)
-                self.ever_commanded[i] = True
-                self.flown_stamp[i] = got[0].stamp
                 if self.attitude_mode:
-                    T, R, w = split_setpoint(got[0].body)
-                    self.agent_sp.thrust[i], self.agent_sp.attitude[i], self.agent_sp.rate[i] = T, R, w
+                    self.playout.push(i, got[0].stamp, t, split_setpoint(got[0].body))
                 else:
+                    self.ever_commanded[i] = True
+                    self.flown_stamp[i] = got[0].stamp
                     self.agent_cmd[i] = got[0].body
+            if self.attitude_mode and (due := self.playout.due(i, t)) is not None:
+                self.ever_commanded[i] = True
+                self.flown_stamp[i] = due[0]
+                self.agent_sp.thrust[i], self.agent_sp.attitude[i], self.agent_sp.rate[i] = due[1]
 
     def _inner_at(self, t: float, est: StateEstimate) -> np.ndarray:
         """The autopilot's inner loop at ``t`` (once per instant): the rotor speeds it sends."""
@@ -383,7 +394,7 @@ class World(Simulation):
         if self.autopilot.passes_through(t):  # rotor-speed mode, all on their agents' commands: nothing changes
             return
         if self.attitude_mode:  # a setpoint is flown from the inner tick after it arrives, as a flight controller does
-            self._take_commands()
+            self._take_commands(t)
         self.rotor_cmd = self._inner_at(t, self._estimated(t))
         w = self.allocator.speeds_to_wrench(self.rotor_cmd)
         self.command = Command(w[:, 0], w[:, 1:])
@@ -570,6 +581,9 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
             for r in world.round_trips
         ]
         summary["autopilot_instants"] = world.held_instants.tolist()  # instants flown by the autopilot
+        if world.attitude_mode:  # the playout buffer (swarm/playout.py): each vehicle's delay at the end, and
+            summary["playout_delay_ms"] = np.round(1e3 * world.playout.delay, 1).tolist()  # the setpoints
+            summary["late_setpoints"] = world.playout.late.tolist()  # that came after their time
         summary["control_instants"] = round(res.info["sim_time_s"] * cfg.control_hz) + 1
         summary["rejected"] = dict(
             Counter(world.motors.rejected)
