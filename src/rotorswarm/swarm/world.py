@@ -15,7 +15,9 @@ command that answers a sample more than one control period old is not held open 
 its position, level, closed loop; after ``command_timeout`` without a fresh command it descends to a
 physical landing on the plant's ground (z = 0, vehicle/dynamics.py; its touchdown speed is reported) and
 stops its motors; a fresh command (a restarted agent) takes it back, from the air or the ground. The world
-keeps publishing every vehicle's sensor data throughout.
+keeps publishing every vehicle's sensor data throughout. In attitude mode each setpoint is flown a fixed
+delay after the sample it answers (:mod:`.playout`, ``playout_delay``), so that a link whose delay varies
+is flown as one whose delay is fixed.
 
 Every message is checked before use (:mod:`.messages`, :class:`~.transport.Inbox`): a rotor command must
 come from the agent's process (its nonce; another is taken only once the first is silent), within its
