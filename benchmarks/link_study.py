@@ -50,6 +50,7 @@ N = 4
 DURATION_S = 45.0
 COMPUTE_S = 0.002  # an agent's answer leaves this long after its sample arrived
 WINDOWS = ((15.0, 24.8), (30.0, 45.0))
+STALL_UNTIL_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,8 @@ class Condition:
     loss: float
     playout: float | str = "auto"
     observer: str | float = "scheduled"
+    stall: float = 0.0  # the first STALL_UNTIL_S: each of agent 2's samples and setpoints held 0.2 s with this
+    # probability, and every later one on its flow behind it (TCP's resend: its streams on a tcp/ link)
 
 
 CONDITIONS = {
@@ -73,6 +76,7 @@ CONDITIONS = {
         Condition("playout", (0.02, 0.04), 0.05, "auto", "nominal"),  # ... with the playout buffer
         Condition("scheduled", (0.02, 0.04), 0.05),  # ... and the observer's gain scheduled (the default)
         Condition("k10", (0.02, 0.04), 0.05, "auto", 10.0),  # ... with a faster observer instead
+        Condition("stalls", (0.02, 0.04), 0.05, stall=0.05),  # ... agent 2's streams on TCP for 10 s
     )
 }
 DESCRIBED = {
@@ -82,6 +86,7 @@ DESCRIBED = {
     "playout": "20-40 ms, 5 % loss; playout, k = 5",
     "scheduled": "20-40 ms, 5 % loss; playout, k scheduled",
     "k10": "20-40 ms, 5 % loss; playout, k = 10",
+    "stalls": "... and agent 2's streams stalling 10 s",
 }
 
 
@@ -129,7 +134,12 @@ def fly(cond: Condition, seed: int, duration: float = DURATION_S) -> dict:
     def send(flow: tuple, t: float, kind: str, payload) -> None:
         if rng.uniform() < cond.loss:
             return
-        arrival = max(t + rng.uniform(*cond.delay), last.get(flow, -np.inf))
+        hold = (
+            0.2
+            if flow[0] in ("sample", "setpoint") and flow[1] == 2 and t < STALL_UNTIL_S and rng.uniform() < cond.stall
+            else 0.0
+        )
+        arrival = max(t + rng.uniform(*cond.delay) + hold, last.get(flow, -np.inf))
         last[flow] = arrival
         heapq.heappush(queue, (arrival, next(order), kind, payload))
 
@@ -209,6 +219,8 @@ def fly(cond: Condition, seed: int, duration: float = DURATION_S) -> dict:
         "window_shape_max_m": max(w["shape_error_m"] for w in windows),
         "playout_ms": (1000 * world.playout.delay).round(1).tolist(),
         "observer_gain": [round(nd.observer_gain, 3) for nd in nodes],
+        "highest_m": float(P[:, :, 2].max()),
+        "events": [(round(e["t"], 2), e["event"], e["vehicle"]) for e in world.events],
     }
 
 

@@ -96,3 +96,41 @@ def test_a_vehicle_out_of_the_flight_area_is_landed_and_reported_once():
     cfg = SwarmConfig(n=3, shape={"type": "circle", "center": [0, 0], "radius": 1.0}, start=[[0, 0, 1]] * 3)
     summary = {"events": [{"t": 3.0, "event": events[0][0], "vehicle": 2, "reason": events[0][2]}], "converged_at_s": 1}
     assert any("left the flight area" in line for line in run_problems(cfg, summary))
+
+
+def test_a_vehicle_being_handed_back_does_not_tell_its_agent_that_it_flies_its_command():
+    """A SENSOR's ``flown`` names the agent's command only while the vehicle flies it alone: during a
+    hand-back's blend (and a hold) it is −1, so the agent's observer does not take its command as applied
+    (through a stalling link a vehicle handed back again and again flew mostly the hold's thrust, and its
+    agent's observer, told otherwise, wound up −15 N and climbed it out of the flight area)."""
+    from rotorswarm.control.base import StateEstimate
+    from rotorswarm.swarm.autopilot import AutopilotSettings, Flight
+    from rotorswarm.swarm.messages import decode, sensor_flown
+
+    n, sent = 3, []
+
+    class Pub:
+        def __init__(self, i: int) -> None:
+            self.i = i
+
+        def put(self, data: bytes) -> None:
+            sent.append((self.i, data))
+
+    settings = AutopilotSettings()
+    w = SimpleNamespace(
+        cfg=SimpleNamespace(n=n),
+        _sent_at={},
+        seq=0,
+        nonce=5,
+        autopilot=SimpleNamespace(
+            flight=np.array([Flight.AGENT, Flight.AGENT, Flight.HOLD]),
+            handback_from=np.array([-np.inf, 10.0 - 0.5 * settings.handback_s, -np.inf]),
+            s=settings,
+        ),
+        flown_stamp=np.array([9.96, 9.96, 9.5]),
+        sensor_pubs=[Pub(i) for i in range(n)],
+    )
+    zeros = np.zeros((n, 3))
+    est = StateEstimate(zeros, zeros, np.tile(np.eye(3), (n, 1, 1)), zeros, zeros)
+    World._publish(w, 10.0, est)
+    assert {i: sensor_flown(decode(d).body) for i, d in sent} == {0: 9.96, 1: None, 2: None}

@@ -439,8 +439,14 @@ class World(Simulation):
         while len(self._sent_at) > SENT_KEPT:
             self._sent_at.pop(next(iter(self._sent_at)))
         self.seq += 1
-        # Which of its agent's commands each vehicle flies now (the sample it answered), or −1: its autopilot's.
-        ours = (self.autopilot.flight == Flight.AGENT) & np.isfinite(self.flown_stamp)
+        # Which of its agent's commands each vehicle flies now (the sample it answered), or −1: its autopilot's,
+        # or a blend of both during a hand-back (the agent's observer must not take its command as applied
+        # then: through a link that stalls every few tenths of a second the vehicle is handed back again and
+        # again, flies mostly the hold's thrust, and an observer told otherwise wound up −15 N, then climbed it
+        # out of the flight area).
+        ap = self.autopilot
+        settled = t - ap.handback_from >= ap.s.handback_s
+        ours = (ap.flight == Flight.AGENT) & settled & np.isfinite(self.flown_stamp)
         flown = np.where(ours, self.flown_stamp, -1.0)
         for i, pub in enumerate(self.sensor_pubs):
             body = sensor_body(
