@@ -45,8 +45,8 @@ sitl: $(STAMP)
 # `serial` in tests/conftest.py) one at a time; both phases always run, and either failing fails.
 test: $(STAMP) browser lint sitl
 	$(BIN)/python -m rotorswarm.kernels  # one process compiles numba's caches before two workers load them
-	$(BIN)/python -m pytest -q -n 2 -m "not serial and not hog and not netns" --durations=15; a=$$?; \
-	$(BIN)/python -m pytest -q -m "serial and not netns" --durations=15; b=$$?; \
+	$(BIN)/python -m pytest -q -n 2 -m "not serial and not hog" --durations=15; a=$$?; \
+	$(BIN)/python -m pytest -q -m "serial" --durations=15; b=$$?; \
 	test $$a -eq 0 -a $$b -eq 0
 
 bench: $(STAMP) browser

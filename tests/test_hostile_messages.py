@@ -59,7 +59,7 @@ def _cfg(n: int = 3, **kw) -> SwarmConfig:
 
 
 def _state(sender=1, seq=1, stamp=0.5, nonce=7, mode=1.0) -> bytes:
-    return encode(Kind.STATE, sender, seq, stamp, time.time(), nonce, np.array([1.0, 2, 3, 0, 0, 0, mode]))
+    return encode(Kind.STATE, sender, seq, stamp, time.time(), nonce, np.array([1.0, 2, 3, 0, 0, 0, mode, 5]))
 
 
 def _sensor(sender=0, seq=1, stamp=0.5, nonce=9) -> bytes:
@@ -101,12 +101,21 @@ def _payload(data: bytes):
         (b"\0" * (MAX_MESSAGE_BYTES + 1), "oversized"),
         (_state()[:25], "truncated"),
         (_state()[:-12] + _state()[-4:], "bad length"),
-        (_forge(Kind.STATE, [np.nan, 0, 0, 0, 0, 0, 1]), "non-finite"),
+        (_forge(Kind.STATE, [np.nan, 0, 0, 0, 0, 0, 1, 0]), "non-finite"),
+        (_forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 1, np.nan]), "non-finite"),
+        (_forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 1, 0.5]), "bad mask"),
+        (_forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 1, -1]), "bad mask"),
+        (_forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 1, 2.0**52]), "bad mask"),
+        (_forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 1]), "bad length"),
         (_forge(Kind.SENSOR, [np.inf] + [0.0] * 21), "non-finite"),
-        (_forge(Kind.STATE, [1e300, 0, 0, 0, 0, 0, 1]), "out of range"),
-        (_forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 7]), "unknown mode"),
-        (_forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 1.5]), "unknown mode"),
-        (_forge(Kind.CONTROL, [3]), "unknown code"),
+        (_forge(Kind.STATE, [1e300, 0, 0, 0, 0, 0, 1, 0]), "out of range"),
+        (_forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 7, 0]), "unknown mode"),
+        (_forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 1.5, 0]), "unknown mode"),
+        (_forge(Kind.CONTROL, [4]), "unknown code"),
+        (_forge(Kind.CONTROL, [3]), "bad length"),  # "waiting" names an agent
+        (_forge(Kind.CONTROL, [1, 0]), "bad length"),  # start and stop name nobody
+        (_forge(Kind.CONTROL, [3, 1.5]), "out of range"),
+        (_forge(Kind.CONTROL, [3, -1]), "out of range"),
         (_forge(Kind.MOTOR, [-5.0, 1, 1, 1]), "out of range"),
         (_forge(99, [0.0]), "unknown kind"),
         (b"XX" + _state()[2:], "bad magic"),
@@ -130,8 +139,8 @@ def test_the_inbox_counts_every_bad_input_kind_and_keeps_the_good_message():
     for data in (
         good,
         good[:30],  # truncated
-        _forge(Kind.STATE, [0, 0, np.nan, 0, 0, 0, 1], seq=6),
-        _forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 7], seq=7),  # unknown mode: a neighbour must not crash
+        _forge(Kind.STATE, [0, 0, np.nan, 0, 0, 0, 1, 0], seq=6),
+        _forge(Kind.STATE, [0, 0, 0, 0, 0, 0, 7, 0], seq=7),  # unknown mode: a neighbour must not crash
         good,  # replayed
         _state(seq=2**32 - 1),  # far-future, from the same process
         b"\xff" * 80,
@@ -429,7 +438,7 @@ class Flood:
         nonce = genuine.nonce if genuine is not None else 1
         seq = genuine.seq if genuine is not None else 1
         stamp = genuine.stamp if genuine is not None else 0.0
-        size = {Kind.SENSOR: 21, Kind.STATE: 7, Kind.MOTOR: 4, Kind.CONTROL: 1}[kind]
+        size = {Kind.SENSOR: 22, Kind.STATE: 8, Kind.MOTOR: 4, Kind.CONTROL: 1}[kind]
         if genuine is not None and kind == Kind.MOTOR:
             size = len(genuine.body)
         choice = step % 10

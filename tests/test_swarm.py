@@ -25,7 +25,7 @@ from rotorswarm.swarm.ring import ring_neighbours
 from rotorswarm.swarm.transport import Inbox
 
 
-def _state(sender=1, seq=1, stamp=0.5, nonce=7, body=(1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0), sent=0.0) -> bytes:
+def _state(sender=1, seq=1, stamp=0.5, nonce=7, body=(1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0, 0.0), sent=0.0) -> bytes:
     return encode(Kind.STATE, sender, seq, stamp, sent, nonce, np.array(body))
 
 
@@ -52,7 +52,7 @@ def test_messages_round_trip():
         (lambda b: b"XX" + b[2:], "not a rotorswarm message"),
         (lambda b: b[:2] + bytes([SCHEMA_VERSION + 1]) + b[3:], "schema version"),
         (lambda b: b[:3] + bytes([99]) + b[4:], "unknown message kind"),
-        (lambda b: b[:-12] + b[-4:], "expected 7"),
+        (lambda b: b[:-12] + b[-4:], "expected 8"),
     ],
 )
 def test_bad_messages_are_rejected_with_the_reason(mangle, reason):
@@ -62,7 +62,7 @@ def test_bad_messages_are_rejected_with_the_reason(mangle, reason):
 
 def test_non_finite_numbers_are_rejected():
     with pytest.raises(MessageError, match="non-finite"):
-        decode(_state(body=(np.nan, 0, 0, 0, 0, 0, 1)))
+        decode(_state(body=(np.nan, 0, 0, 0, 0, 0, 1, 0)))
 
 
 def test_inbox_keeps_the_newest_and_counts_rejections():
@@ -203,7 +203,7 @@ def test_a_moving_shape_is_fenced_over_its_whole_motion():
 def test_header_layout_is_what_the_docs_say():
     data = _state(sender=5, seq=9, stamp=2.5, nonce=11, sent=3.0)
     magic, version, kind, sender, seq, stamp, sent, nonce = struct.unpack_from("<2sBBHIddI", data)
-    assert (magic, version, kind, sender, seq, stamp, sent, nonce) == (b"RS", 2, 2, 5, 9, 2.5, 3.0, 11)
+    assert (magic, version, kind, sender, seq, stamp, sent, nonce) == (b"RS", 3, 2, 5, 9, 2.5, 3.0, 11)
 
 
 def test_a_run_reports_what_went_wrong():

@@ -15,12 +15,14 @@ Two tests share one flight (module fixture ``flight``):
 * ``test_four_agents_fly_across_hosts_through_delay_loss_and_a_partition`` (in ``make test``, serial): no
   vehicle lost or tilted past 35°, every agent's streams up, the partitioned agent held by its autopilot
   and rejoining by itself, the others unaffected by the cut link (no hold, no descent), shape error < 5 cm before the cut and at the end, separation kept;
-* ``test_across_hosts_the_formation_is_balanced_within_3_percent`` (marker ``netns``, **not in ``make
-  test``**: in one CI run of 2026-12-18 the formation settled rotating and unbalanced, 54 %, a failure not
-  understood yet; docs/reliability.md): the issue's balance bound, < 3 % before the cut and at the end. Until 2026-12-18 it held in 4 of 10 runs (1–2 cm
-  of gap wander); it holds since the world plays each setpoint out at a fixed delay (swarm/playout.py)
-  and each agent schedules its observer's gain on the loop delay (control/delay_margin.py): 10 of 10
-  runs, balance 0.8–2.7 % (docs/reliability.md, "Across hosts").
+* ``test_across_hosts_the_formation_is_balanced_within_3_percent`` (in ``make test``, serial): the
+  issue's balance bound, < 3 % before the cut and at the end. Until 2026-12-18 it held in 4 of 10 runs
+  (1–2 cm of gap wander); it held in 21 of 23 once the world played each setpoint out at a fixed delay
+  (swarm/playout.py) and each agent scheduled its observer's gain on the loop delay
+  (control/delay_margin.py). One of the two failures, in CI, was a formation settled rotating and 54 %
+  unbalanced: one agent was deaf to a neighbour all run (a declaration lost on a ``udp/`` link) and
+  healed its ring around it while the others flew with it. Since 2026-12-18 an agent that does not hear
+  a neighbour another agent hears dials again (swarm/hearing.py; docs/reliability.md, "Across hosts").
 
 Until 2026-12-18 the control streams had a ``udp/``-only Zenoh session of their own, and one agent's
 streams stayed deaf in most runs (a lost or reordered declaration is never resent on ``udp/``); now each
@@ -216,6 +218,10 @@ def flight(network, tmp_path_factory):
         world.get("round_trip_ms"),
         "events:",
         [(round(e["t"], 2), e["event"], e["vehicle"]) for e in events],
+        "redials:",
+        {i: res[f"agent-{i}"].get("reconnect_log") for i in range(N)},
+        "neighbour messages:",
+        [res[f"agent-{i}"].get("neighbour_messages") for i in range(N)],
     )
     return out
 
@@ -269,7 +275,6 @@ def test_four_agents_fly_across_hosts_through_delay_loss_and_a_partition(flight)
         assert m["min_separation_m"] >= cfg.min_separation - 0.05, (when, m)
 
 
-@pytest.mark.netns  # not in `make test`: a rare gross failure is not understood yet (module docstring)
 def test_across_hosts_the_formation_is_balanced_within_3_percent(flight):
     # What holds it (docs/swarm.md, "Command modes"): each vehicle flies its setpoints a fixed delay after
     # their samples (the playout buffer, 80–84 ms through these links), and each agent has slowed its

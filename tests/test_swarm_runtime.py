@@ -146,7 +146,7 @@ def test_six_agent_processes_fly_the_single_process_formation(swarm_factory):
         ]
         for c in bad_commands:
             op.send(c, check=False)
-        good = np.array([0.0, 0, 0, 0, 0, 0, 1])
+        good = np.array([0.0, 0, 0, 0, 0, 0, 1, 0])
         bad_version = bytearray(encode(Kind.STATE, 1, 10**6, 99.0, time.time(), 1, good))
         bad_version[2] = SCHEMA_VERSION + 1
         corrupted = bytearray(encode(Kind.STATE, 1, 10**6, 99.0, time.time(), 1, good))

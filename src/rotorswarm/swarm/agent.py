@@ -21,6 +21,10 @@ Faults handled on board:
   sent: the vehicle's autopilot holds it level and lands it physically); when the data return — while
   landing, or within ``rejoin_timeout`` of the landing — the agent rejoins and flies on without a restart,
   else the process ends;
+* a deaf link (connected, yet one way nothing arrives: a declaration lost on a ``udp/`` link) → the
+  agent dials again (:meth:`Agent._check_link`): when the world flies none of its commands or sends no
+  samples, when another agent reports hearing a neighbour this one does not hear (the *heard* mask of
+  every STATE, :mod:`.hearing`), or when, before the start, the world keeps saying it waits for this agent;
 * bad messages (oversized — refused from their length —, schema version, truncation, checksum,
   non-finite numbers, an unknown mode, a replayed or far-future sequence number, unknown or unlinked
   sender, a second process with this agent's id, a CONTROL stop not from the world's process) are dropped,
@@ -43,9 +47,11 @@ import numpy as np
 from rotorswarm.errors import ConfigError
 from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.failsafe import Action, Failsafe
+from rotorswarm.swarm.hearing import DeafWatch, heard_mask
 from rotorswarm.swarm.messages import (
     CONTROL_START,
     CONTROL_STOP,
+    CONTROL_WAITING,
     MAX_MESSAGE_BYTES,
     Kind,
     Message,
@@ -60,6 +66,7 @@ from rotorswarm.swarm.messages import (
 from rotorswarm.swarm.node import OnboardNode
 from rotorswarm.swarm.operator import MAX_COMMAND_BYTES, parse_command
 from rotorswarm.swarm.process import Status, quiet_gc
+from rotorswarm.swarm.ring import FLYING_MODES
 from rotorswarm.swarm.security import session_security
 from rotorswarm.swarm.transport import (
     Inbox,
@@ -78,6 +85,14 @@ from rotorswarm.swarm.transport import (
 RECONNECT_AFTER_S = 2.0
 DEAF_AFTER_S = 4.0
 RECONNECT_MAX_S = 30.0
+# … or that has been deaf for DEAF_PEER_S to an agent it subscribes to while another agent hears that one
+# (swarm/hearing.py), checked every DEAF_CHECK_S.
+DEAF_PEER_S = 3.0
+DEAF_CHECK_S = 0.1
+# … or, before the start, that has announced itself for WORLD_UNHEARD_S while the world said, all along,
+# that it was still waiting for this agent (CONTROL "waiting": the world is deaf to its states).
+WORLD_UNHEARD_S = 3.0
+RECONNECT_LOG_MAX = 50  # the redials kept in the summary, with their reasons
 # The stamp of the "I am here" states before the start: before any instant of the world's clock, so that
 # in lock-step a neighbour's hello is never taken for its state of the first instant.
 HELLO_STAMP = -1.0
@@ -110,6 +125,7 @@ class Agent:
         self.world_nonce: int | None = None
         self.peer_nonce: dict[int, int] = {}
         self.suspect: set[int] = set()  # lock-step: neighbours that did not answer in time
+        self.world_waits_for: set[int] = set()  # the agents the world said, before the start, it waited for
         self.control_rejected: dict[str, int] = {}  # CONTROL and operator messages refused, and handler errors
         self._refusal_window = [0.0, 0]  # (start, refusals reported) of the current second
         self.stats: dict[str, Any] = {
@@ -135,6 +151,9 @@ class Agent:
         )
         self._peer_subs: dict[int, Any] = {}
         self.reconnects = 0
+        self.reconnect_log: list[dict[str, Any]] = []
+        self.deaf_watch = DeafWatch({k: cfg.links(k) for k in range(cfg.n)}, cfg.neighbour_timeout, DEAF_PEER_S)
+        self._deaf_checked_at = -np.inf
         self._reconnect_wait = RECONNECT_AFTER_S
         self._reconnect_ok_at = 0.0
         self._world_at = -np.inf  # when the world's start (or its first sample) was learned (monotonic)
@@ -183,13 +202,18 @@ class Agent:
         self._connected_at = self._flown_at = self._sample_at = now
         self._commanding_since: float | None = None  # since when this agent has been sending commands
         self._last_command_at = -np.inf
+        self._announcing_since: float | None = None  # the first "I am here" state on this session
+        self._unheard: tuple[float, float] | None = None  # (first, last) "waiting for me" from the world
 
     def _check_link(self, now: float) -> None:
         """With ``transport = "tcp+udp"``: dial again (:meth:`_reconnect`) when the world has not flown this
         agent's commands for RECONNECT_AFTER_S while it sent them, or, once the world has started, no sample
         came for DEAF_AFTER_S (counted from the start, the last sample or the last dial, whichever is
         latest: counted from before the start, a world that had waited for another agent made every agent
-        dial again at t = 0)."""
+        dial again at t = 0), or, while flying, this agent has been deaf for DEAF_PEER_S to an agent it
+        subscribes to while another agent it hears reports hearing that one (:class:`~.hearing.DeafWatch`),
+        or, before the start, the world has said for WORLD_UNHEARD_S that it is still waiting for this
+        agent while it announced itself (:meth:`_world_deaf_for`)."""
         if self.cfg.transport != "tcp+udp" or now < self._reconnect_ok_at:
             return
         why = None
@@ -201,10 +225,27 @@ class Agent:
         elif self.world_nonce is not None and silent > DEAF_AFTER_S:
             # (the world has started: its start, or its samples, came; before that no sample is due)
             why = f"no sample for {silent:.1f} s"
+        elif self.world_nonce is None and (unheard := self._world_deaf_for(now)) is not None:
+            why = f"the world has not heard me for {unheard:.1f} s (it says it is waiting for me)"
+        elif self.world_nonce is not None and now - self._deaf_checked_at >= DEAF_CHECK_S:
+            self._deaf_checked_at = now
+            if self.failsafe.mode not in FLYING_MODES:
+                self.deaf_watch.reset()  # deafness counts while flying only
+            elif got := self.deaf_watch.check(now, self._peer_subs, self._neighbour_states(), self.last_t):
+                why = f"agent {got[0]} unheard for {got[2]:.1f} s while agent {got[1]} hears it"
         if why is not None:
             self._reconnect(why)
             self._reconnect_ok_at = now + self._reconnect_wait
             self._reconnect_wait = min(2.0 * self._reconnect_wait, RECONNECT_MAX_S)
+
+    def _world_deaf_for(self, now: float) -> float | None:
+        """Before the start: how long the world has said it is waiting for this agent while it announced
+        itself, if that is WORLD_UNHEARD_S or more and the world still says so (its last "waiting" is
+        under 2 s old), else None."""
+        if self._unheard is None or self._announcing_since is None or now - self._unheard[1] > 2.0:
+            return None
+        since = now - max(self._unheard[0], self._announcing_since)
+        return since if since >= WORLD_UNHEARD_S else None
 
     def _reconnect(self, why: str) -> None:
         """Close the session and open a new one: new transports, on which every declaration is sent again.
@@ -212,10 +253,17 @@ class Agent:
         With ``transport = "tcp+udp"`` a pair's ``udp/`` link can come up before its ``tcp/`` one, and the
         declarations sent on it then are lost for good if a datagram is (Zenoh sends each once): one side
         never learns of the other's subscription (seen about once in eight 4-agent runs through 5 % loss:
-        an agent's setpoints unheard for 9 s). The agent notices from its samples — its commands are not
-        the ones flown, or no sample comes — and dials again."""
+        an agent's setpoints unheard for 9 s); and an acceptor can keep a ``udp/`` link whose opener gave
+        up its handshake, and send into it until the link's lease ends. The agent notices from its samples
+        — its commands are not the ones flown, or no sample comes —, from its neighbours — one it does not
+        hear is heard by another (:mod:`.hearing`: a pair deaf one way from the start in 5 of 20 bare
+        4-peer trials through 5 % loss here) —, or, before the start, from the world's "waiting" messages,
+        and dials again."""
         self.reconnects += 1
         self.log.warning("reconnecting (%d): %s", self.reconnects, why)
+        if len(self.reconnect_log) < RECONNECT_LOG_MAX:
+            self.reconnect_log.append({"t": round(self.last_t, 3), "why": why})
+        self.deaf_watch.reset()
         listen_to = set(self._peer_subs)
         for sub in [*self._subs, *self._peer_subs.values()]:
             try:
@@ -264,6 +312,14 @@ class Agent:
             self._refuse_control(f"{msg.kind.name} on the control key")
             return
         code = int(msg.body[0])
+        if code == CONTROL_WAITING:  # before the start: the world has not heard agent body[1] yet
+            who = int(msg.body[1])
+            if msg.sender == 0 and self.world_nonce is None and who < self.cfg.n:
+                self.world_waits_for.add(who)
+                if who == self.i:
+                    now = time.monotonic()
+                    self._unheard = (self._unheard[0] if self._unheard else now, now)
+            return
         if code == CONTROL_START and msg.sender == 0 and self.world_nonce is None:
             self.world_nonce = msg.nonce  # the world as learned at the start
             self._world_at = time.monotonic()
@@ -343,7 +399,8 @@ class Agent:
     # -- publishing ---------------------------------------------------------------------------------------
     def _send_state(self, t: float, position: np.ndarray, velocity: np.ndarray) -> None:
         self.seq += 1
-        body = state_body(position, velocity, self.failsafe.mode)
+        heard = heard_mask(self.links, self._neighbour_states(), t, self.cfg.neighbour_timeout)
+        body = state_body(position, velocity, self.failsafe.mode, heard)
         self.state_pub.put(encode(Kind.STATE, self.i, self.seq, t, time.time(), self.nonce, body))
 
     def _send_motor(self, t: float, body: np.ndarray) -> None:
@@ -450,6 +507,8 @@ class Agent:
                     if now - last_hello > 0.1:  # "I am here", at 10 Hz, before the start
                         self._send_state(HELLO_STAMP, np.zeros(3), np.zeros(3))
                         last_hello = now
+                        if self._announcing_since is None:
+                            self._announcing_since = now
                 elif action.thrust is not None:  # hold, land, or done: the failsafe's own actions
                     # No motor command: an open-loop guess of hover thrust from the agent's nominal model
                     # (which may be the wrong mass) would override the vehicle's autopilot, which has the
@@ -525,6 +584,7 @@ class Agent:
             "loop_delay_ms": _percentiles(1000.0 * np.asarray(self.node.loop_delays)),
             "observer_gain": round(self.node.observer_gain, 3),  # the force gain the loop delay left (1/s)
             "reconnects": self.reconnects,
+            "reconnect_log": self.reconnect_log,  # world time and reason of each redial (the first 50)
             "rejected": self._rejected(),
             "rejected_by_reason": self._rejected_by_reason(),
             "mpc_failures": self.node.stack.failures,

@@ -17,16 +17,20 @@ SENSOR     world → agent i      position 3, velocity 3, attitude R 9 (row-majo
                                 (body), acceleration 3 (world, gravity removed), flown 1
                                 (the stamp of the sample the command the vehicle flies
                                 answered; −1: the autopilot's own, or none)              = 22
-STATE      agent i → neighbours  position 3, velocity 3, mode 1                            = 7
+STATE      agent i → neighbours  position 3, velocity 3, mode 1, heard 1 (a bit mask of the
+                                sender's linked agents it heard lately: swarm/hearing.py) = 8
 MOTOR      agent i → world      rotor speed commands (rad/s) × M                          = M
 SETPOINT   agent i → world      thrust 1 (N), attitude quaternion 4 (w, x, y, z; body to
            (the motor key)      world), body rates 3 (rad/s): autopilot mode               = 8
 CONTROL    world → all          code 1 (1 start, 2 stop)                                  = 1
+                                or code 3 (waiting: before the start, the world has not
+                                heard agent i yet) and i                                  = 2
 =========  ==================  ========================================================================
 
 :func:`decode` checks the size first (more than :data:`MAX_MESSAGE_BYTES` is refused unread), then
 rejects a wrong magic, an unknown schema version or kind, a truncated or over-long payload, a bad
-checksum, non-finite or implausibly large numbers, a STATE whose mode is not a :class:`Mode`, a CONTROL
+checksum, non-finite or implausibly large numbers, a STATE whose mode is not a :class:`Mode` or whose
+heard mask is not an integer in [0, 2**52), a CONTROL
 code that is not start or stop, negative rotor speeds, and a SETPOINT with a negative thrust or a
 quaternion whose norm is not within [0.5, 2] (one near 1 is normalised by :func:`split_setpoint`): each with a :class:`MessageError` whose
 ``reason`` is one short category (what receivers count) and whose text says the details.
@@ -52,7 +56,7 @@ from enum import IntEnum
 
 import numpy as np
 
-SCHEMA_VERSION = 2  # 2 (2026-12-18): SENSOR carries the stamp of the command flown
+SCHEMA_VERSION = 3  # 2 (2026-12-18): SENSOR carries the stamp of the command flown; 3: STATE its heard mask
 MAGIC = b"RS"
 _HEADER = struct.Struct("<2sBBHIddI")
 _CRC = struct.Struct("<I")
@@ -76,13 +80,15 @@ class Mode(IntEnum):
     LANDED = 4
 
 
-# Fixed body lengths (None: variable, e.g. MOTOR has one value per rotor).
-_BODY = {Kind.SENSOR: 22, Kind.STATE: 7, Kind.MOTOR: None, Kind.CONTROL: 1, Kind.SETPOINT: 8}
+# Body lengths (None: variable, e.g. MOTOR has one value per rotor; a tuple: one of those, by the CONTROL code).
+_BODY = {Kind.SENSOR: 22, Kind.STATE: 8, Kind.MOTOR: None, Kind.CONTROL: (1, 2), Kind.SETPOINT: 8}
 MAX_ROTORS = 12
 MAX_MESSAGE_BYTES = _HEADER.size + 8 * max(22, MAX_ROTORS) + _CRC.size  # the largest message (a SENSOR)
 MAX_ABS = 1e6  # no number on the control path is this large (m, m/s, rad/s, s of world time)
 STATE_MODE = 6  # index of the mode in a STATE body
-CONTROL_START, CONTROL_STOP = 1, 2
+STATE_HEARD = 7  # index of the heard mask (not bounded by MAX_ABS: a mask of up to 52 bits)
+HEARD_LIMIT = float(1 << 52)
+CONTROL_START, CONTROL_STOP, CONTROL_WAITING = 1, 2, 3
 REPLAY_WINDOW = 1 << 16  # the largest sequence step a receiver follows (10 min of one agent's traffic)
 # A new process under a sender's id is taken only after the one heard so far has been silent this long (s,
 # wall time): a restart takes seconds (a process starts, loads and warms up), while a stall of the running
@@ -113,11 +119,18 @@ class Message:
     body: np.ndarray
 
 
+def _length_ok(kind: Kind, n: int) -> bool:
+    """Whether a body of ``n`` numbers has a length ``kind`` can have (:data:`_BODY`)."""
+    want = _BODY[kind]
+    if want is None:
+        return 1 <= n <= MAX_ROTORS
+    return n in want if isinstance(want, tuple) else n == want
+
+
 def encode(kind: Kind, sender: int, seq: int, stamp: float, sent: float, nonce: int, body: np.ndarray) -> bytes:
     body = np.ascontiguousarray(body, dtype="<f8").ravel()
-    n = _BODY[kind]
-    if n is not None and len(body) != n:
-        raise MessageError(f"{kind.name} carries {n} numbers, got {len(body)}", "bad length")
+    if not _length_ok(kind, len(body)):
+        raise MessageError(f"{kind.name} carries {_BODY[kind]} numbers, got {len(body)}", "bad length")
     head = _HEADER.pack(MAGIC, SCHEMA_VERSION, int(kind), sender, seq & 0xFFFFFFFF, stamp, sent, nonce & 0xFFFFFFFF)
     data = head + body.tobytes()
     return data + _CRC.pack(zlib.crc32(data))
@@ -148,24 +161,41 @@ def decode(data: bytes) -> Message:
     if payload % 8:
         raise MessageError(f"{kind.name}: body of {payload} bytes is not a whole number of float64", "bad length")
     n = payload // 8
-    want = _BODY[kind]
-    if (want is not None and n != want) or (want is None and not 1 <= n <= MAX_ROTORS):
-        raise MessageError(
-            f"{kind.name}: {n} numbers, expected {want if want is not None else f'1..{MAX_ROTORS}'}", "bad length"
-        )
+    if not _length_ok(kind, n):
+        want = _BODY[kind]
+        expected = want if want is not None else f"1..{MAX_ROTORS}"
+        raise MessageError(f"{kind.name}: {n} numbers, expected {expected}", "bad length")
     (crc,) = _CRC.unpack_from(data, len(data) - _CRC.size)
     if crc != zlib.crc32(data[: -_CRC.size]):
         raise MessageError(f"{kind.name} from {sender}: checksum mismatch (corrupted payload)", "checksum")
     body = np.frombuffer(data, dtype="<f8", count=n, offset=_HEADER.size).astype(float)
+    bounded = body[:STATE_HEARD] if kind == Kind.STATE else body  # a STATE's mask is checked below
     # One vector test for the common case (NaN fails every comparison); the reason only when it fails.
-    if not ((np.abs(body) <= MAX_ABS).all() and abs(stamp) <= MAX_ABS and math.isfinite(sent)):
+    if not ((np.abs(bounded) <= MAX_ABS).all() and abs(stamp) <= MAX_ABS and math.isfinite(sent)):
         if not (np.isfinite(body).all() and math.isfinite(stamp) and math.isfinite(sent)):
             raise MessageError(f"{kind.name} from {sender}: non-finite numbers", "non-finite")
         raise MessageError(f"{kind.name} from {sender}: a number beyond {MAX_ABS:g}", "out of range")
-    if kind == Kind.STATE and float(body[STATE_MODE]) not in _MODE_VALUES:
-        raise MessageError(f"STATE from {sender}: mode {float(body[STATE_MODE])!r} is not a known mode", "unknown mode")
-    if kind == Kind.CONTROL and body[0] not in (CONTROL_START, CONTROL_STOP):
-        raise MessageError(f"CONTROL from {sender}: code {float(body[0])!r} is neither start nor stop", "unknown code")
+    if kind == Kind.STATE:
+        if float(body[STATE_MODE]) not in _MODE_VALUES:
+            raise MessageError(
+                f"STATE from {sender}: mode {float(body[STATE_MODE])!r} is not a known mode", "unknown mode"
+            )
+        heard = float(body[STATE_HEARD])
+        if not math.isfinite(heard):
+            raise MessageError(f"STATE from {sender}: non-finite numbers", "non-finite")
+        if not (0.0 <= heard < HEARD_LIMIT and heard.is_integer()):
+            raise MessageError(f"STATE from {sender}: heard mask {heard!r} is not an integer in [0, 2**52)", "bad mask")
+    if kind == Kind.CONTROL:
+        if body[0] not in (CONTROL_START, CONTROL_STOP, CONTROL_WAITING):
+            raise MessageError(
+                f"CONTROL from {sender}: code {float(body[0])!r} is not start, stop or waiting", "unknown code"
+            )
+        if n != (2 if body[0] == CONTROL_WAITING else 1):
+            raise MessageError(f"CONTROL from {sender}: {n} numbers for code {int(body[0])}", "bad length")
+        if n == 2 and not (float(body[1]).is_integer() and 0 <= body[1] <= 0xFFFF):
+            raise MessageError(
+                f"CONTROL from {sender}: waiting for {float(body[1])!r}, not an agent id", "out of range"
+            )
     if kind == Kind.MOTOR and body.min() < 0:
         raise MessageError(f"MOTOR from {sender}: negative rotor speed", "out of range")
     if kind == Kind.SETPOINT:
@@ -270,9 +300,16 @@ def sensor_body(position, velocity, attitude, angular_velocity, acceleration, fl
     )
 
 
-def state_body(position, velocity, mode: Mode) -> np.ndarray:
-    """A STATE body: position, velocity and the sender's mode."""
-    return np.concatenate([np.ravel(position), np.ravel(velocity), [float(mode)]])
+def state_body(position, velocity, mode: Mode, heard: int = 0) -> np.ndarray:
+    """A STATE body: position, velocity, the sender's mode and the mask of its links it heard lately."""
+    if not 0 <= heard < 1 << 52:
+        raise MessageError(f"heard mask {heard} is not in [0, 2**52)", "bad mask")
+    return np.concatenate([np.ravel(position), np.ravel(velocity), [float(mode), float(heard)]])
+
+
+def heard_of(body: np.ndarray) -> int:
+    """The heard mask of a STATE body (:func:`decode` has checked it is an integer in range)."""
+    return int(body[STATE_HEARD])
 
 
 def setpoint_body(thrust: float, attitude: np.ndarray, rate: np.ndarray) -> np.ndarray:

@@ -53,7 +53,9 @@ from rotorswarm.sim.runner import Simulation
 from rotorswarm.swarm.autopilot import Autopilot, AutopilotSettings, Flight
 from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.messages import (
+    CONTROL_START,
     CONTROL_STOP,
+    CONTROL_WAITING,
     Kind,
     Message,
     MessageError,
@@ -280,19 +282,28 @@ class World(Simulation):
         p.state[:] = saved
 
     def wait_for_agents(self, timeout: float = 60.0) -> list[int]:
-        """Block until every agent has said it is there (its first STATE), or ``timeout``; returns the missing."""
+        """Block until every agent has said it is there (its first STATE), or ``timeout``; returns the missing.
+
+        Every second of the wait, the world says whom it is still waiting for (a CONTROL "waiting" for each
+        agent not heard yet): an agent that is announcing itself and hears that the world does not hear it
+        knows its link to the world is deaf, and dials again (:meth:`~.agent.Agent._check_link`; a
+        declaration lost on a ``udp/`` link had the world wait its whole minute for one agent in 2 of 10
+        runs across hosts)."""
         end = time.monotonic() + timeout
         ok = False
         while not ok and time.monotonic() < end:
             ok = self.states.wait(lambda: len(self.states.latest) >= self.cfg.n, min(1.0, end - time.monotonic()))
+            for i in [] if ok else [i for i in range(self.cfg.n) if i not in self.states.latest]:
+                self._control_msg(CONTROL_WAITING, i)
         missing = [i for i in range(self.cfg.n) if i not in self.states.latest]
         if not ok:
             self.log.warning("starting without agents %s", missing)
         return missing
 
-    def _control_msg(self, code: int) -> None:
+    def _control_msg(self, code: int, *args: float) -> None:
         self.seq += 1
-        self.control_pub.put(encode(Kind.CONTROL, 0, self.seq, 0.0, time.time(), self.nonce, np.array([code])))
+        body = np.array([code, *args], float)
+        self.control_pub.put(encode(Kind.CONTROL, 0, self.seq, 0.0, time.time(), self.nonce, body))
 
     # -- the control instant -------------------------------------------------------------------------
     def _begin_instant(self, t: float) -> None:
@@ -559,7 +570,7 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
         missing = world.wait_for_agents()
         world.states_sub.undeclare()  # the states were needed for the roll call only
         world.states_sub = None
-        world._control_msg(1)
+        world._control_msg(CONTROL_START)
         log.info("started: %d of %d agents present", cfg.n - len(missing), cfg.n)
         res = world.run(cfg.duration, progress=record)
         interrupted = bool(res.info["interrupted"])
