@@ -4,6 +4,7 @@ stopped by the test; the results equal the local run's, seed by seed."""
 from __future__ import annotations
 
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -44,13 +45,21 @@ def _ours(tmp: str, groups: set[int]) -> list[int]:
 
 
 @pytest.fixture
-def ray_cluster():
+def ray_cluster(monkeypatch):
     """``ray start`` a head and a worker node (1 CPU each) in a temporary folder; yields the address.
 
+    The cluster uses Ray's token authentication (its default since Ray 2.61: ``ray start`` refuses to
+    start a head without a token): a fresh token in the folder (mode 0600), named to both nodes and to
+    this process, the sweep's driver, by ``RAY_AUTH_TOKEN_PATH`` — as docs/sweeps.md tells users to do.
     Everything they started is killed afterwards, by process group and by the folder in its command line.
     """
     tmp = tempfile.mkdtemp(prefix="rsray-", dir="/tmp")
     port = _free_port()
+    token = Path(tmp) / "auth_token"
+    token.touch(mode=0o600)
+    token.write_text(secrets.token_hex(32))
+    for name, value in (("RAY_AUTH_MODE", "token"), ("RAY_AUTH_TOKEN_PATH", str(token))):
+        monkeypatch.setenv(name, value)
     env = dict(os.environ, RAY_TMPDIR=tmp, RAY_USAGE_STATS_ENABLED="0")
     groups: set[int] = set()
     common = ["--node-ip-address", "127.0.0.1", "--num-cpus", "1", "--disable-usage-stats"]
