@@ -88,7 +88,12 @@ def test_a_vehicle_never_commanded_holds_where_it_is():
 
 @pytest.mark.parametrize(
     "kw, field",
-    [({"hold_after_s": 0.0}, "autopilot.hold_after_s"), ({"land_after_s": 0.001}, "autopilot.land_after_s")],
+    [
+        ({"hold_after_s": 0.0}, "autopilot.hold_after_s"),
+        ({"land_after_s": 0.001}, "autopilot.land_after_s"),
+        ({"max_force_fraction": 1.0}, "autopilot.max_force_fraction"),
+        ({"max_force_fraction": float("nan")}, "autopilot.max_force_fraction"),
+    ],
 )
 def test_bad_settings_name_the_field(kw, field):
     with pytest.raises(ConfigError) as e:
@@ -228,3 +233,46 @@ def test_the_inner_loop_passes_through_only_while_it_changes_nothing():
     assert not ap.passes_through(0.3) and ap.passes_through(0.47)
     model, _ = onboard_model(FormationCase("ap", Circle((0, 0, 1.0), 1.0), grid_start(1, 1.5), realistic=False))
     assert not Autopilot(model, Allocator(af), 1, AutopilotSettings(), attitude=True).passes_through(1.0)
+
+
+@pytest.mark.parametrize("compensated", [True, False], ids=["with b̂_F", "without"])
+def test_a_vehicle_held_again_and_again_keeps_its_altitude_with_the_force_estimate(compensated):
+    """The hold's thrust takes the autopilot's own b̂_F (swarm/autopilot.py): the vehicle is 1/0.9 times as
+    heavy as its model believes, and its agent, whose rotor speeds hover it exactly, is late for 2 instants
+    in every 6 (a hold, then a hand-back blend, over and over, as on a loaded machine). With the estimate the
+    vehicle stays within 2 cm of its height for 10 s; without it (``max_force_fraction = 0``, the hold on the
+    model's mass and an integral that restarts at each hold) every hold sinks it, and it comes down to the
+    ground: the 16-agent CI failure of 2026-12-18."""
+    plant, base, af = _setup(1)
+    frac = AutopilotSettings().max_force_fraction if compensated else 0.0
+    ap = Autopilot(base.model, base.allocator, 1, AutopilotSettings(inner_hz=INNER, max_force_fraction=frac))
+    cmd = np.full((1, af.n_rotors), af.hover_speed())  # the true vehicle's hover
+    answered, z, held = np.array([0.0]), [], 0
+    every = round(INNER / 50.0)  # control instants at 50 Hz, the inner loop at 500 Hz
+    for k in range(int(12 * INNER)):
+        t = k / INNER
+        if k % every == 0:
+            if t < 2.0 or (k // every) % 6 < 4:
+                answered[:] = t
+            ap.decide(t, _est(plant), answered, plant.on_ground)
+            held += int(ap.flight[0] != Flight.AGENT)
+        plant.step(ap.inner(t, _est(plant), cmd), 2)
+        z.append(plant.position[0, 2])
+    z = np.array(z)[int(2 * INNER) :]
+    assert held > 150  # the pattern holds the vehicle a third of the time
+    if compensated:
+        assert np.abs(z - 1.5).max() < 0.02, (z.min(), z.max())
+        assert ap.force_estimate[0, 2] == pytest.approx(-(1 / 0.9 - 1) * base.model.mass * 9.81, rel=0.05)
+    else:
+        assert z.min() < 0.5  # the cause of the sink, shown: the same pattern without the estimate
+
+
+def test_the_hold_s_force_estimate_is_bounded():
+    """A ground contact or a collision shows up in b̂_F as a push; the hold compensates at most
+    ``max_force_fraction`` of the weight, so its thrust never goes to zero in the air."""
+    _, ap, _ = _setup(2)
+    weight = ap.model.mass * ap.model.gravity
+    ap.force_estimate[:] = [[0.0, 0.0, 5.0 * weight], [0.0, 0.1 * weight, 0.0]]
+    b = ap._bounded_force(np.array([0, 1]))
+    assert np.linalg.norm(b[0]) == pytest.approx(ap.s.max_force_fraction * weight)
+    assert b[1] == pytest.approx([0.0, 0.1 * weight, 0.0])  # within the bound: as estimated

@@ -17,10 +17,19 @@ holds, then lands. The world gives each simulated vehicle that layer, on the *si
 * an older one is not held open loop (a stale rotor command flips a vehicle within a second): the
   vehicle **holds** the position where the hold began, level — the net acceleration
   ``a = k_p (p_hold − p) − k_v v`` at every control instant as an attitude setpoint
-  (:func:`~rotorswarm.control.mpc.attitude_setpoint`, (4.5)–(4.8)), flown by the inner loop;
+  (:func:`~rotorswarm.control.mpc.attitude_setpoint`, (4.5)–(4.8)), flown by the inner loop. Its thrust
+  ``F' = m (a + g e3) − b̂_F`` takes the force estimate b̂_F of the autopilot's own 6D observer, which runs
+  at the inner rate whoever flies (it is fed the wrench actually sent, the agent's or its own): a
+  vehicle heavier than the model believes (the swarm's software believes 90 % of the mass) is held at
+  its altitude from the first instant. (Without it, every hold began 10 % of the weight short until the
+  integral below caught up, and that integral starts from zero at each hold: on a loaded machine, where
+  late commands put vehicles in a hold every few tenths of a second, the 16-agent swarm sank by 0.1–0.4 m
+  and one vehicle settled onto the ground, docs/reliability.md.) The estimate is bounded to
+  ``max_force_fraction`` of the weight, so a ground contact (which the observer sees as an upward push)
+  or a collision cannot take the hold's thrust away;
 * after ``land_after_s`` without a fresh command it **descends** at ``descent_m_s`` over the hold point
-  (``final_descent_m_s`` for the last ``final_height_m``, as PX4's landing does; an integral on the
-  vertical velocity error takes up a wrong mass) until the plant's ground stops it (vehicle/dynamics.py: a physical touchdown, its speed recorded), and
+  (``final_descent_m_s`` for the last ``final_height_m``, as PX4's landing does; with b̂_F as in the hold,
+  and an integral on the vertical velocity error for what the estimate leaves) until the plant's ground stops it (vehicle/dynamics.py: a physical touchdown, its speed recorded), and
   then stops its motors (**landed**);
 * a fresh command takes the vehicle back (``agent``), from the air or from the ground, **bumplessly**:
   over ``handback_s`` the rotor speeds pass linearly from the autopilot's own (its hold, still computed)
@@ -90,7 +99,10 @@ class AutopilotSettings:
     handback_s : float
         Hand-back to the agent: the blend's length (s); 0 hands back at once.
     k_torque : float
-        Gain of the inner loop's torque-disturbance observer (1/s; ``k_torque / inner_hz < 2``).
+        Gain of the inner loop's wrench observer, force and torque (1/s; ``k_torque / inner_hz < 2``).
+    max_force_fraction : float
+        Bound on the force estimate the hold and the descent compensate, as a fraction of the model's
+        weight (0 turns the compensation off).
     """
 
     hold_after_s: float = 0.015
@@ -107,6 +119,7 @@ class AutopilotSettings:
     inner_hz: float = 500.0
     handback_s: float = 0.25
     k_torque: float = 10.0
+    max_force_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.handback_s) and self.handback_s >= 0):
@@ -116,6 +129,8 @@ class AutopilotSettings:
             val = getattr(self, name)
             if not (np.isfinite(val) and val > 0):
                 raise ConfigError(f"autopilot.{name}", f"must be > 0, got {val!r}")
+        if not (np.isfinite(self.max_force_fraction) and 0.0 <= self.max_force_fraction < 1.0):
+            raise ConfigError("autopilot.max_force_fraction", f"must be in [0, 1), got {self.max_force_fraction!r}")
         if not self.land_after_s >= self.hold_after_s:
             raise ConfigError("autopilot.land_after_s", f"must be ≥ hold_after_s ({self.hold_after_s:g} s)")
 
@@ -132,6 +147,8 @@ class Autopilot:
         Who flies each vehicle.
     hold_point : ndarray, shape (N, 3)
         Where a holding or descending vehicle holds (m).
+    force_estimate : ndarray, shape (N, 3)
+        The inner loop's b̂_F (N, world): the external force and the model's errors (a wrong mass).
     torque_estimate : ndarray, shape (N, 3)
         The inner loop's b̂_τ (N·m, body).
     fenced : ndarray of bool, shape (N,)
@@ -157,6 +174,7 @@ class Autopilot:
         self.observer = WrenchObserver(
             model, n, settings.inner_hz, k_force=settings.k_torque, k_torque=settings.k_torque
         )
+        self.force_estimate = np.zeros((n, 3))
         self.torque_estimate = np.zeros((n, 3))
 
     def __call__(
@@ -237,7 +255,8 @@ class Autopilot:
         """The rotor speeds ``(N, M)`` at inner-loop instant ``t``: the agents' (rotor speeds as they are, or
         their attitude setpoints flown by the SO(3) law), the hold's for the vehicles the autopilot flies,
         a blend of both during a hand-back, and zero for the landed."""
-        self.torque_estimate = self.observer.update(t, est)[1]
+        force, torque = self.observer.update(t, est)
+        self.force_estimate, self.torque_estimate = force.copy(), torque.copy()
         agent = self.flight == Flight.AGENT
         if self.attitude:
             speeds = np.zeros((self.n, self.allocator.B.shape[1]))
@@ -290,4 +309,13 @@ class Autopilot:
         a = a * np.minimum(1.0, s.max_accel_m_s2 / np.maximum(norm, 1e-12))
         sub = StateEstimate(p, v, est.attitude[idx], est.angular_velocity[idx], None)
         yaw = yaw_of(est.attitude[idx])
-        return attitude_setpoint(self.model, a, sub, wrap_angle(yaw), np.zeros((len(idx), 3)))
+        return attitude_setpoint(self.model, a, sub, wrap_angle(yaw), self._bounded_force(idx))
+
+    def _bounded_force(self, idx: np.ndarray) -> np.ndarray:
+        """b̂_F of vehicles ``idx``, its norm bounded to ``max_force_fraction`` of the model's weight."""
+        mass = np.asarray(self.model.mass, float)
+        weight = (mass[idx] if mass.ndim else mass) * self.model.gravity
+        b = self.force_estimate[idx]
+        norm = np.linalg.norm(b, axis=1)
+        bound = self.s.max_force_fraction * np.broadcast_to(weight, norm.shape)
+        return b * np.minimum(1.0, bound / np.maximum(norm, 1e-12))[:, None]
