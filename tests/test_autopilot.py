@@ -9,7 +9,7 @@ import pytest
 from rotorswarm.control.base import StateEstimate
 from rotorswarm.control.mpc import AttitudeSetpoint
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.case import FormationCase, grid_start, onboard_model
+from rotorswarm.formation.case import FormationCase, case_airframe, grid_start, onboard_model
 from rotorswarm.formation.shapes import Circle
 from rotorswarm.geometry import rot_x, rotation_angle
 from rotorswarm.swarm.autopilot import Autopilot, AutopilotSettings, Flight
@@ -276,3 +276,33 @@ def test_the_hold_s_force_estimate_is_bounded():
     b = ap._bounded_force(np.array([0, 1]))
     assert np.linalg.norm(b[0]) == pytest.approx(ap.s.max_force_fraction * weight)
     assert b[1] == pytest.approx([0.0, 0.1 * weight, 0.0])  # within the bound: as estimated
+
+
+@pytest.mark.parametrize("airframe", ["crazyflie", "quad3kg"])
+@pytest.mark.parametrize("scale", [0.8, 1.2])
+def test_the_held_altitude_holds_on_other_airframes_and_either_mass_error(airframe, scale):
+    """The same late-agent pattern on a 30 g and a 3 kg quadrotor whose software believes its mass 20 % low
+    or 20 % high: the hold's b̂_F keeps each within 2 cm of its height (without it, measured once: on the
+    ground, or 3.5 m higher)."""
+    case = FormationCase(
+        "ap", Circle((0, 0, 1.0), 1.0), grid_start(1, 1.5), realistic=False, airframe=airframe, nominal_mass_scale=scale
+    )
+    model, allocator = onboard_model(case)
+    af = case_airframe(airframe)
+    plant = Multirotors(
+        PlantParameters.from_airframes(af, 1),
+        make_state(1, af.n_rotors, position=case.start, rotor_speed=af.hover_speed()),
+    )
+    ap = Autopilot(model, allocator, 1, AutopilotSettings(inner_hz=INNER))
+    cmd = np.full((1, af.n_rotors), af.hover_speed())
+    answered, z = np.array([0.0]), []
+    every = round(INNER / 50.0)
+    for k in range(int(8 * INNER)):
+        t = k / INNER
+        if k % every == 0:
+            if t < 2.0 or (k // every) % 6 < 4:
+                answered[:] = t
+            ap.decide(t, _est(plant), answered, plant.on_ground)
+        plant.step(ap.inner(t, _est(plant), cmd), 2)
+        z.append(plant.position[0, 2])
+    assert np.abs(np.array(z)[int(2 * INNER) :] - 1.5).max() < 0.02

@@ -126,3 +126,18 @@ def test_small_kernels_broadcast_and_name_a_wrong_shape():
 def test_integer_input_is_taken_as_float():
     np.testing.assert_allclose(hat([1, 2, 3]), hat([1.0, 2.0, 3.0]))
     np.testing.assert_allclose(expm_so3([0, 0, 0]), np.eye(3))
+
+
+def test_saturate_bounds_the_norm_and_keeps_the_direction():
+    from rotorswarm.geometry import saturate
+
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(50, 3)) * 5.0
+    bound = rng.uniform(0.5, 4.0, 50)
+    out = saturate(v, bound)
+    n_in, n_out = np.linalg.norm(v, axis=1), np.linalg.norm(out, axis=1)
+    assert np.all(n_out <= bound + 1e-12)
+    assert np.allclose(n_out, np.minimum(n_in, bound))
+    assert np.allclose(np.cross(out, v), 0.0) and np.all(np.sum(out * v, axis=1) > 0)
+    assert np.array_equal(saturate(v, 1e9), v)  # within the bound: as it is (a scalar bound)
+    assert np.array_equal(saturate(np.zeros(3), 1.0), np.zeros(3))

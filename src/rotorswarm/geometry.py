@@ -51,6 +51,14 @@ def cross(a: ArrayLike, b: ArrayLike) -> Array:
     return _cross(_three(a, "cross"), _three(b, "cross"))
 
 
+def saturate(v: ArrayLike, bound: ArrayLike) -> Array:
+    """``v`` scaled down, along the last axis, to a norm of at most ``bound`` (a scalar, or one bound per
+    vector broadcast over the leading dimensions); vectors within the bound are returned as they are."""
+    v = np.asarray(v, dtype=float)
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v * np.minimum(1.0, np.asarray(bound, dtype=float)[..., None] / np.maximum(norm, 1e-12))
+
+
 def hat(v: ArrayLike) -> Array:
     """Skew-symmetric matrix ``Q(v)`` of (3.2), so that ``hat(a) @ b == cross(a, b)``.
 

@@ -19,6 +19,7 @@ import numpy as np
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.shapes import SMOOTH_SIN, ClosedCurve, MovingShape, Shape, Sphere
 from rotorswarm.formation.spread import DEFAULT_SPACING_S, agent_push, check_spacing, swarm_push
+from rotorswarm.geometry import saturate
 
 
 def cycle_order(shape: Shape, x: np.ndarray) -> np.ndarray:
@@ -176,8 +177,7 @@ def _tangential(push: np.ndarray, towards: np.ndarray) -> np.ndarray:
 def _saturate(v: np.ndarray, v_max: float | None) -> np.ndarray:
     if v_max is None:
         return v
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v * np.minimum(1.0, v_max / np.maximum(n, 1e-12))
+    return saturate(v, v_max)
 
 
 def swarm_velocity(

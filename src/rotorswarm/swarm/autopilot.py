@@ -53,7 +53,7 @@ from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.control.pid import wrap_angle
 from rotorswarm.control.robor import attitude_torque
 from rotorswarm.errors import ConfigError
-from rotorswarm.geometry import yaw_of
+from rotorswarm.geometry import saturate, yaw_of
 from rotorswarm.vehicle.allocation import Allocator
 
 
@@ -255,8 +255,7 @@ class Autopilot:
         """The rotor speeds ``(N, M)`` at inner-loop instant ``t``: the agents' (rotor speeds as they are, or
         their attitude setpoints flown by the SO(3) law), the hold's for the vehicles the autopilot flies,
         a blend of both during a hand-back, and zero for the landed."""
-        force, torque = self.observer.update(t, est)
-        self.force_estimate, self.torque_estimate = force.copy(), torque.copy()
+        self.force_estimate, self.torque_estimate = self.observer.update(t, est)
         agent = self.flight == Flight.AGENT
         if self.attitude:
             speeds = np.zeros((self.n, self.allocator.B.shape[1]))
@@ -305,8 +304,7 @@ class Autopilot:
         self._iz[idx] = np.clip(self._iz[idx] + vz_err * dt, -1.0, 1.0)
         a = s.k_p * err + s.k_v * (target_v - v)
         a[:, 2] += s.k_i * self._iz[idx]
-        norm = np.linalg.norm(a, axis=1, keepdims=True)
-        a = a * np.minimum(1.0, s.max_accel_m_s2 / np.maximum(norm, 1e-12))
+        a = saturate(a, s.max_accel_m_s2)
         sub = StateEstimate(p, v, est.attitude[idx], est.angular_velocity[idx], None)
         yaw = yaw_of(est.attitude[idx])
         return attitude_setpoint(self.model, a, sub, wrap_angle(yaw), self._bounded_force(idx))
@@ -315,7 +313,4 @@ class Autopilot:
         """b̂_F of vehicles ``idx``, its norm bounded to ``max_force_fraction`` of the model's weight."""
         mass = np.asarray(self.model.mass, float)
         weight = (mass[idx] if mass.ndim else mass) * self.model.gravity
-        b = self.force_estimate[idx]
-        norm = np.linalg.norm(b, axis=1)
-        bound = self.s.max_force_fraction * np.broadcast_to(weight, norm.shape)
-        return b * np.minimum(1.0, bound / np.maximum(norm, 1e-12))[:, None]
+        return saturate(self.force_estimate[idx], self.s.max_force_fraction * np.broadcast_to(weight, len(idx)))
