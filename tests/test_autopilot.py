@@ -235,6 +235,24 @@ def test_the_inner_loop_passes_through_only_while_it_changes_nothing():
     assert not Autopilot(model, Allocator(af), 1, AutopilotSettings(), attitude=True).passes_through(1.0)
 
 
+def _late_two_in_six(plant, ap, cmd, seconds: float) -> tuple[np.ndarray, int]:
+    """Fly ``cmd`` through ``ap`` for ``seconds``: control instants at 50 Hz, the inner loop at 500 Hz; the
+    agent answers every instant for 2 s, then is late for 2 instants in every 6. The heights after 2 s
+    and the instants the autopilot flew."""
+    answered, z, held = np.array([0.0]), [], 0
+    every = round(INNER / 50.0)
+    for k in range(int(seconds * INNER)):
+        t = k / INNER
+        if k % every == 0:
+            if t < 2.0 or (k // every) % 6 < 4:
+                answered[:] = t
+            ap.decide(t, _est(plant), answered, plant.on_ground)
+            held += int(ap.flight[0] != Flight.AGENT)
+        plant.step(ap.inner(t, _est(plant), cmd), 2)
+        z.append(plant.position[0, 2])
+    return np.array(z)[int(2 * INNER) :], held
+
+
 @pytest.mark.parametrize("compensated", [True, False], ids=["with b̂_F", "without"])
 def test_a_vehicle_held_again_and_again_keeps_its_altitude_with_the_force_estimate(compensated):
     """The hold's thrust takes the autopilot's own b̂_F (swarm/autopilot.py): the vehicle is 1/0.9 times as
@@ -247,18 +265,7 @@ def test_a_vehicle_held_again_and_again_keeps_its_altitude_with_the_force_estima
     frac = AutopilotSettings().max_force_fraction if compensated else 0.0
     ap = Autopilot(base.model, base.allocator, 1, AutopilotSettings(inner_hz=INNER, max_force_fraction=frac))
     cmd = np.full((1, af.n_rotors), af.hover_speed())  # the true vehicle's hover
-    answered, z, held = np.array([0.0]), [], 0
-    every = round(INNER / 50.0)  # control instants at 50 Hz, the inner loop at 500 Hz
-    for k in range(int(12 * INNER)):
-        t = k / INNER
-        if k % every == 0:
-            if t < 2.0 or (k // every) % 6 < 4:
-                answered[:] = t
-            ap.decide(t, _est(plant), answered, plant.on_ground)
-            held += int(ap.flight[0] != Flight.AGENT)
-        plant.step(ap.inner(t, _est(plant), cmd), 2)
-        z.append(plant.position[0, 2])
-    z = np.array(z)[int(2 * INNER) :]
+    z, held = _late_two_in_six(plant, ap, cmd, 12.0)
     assert held > 150  # the pattern holds the vehicle a third of the time
     if compensated:
         assert np.abs(z - 1.5).max() < 0.02, (z.min(), z.max())
@@ -295,14 +302,5 @@ def test_the_held_altitude_holds_on_other_airframes_and_either_mass_error(airfra
     )
     ap = Autopilot(model, allocator, 1, AutopilotSettings(inner_hz=INNER))
     cmd = np.full((1, af.n_rotors), af.hover_speed())
-    answered, z = np.array([0.0]), []
-    every = round(INNER / 50.0)
-    for k in range(int(8 * INNER)):
-        t = k / INNER
-        if k % every == 0:
-            if t < 2.0 or (k // every) % 6 < 4:
-                answered[:] = t
-            ap.decide(t, _est(plant), answered, plant.on_ground)
-        plant.step(ap.inner(t, _est(plant), cmd), 2)
-        z.append(plant.position[0, 2])
-    assert np.abs(np.array(z)[int(2 * INNER) :] - 1.5).max() < 0.02
+    z, _ = _late_two_in_six(plant, ap, cmd, 8.0)
+    assert np.abs(z - 1.5).max() < 0.02
