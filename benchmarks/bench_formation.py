@@ -123,7 +123,7 @@ def kernel_rows(repeats: int = 30) -> dict:
     """Per-call time (p50, p99) of the swarm's two batched kernels at 1,000 and 10,000 vehicles on random
     states: the attitude law (3.21) and the formation MPC's screen (the unconstrained minimisers and their
     check). Run it with ``PYTHONPATH`` on another copy of the code for a baseline."""
-    from rotorswarm.control.robor import attitude_torque
+    from rotorswarm.control.laws import so3_torque as attitude_torque
     from rotorswarm.formation.stack import FORMATION_VELOCITY
     from rotorswarm.geometry import expm_so3
     from rotorswarm.mpc.limits import MPCLimits

@@ -21,13 +21,13 @@ import argparse
 import numpy as np
 
 from common import pct, save
-from rotorswarm.control.obstacles import AvoidanceSettings
 from rotorswarm.errors import ConfigError
 from rotorswarm.experiments.flights import CONDITIONS_CH4, Flight
 from rotorswarm.experiments.obstacle_fields import GOAL, START, random_field
 from rotorswarm.experiments.obstacles import ObstacleRun, obstacle_outcome, run_obstacle_flights, shortest_length
 from rotorswarm.mpc.guide import GlobalGuide
 from rotorswarm.mpc.limits import OBSTACLE_LIMITS, OBSTACLE_WEIGHTS
+from rotorswarm.mpc.obstacles import AvoidanceSettings
 
 
 def main(n_fields: int = 50, jobs: int = 2, solver: str = "sqp", duration: float = 20.0) -> dict:

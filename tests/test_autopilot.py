@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rotorswarm.control.base import StateEstimate
-from rotorswarm.control.mpc import AttitudeSetpoint
+from rotorswarm.control.laws import AttitudeSetpoint
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.case import FormationCase, case_airframe, grid_start, onboard_model
 from rotorswarm.formation.shapes import Circle

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from rotorswarm.control.obstacles import Cylinder, ObstacleMap
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.avoidance import Separation, barrier, safe_velocity
 from rotorswarm.formation.shapes import ClosedCurve
+from rotorswarm.mpc.obstacles import Cylinder, ObstacleMap
 
 
 def brute_force_distance(curve: ClosedCurve, x: np.ndarray) -> np.ndarray:

@@ -29,7 +29,8 @@ def test_packets_have_the_sitl_struct_sizes():
     assert v[0] == 1.5
     np.testing.assert_allclose(v[1:4], [0.1, -0.2, -0.3])  # gyro FRD
     np.testing.assert_allclose(v[4:7], [0, 0, -9.81])  # -specific force (FLU), the package simulator's sign
-    np.testing.assert_allclose(v[7:11], [1, 0, 0, 0])
+    # level, facing east (rotorswarm's yaw 0): NED heading 90°, the NED/FRD quaternion Betaflight reads
+    np.testing.assert_allclose(v[7:11], [np.sqrt(0.5), 0, 0, np.sqrt(0.5)])
     assert v[-1] == pytest.approx(101325.0)
 
 

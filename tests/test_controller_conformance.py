@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from rotorswarm.control import CONTROLLERS, Reference, StateEstimate, VehicleModel, make_controller
-from rotorswarm.control.obstacles import ObstacleMap, StaticObstacles
 from rotorswarm.errors import ConfigError
 from rotorswarm.geometry import euler_to_rotation
+from rotorswarm.mpc.obstacles import ObstacleMap, StaticObstacles
 from rotorswarm.vehicle.airframe import list_airframes, load_airframe
 from rotorswarm.vehicle.allocation import Allocator
 

@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rotorswarm.control.obstacles import AvoidanceSettings, Box, ObstacleMap, select_along
 from rotorswarm.errors import ConfigError
 from rotorswarm.experiments.flights import CONDITIONS_CH4, Flight
 from rotorswarm.experiments.obstacle_fields import CORRIDOR_M, GOAL, START, random_field
@@ -26,6 +25,7 @@ from rotorswarm.mpc.guide import GlobalGuide, shortest_clear_path
 from rotorswarm.mpc.horizon import condensed_steps, long_steps, shift_plan
 from rotorswarm.mpc.limits import OBSTACLE_LIMITS, OBSTACLE_WEIGHTS, ROUTE_STAGE_WEIGHT
 from rotorswarm.mpc.obstacle_nlp import ObstacleNMPC
+from rotorswarm.mpc.obstacles import AvoidanceSettings, Box, ObstacleMap, select_along
 from rotorswarm.sim.metrics import obstacle_metrics, path_length, rotor_tip_radius
 from rotorswarm.vehicle.airframe import load_airframe
 

@@ -5,7 +5,6 @@ import pytest
 
 from rotorswarm.control import make_controller
 from rotorswarm.control.base import Reference, StateEstimate, VehicleModel
-from rotorswarm.control.obstacles import FAR, AvoidanceSettings, Box, Cylinder, ObstacleMap, select_valid
 from rotorswarm.errors import ConfigError
 from rotorswarm.experiments import obstacles as exp_obstacles
 from rotorswarm.experiments.flights import CONDITIONS_CH4, Flight, run_flights
@@ -20,6 +19,7 @@ from rotorswarm.mpc.guide import GlobalGuide
 from rotorswarm.mpc.limits import OBSTACLE_LIMITS, OBSTACLE_WEIGHTS
 from rotorswarm.mpc.obstacle_nlp import ObstacleNMPC
 from rotorswarm.mpc.obstacle_planner import ObstaclePlanner
+from rotorswarm.mpc.obstacles import FAR, AvoidanceSettings, Box, Cylinder, ObstacleMap, select_valid
 from rotorswarm.mpc.result import SolveResult
 
 S = AvoidanceSettings()

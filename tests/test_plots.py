@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rotorswarm.control.obstacles import Box, Cylinder, ObstacleMap
 from rotorswarm.formation.shapes import Circle
+from rotorswarm.mpc.obstacles import Box, Cylinder, ObstacleMap
 from rotorswarm.sim import plots
 from rotorswarm.sim.metrics import summarize
 from rotorswarm.sim.runner import SimResult

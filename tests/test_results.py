@@ -17,10 +17,10 @@ import pytest
 from mcap.reader import make_reader
 
 import rotorswarm
-from rotorswarm.control.obstacles import Box, Cylinder, ObstacleMap
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.shapes import Circle
 from rotorswarm.geometry import euler_to_rotation
+from rotorswarm.mpc.obstacles import Box, Cylinder, ObstacleMap
 from rotorswarm.sim import results
 from rotorswarm.sim.fly import fly_scenario
 from rotorswarm.sim.results import (

@@ -6,14 +6,14 @@ from scipy.integrate import solve_ivp
 
 from rotorswarm.control import make_controller
 from rotorswarm.control.base import Reference, StateEstimate, VehicleModel
+from rotorswarm.control.laws import so3_torque as attitude_torque
+from rotorswarm.control.laws import v_att
 from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.control.robor import (
-    attitude_torque,
     position_errors,
     reference_attitude,
     thrust_vector,
     thrust_vector_derivatives,
-    v_att,
     v_pos,
 )
 from rotorswarm.errors import ConfigError

@@ -26,8 +26,8 @@ from rotorswarm.formation.specs import (
     unregister_shape,
     vector,
 )
-from rotorswarm.swarm.config import Geofence, SwarmConfig
-from rotorswarm.swarm.operator import check_shape, parse_command, shape_command
+from rotorswarm.swarm.config import Geofence, SwarmConfig, check_shape
+from rotorswarm.swarm.operator import parse_command, shape_command
 from rotorswarm.web.live import SimFormation
 from rotorswarm.web.server import create_app
 

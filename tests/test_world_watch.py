@@ -10,7 +10,7 @@ import numpy as np
 from rotorswarm.geometry import euler_to_rotation
 from rotorswarm.swarm.config import Geofence, SwarmConfig
 from rotorswarm.swarm.launch import run_problems
-from rotorswarm.swarm.world import CRASH_SPEED_M_S, World
+from rotorswarm.swarm.world import CRASH_SPEED_M_S, VehicleWatch, World
 from rotorswarm.vehicle.airframe import load_airframe
 from rotorswarm.vehicle.dynamics import IR, Multirotors, PlantParameters, make_state
 
@@ -20,11 +20,10 @@ def _watched(n: int = 3):
     start = np.array([[0.0, 0.0, 1.0], [2.0, 0.0, 1.0], [4.0, 0.0, 3.0]])[:n]
     plant = Multirotors(PlantParameters.from_airframes(af, n), make_state(n, af.n_rotors, position=start))
     events: list[tuple[str, int, str]] = []
+    watch = VehicleWatch(plant)
     w = SimpleNamespace(
         plant=plant,
-        flipped=np.zeros(n, bool),
-        crashed=np.zeros(n, bool),
-        _touchdowns=plant.touchdowns.copy(),
+        watch=watch,
         _event=lambda what, i, why: events.append((what, i, why)),
         cfg=SimpleNamespace(geofence=Geofence()),  # ±5 m, z up to 4 m
         autopilot=SimpleNamespace(fenced=np.zeros(n, bool)),
@@ -38,10 +37,10 @@ def test_a_vehicle_upside_down_is_reported_flipped_once():
     World._watch(w)
     World._watch(w)  # still over: not a second event
     assert [e[:2] for e in events] == [("flipped", 1)] and "120°" in events[0][2]
-    assert w.flipped.tolist() == [False, True, False]
+    assert w.watch.flipped.tolist() == [False, True, False]
     plant.state[1, IR : IR + 9] = np.eye(3).ravel()  # righted
     World._watch(w)
-    assert not w.flipped[1]
+    assert not w.watch.flipped[1]
 
 
 def test_a_vehicle_falling_with_its_motors_off_is_reported_crashed():
@@ -53,7 +52,7 @@ def test_a_vehicle_falling_with_its_motors_off_is_reported_crashed():
     crashed = {e[1]: e[2] for e in events if e[0] == "crashed"}
     assert set(crashed) == {0, 1, 2}, events
     assert all(float(why.split(" at ")[1].split()[0]) > CRASH_SPEED_M_S for why in crashed.values())
-    assert w.crashed.all()
+    assert w.watch.crashed.all()
 
 
 def test_a_soft_touchdown_is_not_a_crash():

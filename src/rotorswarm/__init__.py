@@ -20,9 +20,8 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from rotorswarm._version import __version__
 from rotorswarm.errors import ConfigError
-
-__version__ = "0.1.0"
 
 # Public name → the module that defines it (imported lazily by ``__getattr__``).
 _LAZY: dict[str, str] = {

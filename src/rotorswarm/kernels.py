@@ -32,11 +32,11 @@ def compile_all() -> dict[str, float]:
         attitude_from_thrust_and_yaw(f, np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1))
 
     def control() -> None:
-        from rotorswarm.control.robor import attitude_torque
+        from rotorswarm.control.laws import so3_torque
 
         R = np.eye(3)[None]
         z = np.zeros((1, 3))
-        attitude_torque(np.eye(3), R, z, R, z, z, 12.0, np.ones(3), z)
+        so3_torque(np.eye(3), R, z, R, z, z, 12.0, np.ones(3), z)
 
     def shapes() -> None:
         from rotorswarm.formation.shapes import compile_kernels

@@ -14,7 +14,8 @@ ground station sees it (``MAV_AUTOPILOT_PX4`` heartbeats and PX4 custom modes):
   set message interval (511, acknowledged, rates fixed); any other command is answered UNSUPPORTED;
 * SET_ATTITUDE_TARGET in OFFBOARD: attitude quaternion (NED/FRD) and normalised thrust (fraction of the
   vehicle's maximum, :class:`~rotorswarm.bridges.frames.ThrustScale`), flown by the vehicle's attitude
-  law :func:`attitude_torque` (2.22)–(2.25) with GeoTrack's default gains;
+  law, GeoTrack's (2.22)–(2.25) (:func:`~rotorswarm.control.laws.geotrack_torque`) with the gains of the
+  GeoTrack that flies the other modes (scaled by the motors' lag like every default gain);
 * offboard loss (PX4's ``COM_OF_LOSS_T``): no setpoint for ``offboard_timeout_s`` in OFFBOARD → HOLD
   where it is, and if none comes back within ``hold_before_land_s`` → LAND; each step is a STATUSTEXT
   and an entry of :attr:`MavlinkVehicles.events`. Setpoints further apart than two periods of 50 Hz are
@@ -56,8 +57,9 @@ from rotorswarm.bridges.frames import (
 )
 from rotorswarm.control.base import Reference, StateEstimate, VehicleModel
 from rotorswarm.control.geotrack import GeoTrack
+from rotorswarm.control.laws import geotrack_torque
 from rotorswarm.errors import ConfigError
-from rotorswarm.geometry import attitude_from_thrust_and_yaw, cross, rotation_to_euler, vee
+from rotorswarm.geometry import rotation_to_euler
 from rotorswarm.sim.assembly import FlightSpec, assemble
 from rotorswarm.sim.clock import WallClock
 from rotorswarm.trajectory import Trajectory
@@ -75,19 +77,6 @@ PX4_MODES = {
 MODE_OF_CUSTOM = {v: k for k, v in PX4_MODES.items()}
 ORIGIN_LAT_LON_ALT = (47.397742, 8.545594, 488.0)
 FORCE_DISARM = 21196
-
-
-def attitude_torque(
-    R: np.ndarray, w: np.ndarray, Rd: np.ndarray, wd: np.ndarray, J: np.ndarray, kR: np.ndarray, kW: np.ndarray
-) -> np.ndarray:
-    """The attitude law of (2.22)–(2.25) without the desired-rate derivative: body torque (N m).
-
-    ``e_R = ½ vee(R_dᵀR − RᵀR_d)``, ``e_Ω = Ω − RᵀR_d Ω_d``, ``M = −k_R e_R − k_Ω e_Ω + Ω × JΩ``; one
-    vehicle, ``R, Rd`` (3, 3), ``w, wd`` (3,) body rates (FLU), ``J`` (3, 3), gains (3,).
-    """
-    eR = 0.5 * vee(Rd.T @ R - R.T @ Rd)
-    eW = w - R.T @ Rd @ wd
-    return -kR * eR - kW * eW + cross(w, J @ w)
 
 
 @dataclass(frozen=True)
@@ -156,6 +145,7 @@ class _Vehicle:
     last_setpoint: float = -math.inf
     lost_at: float | None = None
     landed: bool = True
+    vision: dict | None = None  # the last VISION_POSITION_ESTIMATE: t, usec, ned (m), rpy (rad, FRD in NED)
 
 
 class _Targets:
@@ -224,8 +214,9 @@ class MavlinkVehicles:
         self.sim.rotor_cmd = np.zeros_like(self.sim.rotor_cmd)
         self.model: VehicleModel = self.sim.controller.model
         self.scale = ThrustScale.of(airframe)
-        J = self.model.inertia
-        self.kR, self.kW = np.diag(J) * 120.0, np.diag(J) * 18.0
+        # The offboard attitude law is GeoTrack's own (control/laws.py), with the gains of the GeoTrack that
+        # flies the vehicles' other modes: scaled by mass, inertia and the motors' lag, as everywhere else.
+        self.kR, self.kW = self.sim.controller.gains["kR"], self.sim.controller.gains["kW"]
         self.events: list[tuple[float, int, str]] = []
         self.counters = dict.fromkeys(
             ("malformed", "unknown", "ignored", "setpoints", "late_setpoints", "commands", "unsupported"), 0
@@ -280,6 +271,14 @@ class MavlinkVehicles:
         with self._lock:
             return self._snapshot[:, 0:3].copy()
 
+    @property
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """True positions (N, 3, ENU, m) and attitudes (N, 3, 3, body FLU → world), one snapshot: what a
+        motion-capture system would see."""
+        with self._lock:
+            snap = self._snapshot.copy()
+        return snap[:, 0:3], snap[:, 6:15].reshape(-1, 3, 3)
+
     def state_of(self, i: int) -> dict:
         """Vehicle ``i``'s ``armed``, ``mode``, ``landed`` and ``position`` (ENU)."""
         with self._lock:
@@ -291,13 +290,16 @@ class MavlinkVehicles:
         ctrl = self.sim.controller
         cmd = ctrl.safe_update(t, est, ref)
         thrust, torque = cmd.thrust.copy(), cmd.torque.copy()
-        for i, v in enumerate(self.vehicles):
-            if v.mode == "OFFBOARD" and v.setpoint is not None:
-                Rd, T, wd = v.setpoint
-                thrust[i] = T
-                torque[i] = attitude_torque(
-                    est.attitude[i], est.angular_velocity[i], Rd, wd, self.model.inertia, self.kR, self.kW
-                )
+        off = [i for i, v in enumerate(self.vehicles) if v.mode == "OFFBOARD" and v.setpoint is not None]
+        if off:  # GeoTrack's attitude law (2.22)–(2.25) on the setpoints (no Ω̇_d: the message carries none)
+            Rd = np.array([self.vehicles[i].setpoint[0] for i in off])
+            wd = np.array([self.vehicles[i].setpoint[2] for i in off])
+            thrust[off] = [self.vehicles[i].setpoint[1] for i in off]
+            kR = self.kR[off] if np.ndim(self.kR) == 2 else self.kR
+            kW = self.kW[off] if np.ndim(self.kW) == 2 else self.kW
+            torque[off], _, _ = geotrack_torque(
+                self.model, est.attitude[off], est.angular_velocity[off], Rd, wd, np.zeros_like(wd), kR, kW
+            )
         rotor = self.sim.allocator(thrust, torque)
         for i, v in enumerate(self.vehicles):
             if not v.armed:
@@ -355,6 +357,15 @@ class MavlinkVehicles:
             self._param(v, link, msg)
         elif kind == "HEARTBEAT":
             pass
+        elif kind == "VISION_POSITION_ESTIMATE" and msg.get_srcSystem() == v.sysid:
+            # External vision (PX4's EKF2_EV_CTRL): from the vehicle's own companion (its system id; the message
+            # names no target). Kept, not fused: the simulated estimator has the true state.
+            pose = np.array([msg.x, msg.y, msg.z, msg.roll, msg.pitch, msg.yaw], float)
+            if not np.isfinite(pose).all() or np.abs(pose[3:]).max() > 2 * math.pi:
+                self.counters["malformed"] += 1
+                return
+            self.counters["vision"] = self.counters.get("vision", 0) + 1
+            v.vision = {"t": t, "usec": int(msg.usec), "ned": pose[:3], "rpy": pose[3:]}
         else:
             self.counters["ignored"] += 1
 
@@ -727,11 +738,8 @@ class OffboardLink:
         """The ``(q NED/FRD (w, x, y, z), normalised thrust)`` of the position law at time ``t``."""
         est = StateEstimate(self._pos[None], self._vel[None], self._R[None], self._w[None])
         ref = self.reference(t)
-        f, df, ddf = self.law.desired_force(est, ref)
-        f[:, 2] = np.maximum(f[:, 2], 0.05 * self.model.mass * self.model.gravity)
-        Rd, _, _ = attitude_from_thrust_and_yaw(f, df, ddf, ref.yaw, ref.yaw_rate, ref.yaw_acceleration)
-        thrust = max(float(f[0] @ self._R[:, 2]), 0.0)
-        return quaternion_ned_frd(Rd[0]), float(self.scale.normalized(thrust))
+        Rd, _, _, thrust = self.law.attitude_reference(est, ref)
+        return quaternion_ned_frd(Rd[0]), float(self.scale.normalized(float(thrust[0])))
 
     def _send(self) -> None:
         q, u = self.setpoint(time.monotonic() - self._t0)

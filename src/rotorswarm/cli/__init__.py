@@ -15,7 +15,15 @@ from rich.markup import escape
 from rotorswarm.cli.fly import cmd_demo, cmd_fly, cmd_list
 from rotorswarm.cli.render import console
 from rotorswarm.cli.reproduce import cmd_reproduce
-from rotorswarm.cli.swarm import add_security_args, add_shape_args, cmd_agent, cmd_operator, cmd_swarm, cmd_world
+from rotorswarm.cli.swarm import (
+    add_security_args,
+    add_shape_args,
+    cmd_agent,
+    cmd_mocap,
+    cmd_operator,
+    cmd_swarm,
+    cmd_world,
+)
 from rotorswarm.cli.sweep import add_sweep_parser
 from rotorswarm.cli.ui import cmd_ui
 from rotorswarm.errors import ConfigError
@@ -131,6 +139,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_security_args(sw)
     sw.add_argument("--duration", type=float, default=30.0, help="flight time (s)")
     sw.add_argument("--lockstep", action="store_true", help="world waits for every agent each step (repeatable)")
+    sw.add_argument(
+        "--firmware",
+        choices=["betaflight"],
+        help="up: the firmware rig: each vehicle flown by its own Betaflight SITL in lock-step, the poses from the "
+        "rig's motion-capture stream (`rotorswarm mocap`), the agents on --vehicle betaflight (docs/fleet.md); "
+        "needs `make sitl`; a '+' quadrotor (default airframe quadroxl)",
+    )
     sw.add_argument("--loss", type=float, default=0.0, help="injected loss between agents (0..1)")
     sw.add_argument("--delay", type=float, nargs=2, default=[0.0, 0.0], metavar=("MIN", "MAX"), help="delay (s)")
     sw.add_argument("--seed", type=int, default=0)
@@ -150,13 +165,37 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--id", type=int, required=True, help="agent id (0..n-1, numbered along the shape)")
     a.add_argument("--config", required=True, help="the swarm's config.json")
     a.add_argument("--run", metavar="DIR", help="run folder for logs and results")
+    a.add_argument(
+        "--vehicle",
+        metavar="KIND:ADDRESS",
+        help="this UAV's flight controller: sim (the world's, default), betaflight:tcp:HOST:PORT or "
+        "betaflight:/dev/ttyACM0[:BAUD] (MSP), mavlink:udpin:HOST:PORT (PX4/ArduPilot offboard); "
+        "default: the config's vehicles",
+    )
+    a.add_argument(
+        "--bench",
+        action="store_true",
+        help="bench mode: connect and read telemetry, never arm or spin a motor; every message that would "
+        "have gone out is logged (<run>/agent-I.bench.jsonl)",
+    )
     a.set_defaults(func=cmd_agent)
+    m = sub.add_parser(
+        "mocap",
+        help="the motion-capture ground process of a swarm of real vehicles",
+        description="Read the lab's motion-capture system (the config's mocap: OptiTrack, Vicon, Qualisys, "
+        "VRPN, through the motioncapture library), call the roll, start the run and publish each agent's "
+        "pose as its sensor sample, in the world's place.",
+    )
+    m.add_argument("--config", required=True, help="the swarm's config.json")
+    m.add_argument("--run", metavar="DIR", help="run folder for logs and mocap.json")
+    m.set_defaults(func=cmd_mocap)
     o = sub.add_parser(
         "operator",
         help="send formation commands to a swarm and read its status",
-        description="operator shape: fly a new shape; operator land; operator status.",
+        description="operator shape: fly a new shape; operator land; operator kill (every vehicle disarms "
+        "at once); operator status.",
     )
-    o.add_argument("action", choices=["shape", "land", "status"])
+    o.add_argument("action", choices=["shape", "land", "kill", "status"])
     o.add_argument("--config", required=True, help="the swarm's config.json")
     add_shape_args(o)
     o.add_argument("--seq", type=int, help="command sequence number (default: the time)")

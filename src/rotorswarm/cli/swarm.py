@@ -11,6 +11,7 @@ from typing import Any
 from rich.markup import escape
 
 from rotorswarm.cli.render import console, table
+from rotorswarm.vehicle.airframe import DEFAULT_SWARM_AIRFRAME
 
 
 def _config(path: str):
@@ -37,16 +38,29 @@ def add_shape_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_world(args: argparse.Namespace) -> int:
+    cfg = _config(args.config)
+    if cfg.firmware:  # the firmware rig's world: the physics, the SITLs, the NatNet stream (swarm/rig.py)
+        from rotorswarm.swarm.rig import run_rig
+
+        summary = run_rig(cfg, args.run)
+        return 1 if summary.get("interrupted") and args.run is None else 0
     from rotorswarm.swarm.world import run_world
 
-    summary = run_world(_config(args.config), args.run)
+    summary = run_world(cfg, args.run)
     return 1 if summary.get("interrupted") and args.run is None else 0
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
     from rotorswarm.swarm.agent import run_agent
 
-    return run_agent(_config(args.config), args.id, args.run)
+    return run_agent(_config(args.config), args.id, args.run, vehicle=args.vehicle, bench=args.bench)
+
+
+def cmd_mocap(args: argparse.Namespace) -> int:
+    from rotorswarm.swarm.mocap import run_mocap
+
+    summary = run_mocap(_config(args.config), args.run)
+    return 130 if summary.get("interrupted") else 0
 
 
 def add_security_args(p: argparse.ArgumentParser) -> None:
@@ -104,6 +118,14 @@ def _build_config(args: argparse.Namespace, base: int, security: bool, keys: str
 
     spec = shape_spec(args)
     start = grid_start(args.agents, args.altitude, seed=args.seed)
+    if getattr(args, "firmware", None):  # the firmware rig (swarm/rig.py): its vehicles, links and mocap
+        from rotorswarm.swarm.rig import rig_fields
+
+        airframe = args.airframe if args.airframe != DEFAULT_SWARM_AIRFRAME else "quadroxl"
+        rig = rig_fields(args.agents, base, airframe)
+        extra = {**{k: v for k, v in rig.items() if k not in ("airframe", "lockstep", "command_mode")}, **extra}
+        start[:, 2] = 0.0  # on the ground: the agents arm and take off
+        args = argparse.Namespace(**{**vars(args), "airframe": airframe, "lockstep": True, "command_mode": "attitude"})
     return SwarmConfig(
         n=args.agents,
         shape=spec,
@@ -171,7 +193,8 @@ def _swarm_up(args: argparse.Namespace) -> int:
 
     from rotorswarm.swarm.launch import SwarmProcesses, free_base_port, run_problems
 
-    base = args.base_port or free_base_port(args.agents)
+    # The firmware rig needs, after the world's and the agents' ports, its own and one MSP port per vehicle.
+    base = args.base_port or free_base_port(2 * args.agents + 3 if getattr(args, "firmware", None) else args.agents)
     run = Path(args.run)
     security = bool(getattr(args, "security", False))
     cfg = _build_config(args, base, security, keys=str((run / "keys").resolve()) if security else "")
@@ -244,8 +267,8 @@ def cmd_operator(args: argparse.Namespace) -> int:
     if args.action == "shape":
         cmd = shape_command(seq, shape_spec(args), args.altitude)
         parse_command(json.dumps(cmd), cfg)  # refused here, with the reason, before it is sent
-    elif args.action == "land":
-        cmd = {"v": 1, "seq": seq, "type": "land"}
+    elif args.action in ("land", "kill"):  # kill: every agent disarms its vehicle now (motors off)
+        cmd = {"v": 1, "seq": seq, "type": args.action, "stamp": time.time()}
     op = Operator(cfg)
     try:
         if cmd is not None:

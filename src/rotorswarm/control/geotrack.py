@@ -26,13 +26,13 @@ from rotorswarm.control.base import (
     Controller,
     Reference,
     StateEstimate,
-    actuator_time_scale,
     check_feedforward,
     feedforward_estimate,
     positive_gain,
 )
+from rotorswarm.control.laws import MIN_THRUST_FRACTION, geotrack_gains, geotrack_torque, keep_thrust_up
 from rotorswarm.control.registry import register_controller
-from rotorswarm.geometry import E3, attitude_from_thrust_and_yaw, cross, vee
+from rotorswarm.geometry import E3, attitude_from_thrust_and_yaw
 
 
 @register_controller("geotrack", "geometric tracking on SE(3), thesis 2.2.3 (Lee et al. 2010)")
@@ -47,7 +47,7 @@ class GeoTrack(Controller):
     kv: np.ndarray | float | None = None
     kR: np.ndarray | float | None = None
     kW: np.ndarray | float | None = None
-    min_thrust_fraction: float = 0.05
+    min_thrust_fraction: float = MIN_THRUST_FRACTION
     acceleration_feedforward: str = "measured"
     _Kx: np.ndarray = field(init=False, repr=False)
 
@@ -56,15 +56,18 @@ class GeoTrack(Controller):
     def __post_init__(self) -> None:
         # A per-vehicle model gives per-vehicle default gains, (N, 3); one model gives (3,) as always.
         # Defaults: one design scaled by mass, inertia and the actuators' lag (actuator_time_scale).
-        m = self.model.mass_column
-        Jd = self.model.inertia_diagonal()
-        s = actuator_time_scale(self.model)
+        d = geotrack_gains(self.model)
         shape = (self.n, 3) if self.model.per_vehicle else 3
-        self._Kx = positive_gain("geotrack.kx", m * 8.0 * s**2 if self.kx is None else self.kx, shape)
-        self._Kv = positive_gain("geotrack.kv", m * 5.0 * s if self.kv is None else self.kv, shape)
-        self._KR = positive_gain("geotrack.kR", Jd * 120.0 * s**2 if self.kR is None else self.kR, shape)
-        self._KW = positive_gain("geotrack.kW", Jd * 18.0 * s if self.kW is None else self.kW, shape)
+        self._Kx = positive_gain("geotrack.kx", d["kx"] if self.kx is None else self.kx, shape)
+        self._Kv = positive_gain("geotrack.kv", d["kv"] if self.kv is None else self.kv, shape)
+        self._KR = positive_gain("geotrack.kR", d["kR"] if self.kR is None else self.kR, shape)
+        self._KW = positive_gain("geotrack.kW", d["kW"] if self.kW is None else self.kW, shape)
         check_feedforward("geotrack", self.acceleration_feedforward)
+
+    @property
+    def gains(self) -> dict[str, np.ndarray]:
+        """The gains flown: ``kx``, ``kv`` (position) and ``kR``, ``kW`` (attitude), each (3,) or (N, 3)."""
+        return {"kx": self._Kx, "kv": self._Kv, "kR": self._KR, "kW": self._KW}
 
     def desired_force(self, est: StateEstimate, ref: Reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``f`` of (2.16)/(2.18) and its first two time derivatives."""
@@ -79,25 +82,22 @@ class GeoTrack(Controller):
         ddf = -self._Kx * ea + m * ref.snap
         return f, df, ddf
 
-    def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
+    def attitude_reference(
+        self, est: StateEstimate, ref: Reference
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``R_d``, ``Ω_d``, ``Ω̇_d`` of (2.17)–(2.19) and the thrust ``T = f · R e3`` (2.16), with ``f`` of
+        :meth:`desired_force` kept up (:func:`~rotorswarm.control.laws.keep_thrust_up`, by
+        ``min_thrust_fraction``). What a bridge hands a flight controller's attitude or rate input."""
         f, df, ddf = self.desired_force(est, ref)
-        # Never ask for a thrust direction pointing down: keep a minimum upward component.
-        fmin = self.min_thrust_fraction * self.model.mass * self.model.gravity
-        f[:, 2] = np.maximum(f[:, 2], fmin)
-        R = est.attitude
+        keep_thrust_up(f, self.model.mass, self.model.gravity, self.min_thrust_fraction)
         Rd, Wd, dWd = attitude_from_thrust_and_yaw(f, df, ddf, ref.yaw, ref.yaw_rate, ref.yaw_acceleration)
-        thrust = np.maximum(np.vecdot(f, R[:, :, 2]), 0.0)
-        RtRd = np.swapaxes(R, 1, 2) @ Rd
-        eR = 0.5 * vee(np.swapaxes(RtRd, 1, 2) - RtRd)  # R_dᵀR = (RᵀR_d)ᵀ
-        W = est.angular_velocity
-        Wd_b = np.matvec(RtRd, Wd)
-        eW = W - Wd_b
-        JW = self.model.times_inertia(W)
-        torque = (
-            -self._KR * eR
-            - self._KW * eW
-            + cross(W, JW)
-            - self.model.times_inertia(cross(W, Wd_b) - np.matvec(RtRd, dWd))  # hat(Ω) a = Ω × a
+        thrust = np.maximum(np.vecdot(f, est.attitude[:, :, 2]), 0.0)
+        return Rd, Wd, dWd, thrust
+
+    def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
+        Rd, Wd, dWd, thrust = self.attitude_reference(est, ref)
+        torque, eR, eW = geotrack_torque(
+            self.model, est.attitude, est.angular_velocity, Rd, Wd, dWd, self._KR, self._KW
         )
         self.telemetry = {"attitude_ref": Rd, "e_R": eR, "e_W": eW}
         return Command(thrust, torque)

@@ -32,53 +32,19 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
+from rotorswarm.control.laws import AttitudeSetpoint, attitude_setpoint, so3_torque
 from rotorswarm.control.observer import WrenchObserver
-from rotorswarm.control.pid import wrap_angle
 from rotorswarm.control.registry import register_controller
-from rotorswarm.control.robor import attitude_torque
 from rotorswarm.errors import ConfigError
-from rotorswarm.geometry import gram_schmidt_reference, yaw_of
 from rotorswarm.mpc.condensed import double_integrator
 from rotorswarm.mpc.limits import MPCLimits
 from rotorswarm.mpc.linear import AxisMPC, BlockMPC
 from rotorswarm.mpc.result import SolveResult
-
-
-class AttitudeSetpoint(NamedTuple):
-    """What a position loop hands an attitude loop (a flight controller's attitude-setpoint input).
-
-    thrust : ndarray, shape (N,)
-        Collective thrust ``T = ‖F'‖`` (N).
-    attitude : ndarray, shape (N, 3, 3)
-        The reference attitude ``R_ref`` (body to world).
-    rate : ndarray, shape (N, 3)
-        The reference body rates ``ω_ref`` (rad/s).
-    """
-
-    thrust: np.ndarray
-    attitude: np.ndarray
-    rate: np.ndarray
-
-
-def attitude_setpoint(
-    model, accel: np.ndarray, est: StateEstimate, yaw_ref: np.ndarray, b_force: np.ndarray
-) -> AttitudeSetpoint:
-    """The MPC's net acceleration as an attitude setpoint: ``F' = m (ū[0]) − b̂_F`` with ū[0] = a + g e3
-    (4.5)/(4.24)/(5.19), ``T = ‖F'‖``, R_ref by Gram–Schmidt (4.6)–(4.7), ``ω_ref = (0, 0, ψ_ref − ψ)`` (4.8)."""
-    m, g = model.mass, model.gravity
-    F = m * (accel + np.array([0.0, 0.0, g])) - b_force
-    F[:, 2] = np.maximum(F[:, 2], 0.05 * m * g)
-    T = np.linalg.norm(F, axis=1)
-    R_ref = gram_schmidt_reference(F / T[:, None], est.attitude)
-    w_ref = np.zeros((len(T), 3))
-    w_ref[:, 2] = wrap_angle(yaw_ref - yaw_of(est.attitude))
-    return AttitudeSetpoint(T, R_ref, w_ref)
 
 
 def acceleration_to_command(
@@ -95,7 +61,7 @@ def acceleration_to_command(
     :func:`attitude_setpoint`, then the SO(3) attitude law (4.8)/(4.25)/(5.21) with the torque estimate.
     Returns the command and the setpoint."""
     sp = attitude_setpoint(model, accel, est, yaw_ref, b_force)
-    torque, _ = attitude_torque(
+    torque, _ = so3_torque(
         model.inertia,
         est.attitude,
         est.angular_velocity,

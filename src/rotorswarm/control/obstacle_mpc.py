@@ -26,7 +26,6 @@ import numpy as np
 
 from rotorswarm.control.base import Command, Reference, StateEstimate
 from rotorswarm.control.mpc import MPCPosition
-from rotorswarm.control.obstacles import AvoidanceSettings, ObstacleMap, ObstacleSource
 from rotorswarm.control.registry import register_controller
 from rotorswarm.errors import ConfigError
 from rotorswarm.mpc.follow import RouteFollower
@@ -34,6 +33,7 @@ from rotorswarm.mpc.guide import GlobalGuide
 from rotorswarm.mpc.horizon import long_steps
 from rotorswarm.mpc.limits import LONG_HORIZON_S, ROUTE_STAGE_WEIGHT
 from rotorswarm.mpc.obstacle_nlp import SOLVERS, ObstacleNMPC
+from rotorswarm.mpc.obstacles import AvoidanceSettings, ObstacleMap, ObstacleSource
 from rotorswarm.mpc.result import SolveResult, solve_stats
 
 

@@ -18,13 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
+from rotorswarm.control.laws import wrap_angle
 from rotorswarm.control.registry import register_controller
 from rotorswarm.geometry import rotation_to_euler
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap angles to (−π, π]."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 @register_controller("pid", "cascaded small-angle PID, thesis 2.2.2 (Michael et al. 2010)")

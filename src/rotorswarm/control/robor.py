@@ -37,7 +37,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-import numba as nb
 import numpy as np
 
 from rotorswarm.control.base import (
@@ -50,8 +49,8 @@ from rotorswarm.control.base import (
     feedforward_estimate,
     positive_gain,
 )
+from rotorswarm.control.laws import keep_thrust_up, so3_torque, v_att, wrap_angle
 from rotorswarm.control.observer import WrenchObserver
-from rotorswarm.control.pid import wrap_angle
 from rotorswarm.control.registry import register_controller
 from rotorswarm.geometry import E3, cross, gram_schmidt_reference, yaw_of
 
@@ -66,12 +65,6 @@ def position_errors(K0: np.ndarray, est: StateEstimate, ref: Reference) -> tuple
 def v_pos(K0: np.ndarray, ep: np.ndarray, ev: np.ndarray) -> np.ndarray:
     """Lyapunov function (3.6): ``½‖e_v‖² + e_pᵀK₀e_p``."""
     return 0.5 * np.sum(ev * ev, axis=-1) + np.sum(K0 * ep * ep, axis=-1)
-
-
-def v_att(R: np.ndarray, R_ref: np.ndarray, e_w: np.ndarray) -> np.ndarray:
-    """Lyapunov function (3.20): ``½‖e_ω‖² + 3 − tr(R R_refᵀ)``."""
-    E = R @ np.swapaxes(R_ref, -1, -2)
-    return 0.5 * np.sum(e_w * e_w, axis=-1) + 3.0 - np.trace(E, axis1=-2, axis2=-1)
 
 
 def thrust_vector(
@@ -122,94 +115,6 @@ def reference_attitude(
     dr_ref = ref.yaw_acceleration + 0.5 * (ref.yaw_rate - dpsi)
     dw_ref = np.stack([-dg[:, 1], dg[:, 0], dr_ref], axis=-1)
     return R_ref, w_ref, dw_ref
-
-
-@nb.njit(cache=True, inline="always")
-def _vee_skew(A, out):  # pragma: no cover - compiled
-    """``vee(A − Aᵀ)`` by :func:`~rotorswarm.geometry.vee`'s rule ``½(M₃₂ − M₂₃, …)``."""
-    out[0] = 0.5 * ((A[2, 1] - A[1, 2]) - (A[1, 2] - A[2, 1]))
-    out[1] = 0.5 * ((A[0, 2] - A[2, 0]) - (A[2, 0] - A[0, 2]))
-    out[2] = 0.5 * ((A[1, 0] - A[0, 1]) - (A[0, 1] - A[1, 0]))
-
-
-@nb.guvectorize(
-    ["void(f8[:, :], f8[:, :], f8[:], f8[:, :], f8[:], f8[:], f8, f8[:], f8[:], f8[:], f8[:])"],
-    "(n,n),(n,n),(n),(n,n),(n),(n),(),(n),(n)->(n),(n)",
-    cache=True,
-)
-def _attitude_torque(J, R, w, Rr, wr, dwr, k_rot, k_w, b_tau, tau, e_w):  # pragma: no cover - compiled
-    """One vehicle's (3.21)/(3.42) in erratum 5's form (see :func:`attitude_torque`), with 3×3 loops.
-
-    ``S = R_refᵀR − RᵀR_ref = A − Aᵀ`` with ``A = R_refᵀR``; ``Ṡ = B − Bᵀ`` with ``B = Ṙ_refᵀR + R_refᵀṘ``,
-    ``Ṙ = R Q(ω)`` and ``Ṙ_ref = R_ref Q(ω_ref)``."""
-    dR = np.empty((3, 3))
-    dRr = np.empty((3, 3))
-    for i in range(3):  # Ṙ = R Q(ω) and Ṙ_ref = R_ref Q(ω_ref), row by row
-        dR[i, 0] = R[i, 1] * w[2] - R[i, 2] * w[1]
-        dR[i, 1] = R[i, 2] * w[0] - R[i, 0] * w[2]
-        dR[i, 2] = R[i, 0] * w[1] - R[i, 1] * w[0]
-        dRr[i, 0] = Rr[i, 1] * wr[2] - Rr[i, 2] * wr[1]
-        dRr[i, 1] = Rr[i, 2] * wr[0] - Rr[i, 0] * wr[2]
-        dRr[i, 2] = Rr[i, 0] * wr[1] - Rr[i, 1] * wr[0]
-    A = np.empty((3, 3))
-    B = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            a = 0.0
-            b = 0.0
-            for k in range(3):
-                a += Rr[k, i] * R[k, j]
-                b += dRr[k, i] * R[k, j] + Rr[k, i] * dR[k, j]
-            A[i, j] = a
-            B[i, j] = b
-    s = np.empty(3)
-    ds = np.empty(3)
-    _vee_skew(A, s)
-    _vee_skew(B, ds)
-    alpha = np.empty(3)
-    for i in range(3):
-        e_w[i] = w[i] - (-0.5 * k_rot * s[i] + wr[i])
-        alpha[i] = (-0.5 * k_rot * ds[i] + dwr[i]) - k_w[i] * e_w[i] - s[i]
-    Jw = np.empty(3)
-    for i in range(3):
-        Jw[i] = J[i, 0] * w[0] + J[i, 1] * w[1] + J[i, 2] * w[2]
-    for i in range(3):
-        tau[i] = J[i, 0] * alpha[0] + J[i, 1] * alpha[1] + J[i, 2] * alpha[2]
-    tau[0] += w[1] * Jw[2] - w[2] * Jw[1] - b_tau[0]
-    tau[1] += w[2] * Jw[0] - w[0] * Jw[2] - b_tau[1]
-    tau[2] += w[0] * Jw[1] - w[1] * Jw[0] - b_tau[2]
-
-
-def attitude_torque(
-    J: np.ndarray,
-    R: np.ndarray,
-    omega: np.ndarray,
-    R_ref: np.ndarray,
-    w_ref: np.ndarray,
-    dw_ref: np.ndarray,
-    k_rot: float,
-    k_w: np.ndarray,
-    b_tau: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Torque of (3.21)/(3.42) in the form erratum 5 derives, and the rate error ``e_ω``.
-
-    ``J`` is one inertia ``(3, 3)`` or one per vehicle ``(N, 3, 3)``; every argument broadcasts over the
-    vehicles. With ``S = R_refᵀR − RᵀR_ref``: ``ω_d = −(K_rot/2) vee(S) + ω_ref``, ``e_ω = ω − ω_d``,
-    ``ω̇_d = −(K_rot/2) vee(Ṡ) + ω̇_ref`` and ``τ = J(ω̇_d − K_ω e_ω − vee(S)) + ω × Jω − b_τ``; one compiled
-    kernel per vehicle (``tests/test_robor.py`` checks it against these matrix products).
-    """
-    f = np.asarray
-    return _attitude_torque(
-        f(J, float),
-        f(R, float),
-        f(omega, float),
-        f(R_ref, float),
-        f(w_ref, float),
-        f(dw_ref, float),
-        f(k_rot, float),
-        f(k_w, float),
-        f(b_tau, float),
-    )
 
 
 @register_controller(
@@ -281,12 +186,11 @@ class OutputRegulation(Controller):
             self.expect_applied(t, applied)
         self.estimate_disturbance(t, est, ref)
         F = thrust_vector(m, g, self._K0, self._K, est, ref, self._b)
-        # Keep F' pointing up (a thrust can only push along +z_B).
-        F[:, 2] = np.maximum(F[:, 2], 0.05 * self.model.mass * g)
+        keep_thrust_up(F, self.model.mass, g)  # F' points up: a thrust can only push along +z_B
         ff = feedforward_estimate(self.name, self.acceleration_feedforward, est)
         dF, ddF = thrust_vector_derivatives(m, self._K0, self._K, ff, ref, self._db, np.zeros_like(self._db))
         R_ref, w_ref, dw_ref = reference_attitude(F, dF, ddF, est.attitude, est.angular_velocity, ref)
-        torque, e_w = attitude_torque(
+        torque, e_w = so3_torque(
             J, est.attitude, est.angular_velocity, R_ref, w_ref, dw_ref, self._krot, self._kw, self._btau
         )
         if self.thrust == "norm":

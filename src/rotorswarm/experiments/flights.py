@@ -28,13 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from rotorswarm.control.obstacles import ObstacleMap, StaticObstacles
 from rotorswarm.control.planner import PlannerLimits, PlannerWeights, TrajectoryPlanner
 from rotorswarm.disturbance.battery import Battery
 from rotorswarm.disturbance.mismatch import ModelMismatch
 from rotorswarm.disturbance.wind import ConstantWind, DrydenTurbulence, Gust, WindField
 from rotorswarm.disturbance.wrench import ScheduledWrench, WrenchStep
 from rotorswarm.mpc.limits import OBSTACLE_LIMITS, OBSTACLE_WEIGHTS
+from rotorswarm.mpc.obstacles import ObstacleMap, StaticObstacles
 from rotorswarm.sim.assembly import FlightSpec, SensingSpec, assemble
 from rotorswarm.sim.metrics import rmse, waypoint_windows
 from rotorswarm.sim.runner import Disturbances, SimResult, Simulation

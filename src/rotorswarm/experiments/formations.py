@@ -8,12 +8,12 @@ from typing import Any
 
 import numpy as np
 
-from rotorswarm.control.obstacles import Cylinder, ObstacleMap
 from rotorswarm.experiments import figures
 from rotorswarm.experiments.registry import Experiment, Row, register_experiment
 from rotorswarm.experiments.thesis import THESIS
 from rotorswarm.formation.case import FormationCase
 from rotorswarm.formation.shapes import Circle, MovingShape, Sphere, polygon
+from rotorswarm.mpc.obstacles import Cylinder, ObstacleMap
 from rotorswarm.sim.formation import build_formation, formation_metrics
 from rotorswarm.sim.results import write_json
 

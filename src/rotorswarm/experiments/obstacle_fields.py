@@ -21,7 +21,7 @@ import itertools
 
 import numpy as np
 
-from rotorswarm.control.obstacles import Box, ObstacleMap
+from rotorswarm.mpc.obstacles import Box, ObstacleMap
 
 START = (-2.5, 0.0, 1.0)
 GOAL = (2.5, 0.0, 1.0)

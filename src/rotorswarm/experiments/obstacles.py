@@ -19,7 +19,6 @@ from typing import Any
 
 import numpy as np
 
-from rotorswarm.control.obstacles import AvoidanceSettings, Box, ObstacleMap
 from rotorswarm.experiments import figures
 from rotorswarm.experiments.flights import (
     CONDITIONS_CH4,
@@ -35,6 +34,7 @@ from rotorswarm.mpc.guide import shortest_clear_path
 from rotorswarm.mpc.limits import OBSTACLE_LIMITS, OBSTACLE_WEIGHTS
 from rotorswarm.mpc.obstacle_nlp import ObstacleNMPC
 from rotorswarm.mpc.obstacle_planner import ObstaclePlanner
+from rotorswarm.mpc.obstacles import AvoidanceSettings, Box, ObstacleMap
 from rotorswarm.sim.assembly import assemble
 from rotorswarm.sim.metrics import path_length
 from rotorswarm.sim.results import write_json

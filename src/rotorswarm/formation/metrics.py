@@ -171,7 +171,7 @@ def formation_metrics(
     Returns whether and when it converged, the shape and balance errors over the last ``final_s`` (their
     largest values; the balance as its trailing mean, with the instantaneous peak beside it), the minimum
     separation, each agent's arrival time on the shape and their spread, and the clearance from
-    ``obstacles`` (an :class:`~rotorswarm.control.obstacles.ObstacleMap`) if given.
+    ``obstacles`` (an :class:`~rotorswarm.mpc.obstacles.ObstacleMap`) if given.
 
     Parameters
     ----------

@@ -21,7 +21,8 @@ from typing import ClassVar
 import numpy as np
 
 from rotorswarm.control.base import Command, Controller, Reference, StateEstimate, positive_gain
-from rotorswarm.control.mpc import AttitudeSetpoint, acceleration_to_command
+from rotorswarm.control.laws import AttitudeSetpoint
+from rotorswarm.control.mpc import acceleration_to_command
 from rotorswarm.control.observer import WrenchObserver
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.avoidance import Separation, safe_velocity

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from rotorswarm.control.obstacles import ObstacleMap
 from rotorswarm.errors import ConfigError
 from rotorswarm.mpc.guide import GlobalGuide
+from rotorswarm.mpc.obstacles import ObstacleMap
 from rotorswarm.mpc.route import Route
 
 

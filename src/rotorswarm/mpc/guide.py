@@ -4,7 +4,7 @@ The local NLP of 4.6 can stall in a local minimum (4.7.2, the "cup" of scenario 
 it flies far from the shortest way. :class:`GlobalGuide` plans a route through the NMPC's *own* free
 space, so that tracking it is a local job: a grid cell (10 cm horizontally, 15 cm vertically, over the
 flight box) is blocked where the NLP would not let the vehicle be, inside a keep-out disc of radius
-``r_i + r_r`` (+ ``margin``) of a nominal obstacle (:mod:`rotorswarm.control.obstacles`) and below its
+``r_i + r_r`` (+ ``margin``) of a nominal obstacle (:mod:`rotorswarm.mpc.obstacles`) and below its
 fly-over floor ``h_i + δh_safe`` (+ ``margin``). So tall boxes are flown around and short ones over or
 around, whichever is shorter. The shortest path on the grid (26 neighbours, Euclidean edge lengths,
 Dijkstra from :mod:`scipy.sparse.csgraph`) is pulled taut by line-of-sight shortcuts.
@@ -28,9 +28,9 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from rotorswarm.control.obstacles import AvoidanceSettings, ObstacleMap
 from rotorswarm.errors import ConfigError
 from rotorswarm.mpc.limits import MPCLimits
+from rotorswarm.mpc.obstacles import AvoidanceSettings, ObstacleMap
 from rotorswarm.mpc.route import Route
 
 PENALTY = 1.0e3  # cost factor of the keep-out ring (module docstring)

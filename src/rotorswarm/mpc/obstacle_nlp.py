@@ -57,10 +57,10 @@ import time
 
 import numpy as np
 
-from rotorswarm.control.obstacles import FAR, AvoidanceSettings, ObstacleMap, Selection, select_along, select_valid
 from rotorswarm.errors import ConfigError
 from rotorswarm.mpc.horizon import condensed_steps, shift_plan
 from rotorswarm.mpc.limits import MPCLimits
+from rotorswarm.mpc.obstacles import FAR, AvoidanceSettings, ObstacleMap, Selection, select_along, select_valid
 from rotorswarm.mpc.result import SolveResult, solve_qp
 
 SOLVERS = ("ipopt", "sqp")
@@ -310,8 +310,8 @@ class ObstacleNMPC:
         one MPC period (:func:`~rotorswarm.mpc.horizon.shift_plan`), and the solve.
 
         With a single target ``(3, 2)`` (per axis (p, v)) the slots are the valid obstacles (4.27) between
-        ``xi0`` and the target (:func:`~rotorswarm.control.obstacles.select_valid`); with one per step
-        ``(N, 3, 2)`` (a route's) those along the reference (:func:`~rotorswarm.control.obstacles.select_along`,
+        ``xi0`` and the target (:func:`~rotorswarm.mpc.obstacles.select_valid`); with one per step
+        ``(N, 3, 2)`` (a route's) those along the reference (:func:`~rotorswarm.mpc.obstacles.select_along`,
         with the route's ``lookahead`` points beyond the horizon).
         Returns the result and the selection (whose ``decision`` the callers log).
         """

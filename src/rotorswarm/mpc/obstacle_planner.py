@@ -18,13 +18,13 @@ from __future__ import annotations
 import numpy as np
 
 from rotorswarm.control.base import Reference, StateEstimate
-from rotorswarm.control.obstacles import ObstacleSource
 from rotorswarm.errors import ConfigError
 from rotorswarm.mpc.follow import RouteFollower
 from rotorswarm.mpc.guide import GlobalGuide
 from rotorswarm.mpc.horizon import long_steps
 from rotorswarm.mpc.limits import LONG_HORIZON_S, ROUTE_STAGE_WEIGHT
 from rotorswarm.mpc.obstacle_nlp import SOLVERS, ObstacleNMPC
+from rotorswarm.mpc.obstacles import ObstacleSource
 from rotorswarm.mpc.result import solve_stats
 from rotorswarm.trajectory import Trajectory
 

@@ -225,9 +225,9 @@ def obstacle_summary(result: SimResult, obstacles, goal: np.ndarray, airframe, v
     """:func:`obstacle_metrics` of a flown single-vehicle obstacle scenario, with the shortest path keeping
     ``r_r − 5 cm`` (:func:`rotorswarm.mpc.guide.shortest_clear_path`, in the obstacle-flight box) and the
     rotor-tip radius of ``airframe``; keys prefixed ``obstacle_`` (for ``rotorswarm fly``'s metrics)."""
-    from rotorswarm.control.obstacles import AvoidanceSettings
     from rotorswarm.mpc.guide import shortest_clear_path
     from rotorswarm.mpc.limits import OBSTACLE_LIMITS
+    from rotorswarm.mpc.obstacles import AvoidanceSettings
 
     p = result.log["position"][:, vehicle]
     start = p[0]

@@ -116,7 +116,7 @@ def obstacle_points(obstacles) -> list[np.ndarray]:
 
 
 def draw_obstacles_3d(ax, obstacles, label: str | None = "obstacle") -> None:
-    """Boxes and cylinders of an :class:`~rotorswarm.control.obstacles.ObstacleMap` as shaded solids."""
+    """Boxes and cylinders of an :class:`~rotorswarm.mpc.obstacles.ObstacleMap` as shaded solids."""
     faces = []
     for b in getattr(obstacles, "boxes", ()) or ():
         faces += _box_faces(np.asarray(b.lo, float), np.asarray(b.hi, float))

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from rotorswarm._version import __version__
 from rotorswarm.errors import ConfigError
 from rotorswarm.sim.runner import SimResult
 from rotorswarm.vehicle.airframe import Airframe
@@ -123,8 +124,6 @@ def timeseries_columns(result: SimResult) -> tuple[list[str], np.ndarray]:
 
 
 def _run_metadata(result: SimResult, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    from rotorswarm import __version__
-
     n = int(result.log["position"].shape[1])
     return _jsonable({"version": __version__, "vehicles": n, "info": result.info, **(extra or {})})
 
@@ -332,7 +331,7 @@ _SHAPE_COLOR = {"r": 0.1, "g": 0.5, "b": 0.9, "a": 1.0}
 
 def scene_entities(ns: int, obstacles: Any = None, shape: Any = None, altitude: float | None = None) -> list[dict]:
     """SceneEntity dicts: each obstacle (boxes and cylinders standing on the floor, as in
-    :mod:`rotorswarm.control.obstacles`) and the formation's shape (a closed curve as a line strip, at
+    :mod:`rotorswarm.mpc.obstacles`) and the formation's shape (a closed curve as a line strip, at
     ``altitude`` when it is planar; a sphere as a sphere)."""
     ents = []
     if obstacles is not None:
@@ -566,7 +565,7 @@ def write_results(
 ) -> dict[str, Path]:
     """Write everything about one run to the results folder ``out`` (see the module docstring) and return
     the paths written. ``scenario_table`` should hold the airframe by value (:func:`scenario_table`);
-    ``obstacles`` (an :class:`~rotorswarm.control.obstacles.ObstacleMap`) and ``shape`` (a formation's
+    ``obstacles`` (an :class:`~rotorswarm.mpc.obstacles.ObstacleMap`) and ``shape`` (a formation's
     :class:`~rotorswarm.formation.shapes.Shape`, at ``altitude`` if planar) go into ``run.mcap``."""
     out = Path(out)
     check_out(out, overwrite)

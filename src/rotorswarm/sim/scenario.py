@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 
 from rotorswarm.config import Table, load_toml, toml_file
-from rotorswarm.control.obstacles import Box, Cylinder, ObstacleMap, StaticObstacles
 from rotorswarm.control.planner import PlannerLimits, PlannerWeights, TrajectoryPlanner
 from rotorswarm.disturbance.battery import Battery
 from rotorswarm.disturbance.mismatch import ModelMismatch
@@ -25,6 +24,7 @@ from rotorswarm.formation.case import FormationCase, grid_start
 from rotorswarm.formation.metrics import holds_altitude
 from rotorswarm.formation.stack import FormationController
 from rotorswarm.geometry import euler_to_rotation
+from rotorswarm.mpc.obstacles import Box, Cylinder, ObstacleMap, StaticObstacles
 from rotorswarm.schema import LIMITS, SCENARIO, check_tree, short
 from rotorswarm.sensing.imu import NOISE_FIELDS as IMU_NOISE_FIELDS
 from rotorswarm.sim.assembly import FlightSpec, SensingSpec, assemble
@@ -123,8 +123,10 @@ class Scenario:
             self._checked = ((self.controller, self.seed), sim)
             self._capacity_checked = None
         if self.formation is None and self._capacity_checked != self.duration:
-            # Thrust and yaw authority of the true vehicle against the reference (vehicle/capacity.py).
-            from rotorswarm.vehicle.capacity import check_capacity, scenario_demand
+            # Thrust and yaw authority of the true vehicle against the reference (sim/demand.py samples
+            # it, vehicle/capacity.py checks it).
+            from rotorswarm.sim.demand import scenario_demand
+            from rotorswarm.vehicle.capacity import check_capacity
 
             sim = self._checked[1]
             true = self.airframe.with_mass(float(sim.plant.params.mass[0]))
@@ -656,9 +658,9 @@ def _check_rates(rates: Table, duration: float, n: int = 1) -> tuple[float, floa
 def _check_corridor(obstacle_map: ObstacleMap, start: np.ndarray, goal: np.ndarray, limits) -> None:
     """Refuse a field with no corridor from ``start`` to ``goal`` wide enough for the obstacle NMPC's route
     (:meth:`rotorswarm.mpc.guide.GlobalGuide.plan` raises, saying where it is blocked)."""
-    from rotorswarm.control.obstacles import AvoidanceSettings
     from rotorswarm.mpc.guide import GlobalGuide
     from rotorswarm.mpc.limits import OBSTACLE_LIMITS, MPCLimits
+    from rotorswarm.mpc.obstacles import AvoidanceSettings
 
     if isinstance(limits, dict):
         limits = MPCLimits.from_table(limits, "controller_params.limits")

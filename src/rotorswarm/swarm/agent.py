@@ -44,9 +44,11 @@ from typing import Any
 
 import numpy as np
 
+from rotorswarm.bridges.link import LinkError, VehicleLink
 from rotorswarm.errors import ConfigError
 from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.failsafe import Action, Failsafe
+from rotorswarm.swarm.fleet import vehicle_of
 from rotorswarm.swarm.hearing import DeafWatch, heard_mask
 from rotorswarm.swarm.messages import (
     CONTROL_START,
@@ -61,10 +63,12 @@ from rotorswarm.swarm.messages import (
     decode,
     encode,
     sensor_flown,
+    setpoint_body,
     state_body,
 )
 from rotorswarm.swarm.node import OnboardNode
 from rotorswarm.swarm.operator import MAX_COMMAND_BYTES, parse_command
+from rotorswarm.swarm.pilot import Pilot, open_link
 from rotorswarm.swarm.process import Status, quiet_gc
 from rotorswarm.swarm.ring import FLYING_MODES
 from rotorswarm.swarm.security import session_security
@@ -99,6 +103,9 @@ HELLO_STAMP = -1.0
 # A new process of a neighbour (a new nonce) whose states are this much older than the last ones heard from
 # its id is a replay, not a restart (a restarted agent's states carry the world's current time).
 RESTART_REGRESS_S = 1.0
+LANDING_MAX_S = 60.0  # the longest an agent flies its real vehicle down before it ends anyway
+LANDING_NO_POSE_S = 1.0  # ... or without a pose for this long (its flight controller's failsafe lands it)
+PREFLIGHT_S = 5.0  # a real vehicle whose pre-flight check has not passed this long after the first pose: refused
 REFUSALS_PER_S = 20  # refused commands reported on the status channel per second, at most (all are counted)
 
 
@@ -106,8 +113,13 @@ class Agent:
     """Agent ``agent_id`` of the swarm ``cfg`` on the network (``session``: an open Zenoh session, or
     one is opened on the agent's endpoint, linked to the world and the agent's graph neighbours)."""
 
-    def __init__(self, cfg: SwarmConfig, agent_id: int, log, session=None) -> None:
+    def __init__(self, cfg: SwarmConfig, agent_id: int, log, session=None, vehicle: VehicleLink | None = None) -> None:
         self.node = OnboardNode(cfg, agent_id)
+        # A real vehicle's flight controller (swarm/pilot.py), or None: the world's simulated vehicle.
+        self.pilot = Pilot(vehicle, cfg, agent_id, log) if vehicle is not None else None
+        self._first_sample_at: float | None = None
+        self._last_command: tuple[float, np.ndarray] | None = None  # (stamp, body) of the last command sent
+        self._landing_since: float | None = None  # when the agent began to fly its real vehicle down
         self.cfg, self.i, self.log = cfg, agent_id, log
         self.links = self.node.links
         self.nonce = int.from_bytes(os.urandom(4), "little")
@@ -173,7 +185,9 @@ class Agent:
         # With transport = "tcp+udp" every link has a udp/ twin for the control streams (one Zenoh session,
         # two links per peer), and one side opens each pair's links: the higher id (the agents open theirs to
         # the world), so that no pair ends with two tcp/ links and no udp/ one.
-        opens = ["world", *(j for j in self.links if cfg.transport == "tcp" or j < agent_id)]
+        # In the firmware rig the rig's world (swarm/rig.py) hears every command too, for the lock-step.
+        ground = ["world", "rig"] if cfg.firmware else ["world"]
+        opens = [*ground, *(j for j in self.links if cfg.transport == "tcp" or j < agent_id)]
         tls = session_security(cfg, agent_id)  # a missing key is reported as `keys`, not as a taken port
         self.session = session or open_session(
             cfg.listen_endpoints(agent_id), [e for who in opens for e in cfg.endpoints_of(who)], tls
@@ -405,6 +419,7 @@ class Agent:
 
     def _send_motor(self, t: float, body: np.ndarray) -> None:
         """The command on the motor key: rotor speeds (MOTOR) or, in attitude mode, a SETPOINT."""
+        self._last_command = (t, body)
         self.seq += 1
         now = time.monotonic()
         if self._commanding_since is None or now - self._last_command_at > 0.5:  # commanding again
@@ -426,7 +441,17 @@ class Agent:
         """Whether the inbox holds a sample not taken yet (by identity, not by its number: a sequence jump
         cannot starve the loop; the inbox's replay window has checked the numbers)."""
         got = self.sensor.latest.get(self.i)
-        return got is not None and got[0] is not self._taken
+        if got is None or got[0] is self._taken:
+            return False
+        old = self._taken
+        if old is not None and got[0].nonce == old.nonce and got[0].stamp == old.stamp:
+            # The same instant sent again: the firmware rig's world has not heard this instant's answers (a control
+            # stream drops under load). Not a new sample; the answer goes out again.
+            self._taken = got[0]
+            if self._last_command is not None:
+                self._send_motor(*self._last_command)
+            return False
+        return True
 
     def _take_sample(self) -> Message:
         msg, _ = self.sensor.latest[self.i]
@@ -447,19 +472,41 @@ class Agent:
         """The control step on sample ``msg``: state out (law ticks), node, motor command out."""
         t0 = time.monotonic()
         t, node = msg.stamp, self.node
+        body = msg.body
+        if self.pilot is not None:  # a real vehicle: its IMU into the pose, and nothing flies before it is armed
+            if self._first_sample_at is None:
+                self._first_sample_at = now
+            body = self.pilot.fuse(msg.body, now)
+            if not self.pilot.ready(body, now):
+                if self.cfg.lockstep:  # answered, nothing flown: the lock-step moves on while the check runs
+                    self._send_motor(t, setpoint_body(0.0, np.eye(3), np.zeros(3)))
+                if now - self._first_sample_at > PREFLIGHT_S:
+                    self.reason = f"pre-flight check failed: {'; '.join(self.pilot.problems)}"
+                    self.log.error("%s: refusing to arm", self.reason)
+                    self.status.event("refused", self.reason)
+                    self.stop.set()
+                return
+            self.pilot.link.forward_pose(t, msg.body[0:3], msg.body[6:15].reshape(3, 3))
         law = node.law_tick
         if law:
-            self._send_state(t, msg.body[0:3], msg.body[3:6])
+            self._send_state(t, body[0:3], body[3:6])
             if self.cfg.lockstep:
                 self._wait_for_neighbours(t)
-        speeds, mode = node.step(t, msg.body, self._neighbour_states())
+        speeds, mode = node.step(t, body, self._neighbour_states())
         if law:
             self._report_ring(node.new_changes)
             self._listen_to(node.wanted)
         if self.failsafe.follow(now, mode, node.reason) and mode != Mode.LANDING:
             self.log.info("mode %s %s", mode.name, node.reason)
         if speeds is not None:
-            self._send_motor(t, speeds)
+            self._send_motor(t, speeds)  # with a real vehicle: the setpoint flown, for the record (and lock-step)
+            if self.pilot is not None:
+                self.pilot.fly(t, speeds, body[6:15].reshape(3, 3))
+        elif self.pilot is not None:
+            if node.killed:
+                self.pilot.kill()
+            else:
+                self.pilot.land(node.reason)
         self.stats["steps"] += 1
         self.stats["step_s"].append(time.monotonic() - t0)
         # Deadline, on this host's clock only: the command must be out within `deadline` of a period after
@@ -473,6 +520,35 @@ class Agent:
             self.stats["missed_deadlines"] += 1
             if len(self.stats["missed_at"]) < 200:
                 self.stats["missed_at"].append(round(msg.stamp, 3))
+
+    def _pilot_failsafe(self, action: Action, msg: Message | None, now: float) -> None:
+        """The failsafe's hold and landing on a real vehicle (:mod:`.pilot`): no pose → held level on its IMU,
+        then left to its flight controller's own failsafe; a landing with poses → told to land, or flown down."""
+        p = self.pilot
+        assert p is not None
+        if action == Action.HOVER:
+            p.hold_level(now)
+            return
+        if p.link.lands_itself or msg is None:
+            if p.link.lands_itself:
+                p.land(self.failsafe.reason or self.node.reason or "landing")
+            return
+        if self._landing_since is None:
+            self._landing_since = now
+        p.land(self.node.reason or self.failsafe.reason or "landing")
+        obs = self.node.stack.obs
+        force = obs.force[0] if obs is not None else np.zeros(3)
+        p.descend(msg.stamp, p.fuse(msg.body, now), force, self.node.model, self.node.allocator)
+
+    def _landing_over(self, now: float) -> bool:
+        """Whether a real vehicle's landing is over (touched down, killed, left to its flight controller, or
+        LANDING_MAX_S since it began), so that the agent may end."""
+        p = self.pilot
+        if p is None or p.killed or p.touched_down or p.link.lands_itself or not p.armed_requested:
+            return True
+        if self._landing_since is None or now - self._sample_at > LANDING_NO_POSE_S:
+            return True  # no pose to fly it down on: its flight controller's failsafe lands it
+        return now - self._landing_since > LANDING_MAX_S
 
     def run(self) -> dict[str, Any]:
         """Fly until the world ends the run, the agent has landed, or it is stopped; returns the summary."""
@@ -510,6 +586,10 @@ class Agent:
                         if self._announcing_since is None:
                             self._announcing_since = now
                 elif action.thrust is not None:  # hold, land, or done: the failsafe's own actions
+                    if self.pilot is not None:  # a real vehicle: its flight controller, or the agent, lands it
+                        self._pilot_failsafe(action, msg, now)
+                        if action == Action.STOP and not self._landing_over(now):
+                            continue
                     # No motor command: an open-loop guess of hover thrust from the agent's nominal model
                     # (which may be the wrong mass) would override the vehicle's autopilot, which has the
                     # true state and holds the vehicle level, then lands it physically (swarm/autopilot.py),
@@ -519,6 +599,8 @@ class Agent:
                         break
         except KeyboardInterrupt:
             self.interrupted()
+        if self.pilot is not None and self.pilot.armed_requested:  # a real vehicle lands when its run ends
+            self.pilot.land(self.reason or "the run ended")
         wall = max(time.monotonic() - wall0, 1e-9)
         self.stats["cpu"] = {
             "process_percent": 100 * (time.process_time() - cpu0) / wall,
@@ -590,9 +672,12 @@ class Agent:
             "mpc_failures": self.node.stack.failures,
             "ring_changes": self.node.ring.changes,
             "cpu": self.stats.get("cpu"),
+            "vehicle": self.pilot.summary() if self.pilot is not None else {"vehicle": "sim"},
         }
 
     def close(self) -> None:
+        if self.pilot is not None:
+            self.pilot.link.close()
         close_session(self.session, log=self.log)
 
 
@@ -602,19 +687,41 @@ def _percentiles(a: np.ndarray) -> dict[str, float] | None:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-def run_agent(cfg: SwarmConfig, agent_id: int, run_dir=None) -> int:
+def run_agent(cfg: SwarmConfig, agent_id: int, run_dir=None, vehicle: str | None = None, bench: bool = False) -> int:
     """The ``rotorswarm agent`` process: fly agent ``agent_id``, write its summary to ``run_dir``; the exit
-    code is 1 if another process already flies as this agent, else 0."""
+    code is 1 if another process already flies as this agent, 2 if its vehicle link cannot be used (one line
+    says why, before anything arms), else 0.
+
+    ``vehicle`` (``KIND:ADDRESS``, :func:`~rotorswarm.bridges.link.parse_vehicle`) overrides the config's
+    ``vehicles``; ``bench``: connect and read telemetry, never arm (every message not sent is logged to
+    ``<run>/agent-I.bench.jsonl``)."""
     from pathlib import Path
 
     from rotorswarm.swarm.process import ignore_interrupts, setup_logging, terminate_as_interrupt
 
     terminate_as_interrupt()
     log = setup_logging(f"agent-{agent_id}", Path(run_dir) / "logs" if run_dir else None)
+    address = vehicle_of(cfg.vehicles, agent_id, vehicle)
+    link = None
+    if address.kind != "sim":
+        if cfg.command_mode != "attitude":
+            raise ConfigError(
+                "command_mode", f"{address.kind} flies attitude setpoints: the config must say 'attitude'"
+            )
+        try:
+            link = open_link(address, cfg, bench=bench)
+        except LinkError as e:
+            log.error("vehicle: %s", e)
+            print(f"error: vehicle: {e}", flush=True)
+            return 2
+    elif bench:
+        raise ConfigError("bench", "bench mode needs a real vehicle (--vehicle betaflight:… or mavlink:…)")
     try:
-        agent = Agent(cfg, agent_id, log)
+        agent = Agent(cfg, agent_id, log, vehicle=link)
     except ConfigError as e:
         log.error("%s", e)
+        if link is not None:
+            link.close()
         raise
     try:
         summary = agent.run()
@@ -625,6 +732,9 @@ def run_agent(cfg: SwarmConfig, agent_id: int, run_dir=None) -> int:
         ignore_interrupts()
         agent.close()
     if run_dir:
-        (Path(run_dir) / f"agent-{agent_id}.json").write_text(json.dumps(summary, indent=2))
+        (Path(run_dir) / f"agent-{agent_id}.json").write_text(json.dumps(summary, indent=2, default=float))
+        if link is not None and link.bench:
+            with (Path(run_dir) / f"agent-{agent_id}.bench.jsonl").open("w") as f:
+                f.writelines(json.dumps(m, default=float) + "\n" for m in link.bench_log)
     log.info("agent %d done: %s", agent_id, summary["reason"])
     return 1 if summary["reason"].startswith("another process") else 0

@@ -8,16 +8,16 @@ holds, then lands. The world gives each simulated vehicle that layer, on the *si
 * a command that answers a sample at most ``hold_after_s`` old is flown. It is either rotor speeds (the
   thesis's mode, ``command_mode = "rotor_speeds"``: the agent closes every loop, over the network, and
   the speeds are applied as they are) or an **attitude setpoint** (``"attitude"``: thrust, R_ref and
-  ω_ref, :class:`~rotorswarm.control.mpc.AttitudeSetpoint`, as PX4's offboard attitude input): the
+  ω_ref, :class:`~rotorswarm.control.laws.AttitudeSetpoint`, as PX4's offboard attitude input): the
   autopilot's **inner loop** then closes the attitude loop next to the vehicle at ``inner_hz`` (≥ 500 Hz),
-  with the SO(3) law (3.21)/(3.42) (:func:`~rotorswarm.control.robor.attitude_torque`) on its own
+  with the SO(3) law (3.21)/(3.42) (:func:`~rotorswarm.control.laws.so3_torque`) on its own
   sensing and its own torque-disturbance estimate b̂_τ (the 6D observer of (3.35)–(3.40) at the inner rate,
   fed the wrench it commands). The agent's position loop then tolerates network delay and loss: a
   late setpoint is still a level, closed-loop attitude, where a late rotor command is an open-loop push;
 * an older one is not held open loop (a stale rotor command flips a vehicle within a second): the
   vehicle **holds** the position where the hold began, level — the net acceleration
   ``a = k_p (p_hold − p) − k_v v`` at every control instant as an attitude setpoint
-  (:func:`~rotorswarm.control.mpc.attitude_setpoint`, (4.5)–(4.8)), flown by the inner loop. Its thrust
+  (:func:`~rotorswarm.control.laws.attitude_setpoint`, (4.5)–(4.8)), flown by the inner loop. Its thrust
   ``F' = m (a + g e3) − b̂_F`` takes the force estimate b̂_F of the autopilot's own 6D observer, which runs
   at the inner rate whoever flies (it is fed the wrench actually sent, the agent's or its own): a
   vehicle heavier than the model believes (the swarm's software believes 90 % of the mass) is held at
@@ -48,10 +48,8 @@ from enum import IntEnum
 import numpy as np
 
 from rotorswarm.control.base import StateEstimate, VehicleModel
-from rotorswarm.control.mpc import AttitudeSetpoint, attitude_setpoint
+from rotorswarm.control.laws import AttitudeSetpoint, attitude_setpoint, so3_torque, wrap_angle
 from rotorswarm.control.observer import WrenchObserver
-from rotorswarm.control.pid import wrap_angle
-from rotorswarm.control.robor import attitude_torque
 from rotorswarm.errors import ConfigError
 from rotorswarm.geometry import saturate, yaw_of
 from rotorswarm.vehicle.allocation import Allocator
@@ -138,7 +136,7 @@ class AutopilotSettings:
 class Autopilot:
     """The autopilot of ``n`` vehicles that the software believes are ``model`` (allocated by ``allocator``).
 
-    ``attitude``: the agents send attitude setpoints (:class:`~rotorswarm.control.mpc.AttitudeSetpoint`)
+    ``attitude``: the agents send attitude setpoints (:class:`~rotorswarm.control.laws.AttitudeSetpoint`)
     instead of rotor speeds.
 
     Attributes
@@ -278,7 +276,7 @@ class Autopilot:
         """Rotor speeds of vehicles ``idx`` flying the attitude setpoints ``sp``: (3.21)/(3.42) with b̂_τ."""
         J = self.model.inertia if np.ndim(self.model.inertia) == 2 else self.model.inertia[idx]
         zeros = np.zeros((len(idx), 3))
-        torque, _ = attitude_torque(
+        torque, _ = so3_torque(
             J,
             est.attitude[idx],
             est.angular_velocity[idx],

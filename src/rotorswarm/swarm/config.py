@@ -10,6 +10,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -21,7 +22,12 @@ from rotorswarm.formation.spread import DEFAULT_SPACING_S, check_spacing
 from rotorswarm.swarm.ring import FULL_LINKS_MAX
 from rotorswarm.vehicle.airframe import DEFAULT_SWARM_AIRFRAME
 
+if TYPE_CHECKING:
+    from rotorswarm.swarm.fleet import MocapConfig
+
 COMMAND_MODES = ("rotor_speeds", "attitude")  # SwarmConfig.command_mode
+FIRMWARES = ("", "betaflight")  # SwarmConfig.firmware
+RIG_PORTS = 3  # the firmware rig's own ports before its vehicles' MSP ports (SwarmConfig.rig_port)
 TRANSPORTS = ("tcp", "tcp+udp")  # SwarmConfig.transport
 
 
@@ -47,6 +53,42 @@ class Geofence:
                 f"leaves the flight area along {axes}: it spans {b[0].round(2).tolist()} to "
                 f"{b[1].round(2).tolist()}, the geofence is {list(self.low)} to {list(self.high)}",
             )
+
+
+def check_shape(
+    spec: Any,
+    altitude: Any,
+    geofence: Geofence,
+    min_separation: float,
+    n: int,
+    where: str = "command",
+    until: float | None = None,
+) -> tuple[Shape, float | None]:
+    """A shape for ``n`` agents: well formed, inside the geofence, holding them at ``min_separation``.
+    Returns the shape and the altitude a 2D shape flies at (None for 3D); raises ConfigError naming the
+    field. A moving shape must stay inside the geofence over its whole motion up to ``until`` (the end of
+    the flight, world time); with ``until`` None a moving shape is refused (its motion has no end). Every
+    agent checks operator commands with it (:func:`rotorswarm.swarm.operator.parse_command`), the schedule of a
+    swarm's configuration is checked with it (:meth:`SwarmConfig.scheduled_shapes`), and so is the web page's
+    shape (:mod:`rotorswarm.web.live`)."""
+    if altitude is not None and (
+        not isinstance(altitude, (int, float)) or isinstance(altitude, bool) or not math.isfinite(altitude)
+    ):
+        raise ConfigError(f"{where}.altitude", f"must be a number, got {altitude!r}")
+    if until is None and isinstance(spec, dict) and spec.get("motion") is not None:
+        raise ConfigError(f"{where}.shape.motion", "a moving shape needs a flight of known length to be fenced")
+    shape, box = shape_from_spec(spec, f"{where}.shape", altitude, until)
+    planar = holds_altitude(shape)
+    if planar and altitude is None:
+        raise ConfigError(f"{where}.altitude", "a 2D shape needs an altitude")
+    geofence.check(box, altitude if planar else None, f"{where}.shape")
+    if min_separation > 0:
+        cap = shape.capacity(min_separation)
+        if cap < n:
+            raise ConfigError(
+                f"{where}.shape", f"holds {cap} agents at {min_separation} m separation, the swarm has {n}"
+            )
+    return shape, float(altitude) if planar else None
 
 
 @dataclass
@@ -107,6 +149,16 @@ class SwarmConfig:
     # A mission: shape changes at given world times, taken by every agent at the same control instant
     # (the operator's command, scripted): [{"t": 10.0, "shape": {...}, "altitude": 1.2}, ...].
     schedule: list = field(default_factory=list)
+    # Real vehicles (swarm/fleet.py): each agent's flight controller ("KIND:ADDRESS", by agent id or
+    # "default"; "sim" is the world's vehicle) and, when any is not simulated, the motion capture that gives
+    # the poses ({"system", "host", "bodies": {name: id}, ...}: swarm/fleet.py MocapConfig).
+    vehicles: dict = field(default_factory=dict)
+    mocap: dict | None = None
+    # The firmware rig (swarm/rig.py): "" (none) or "betaflight": the world simulates the physics, each
+    # vehicle flown by its own flight-controller SITL in lock-step, and streams the poses as a motion-capture
+    # system would; the agents fly through their vehicle links and the mocap process, as in the lab.
+    firmware: str = ""
+    faults: list = field(default_factory=list)  # the rig's drills: [{"t", "lose_body", "for_s"} | {"t", "cut_msp"}]
 
     def __post_init__(self) -> None:
         self.spacing, self.spacing_s = check_spacing(self.spacing, self.spacing_s)
@@ -154,9 +206,58 @@ class SwarmConfig:
             isinstance(pd, (int, float)) and not isinstance(pd, bool) and math.isfinite(pd) and 0 <= pd <= 1.0
         ):
             raise ConfigError("playout_delay", f"must be 'auto' or 0..1 s, got {pd!r}")
-        if not 1024 <= self.base_port <= 65535 - self.n - 1:
-            raise ConfigError("base_port", f"must leave room for {self.n + 1} ports, got {self.base_port}")
+        if not 1024 <= self.base_port <= 65535 - self.ports_used():
+            raise ConfigError("base_port", f"must leave room for {self.ports_used()} ports, got {self.base_port}")
         self._check_security()
+        self._check_fleet()
+
+    def ports_used(self) -> int:
+        """Ports from ``base_port`` on: the world and the agents, and the firmware rig's (:meth:`rig_port`)."""
+        return self.n + 1 + (RIG_PORTS + self.n if self.firmware else 0)
+
+    def rig_port(self, what: str, i: int = 0) -> int:
+        """The firmware rig's ports after the agents': ``rig`` (the rig world's Zenoh endpoint), ``natnet``
+        (its NatNet command port), ``natnet-data``, and ``msp`` of vehicle ``i`` (its SITL's MSP, forwarded)."""
+        first = self.base_port + self.n + 1
+        offsets = {"rig": 0, "natnet": 1, "natnet-data": 2}
+        return first + (offsets[what] if what in offsets else RIG_PORTS + i)
+
+    def _check_fleet(self) -> None:
+        from rotorswarm.swarm.fleet import MocapConfig, check_faults, check_vehicles, flies_real_vehicles
+
+        self.faults = check_faults(self.faults, self.n)
+        if self.faults and not self.firmware:
+            raise ConfigError("faults", "fault drills are the firmware rig's (firmware = 'betaflight')")
+
+        if self.firmware not in FIRMWARES:
+            raise ConfigError("firmware", f"must be one of {', '.join(map(repr, FIRMWARES))}, got {self.firmware!r}")
+        if self.firmware:
+            if not self.lockstep:
+                raise ConfigError(
+                    "lockstep", "the firmware rig runs in lock-step (each SITL advances per state packet)"
+                )
+            if self.security or self.transport != "tcp":
+                raise ConfigError("security", "the firmware rig runs on one machine: security off, transport tcp")
+
+        self.vehicles = check_vehicles(self.vehicles, self.n)
+        if self.mocap is not None:
+            MocapConfig.from_dict(self.mocap, self.n)
+        if flies_real_vehicles(self.vehicles, self.n):
+            if self.mocap is None:
+                raise ConfigError("mocap", "agents fly real vehicles: say where their poses come from (mocap)")
+            if self.command_mode != "attitude":
+                raise ConfigError(
+                    "command_mode", "a real vehicle's flight controller closes the attitude loop: use 'attitude'"
+                )
+            missing = [i for i in range(self.n) if MocapConfig.from_dict(self.mocap, self.n).body_of(i) is None]
+            if missing:
+                raise ConfigError("mocap.bodies", f"agents {missing} have no rigid body")
+
+    def mocap_config(self) -> MocapConfig | None:
+        """The :class:`~rotorswarm.swarm.fleet.MocapConfig` of :attr:`mocap`, or None."""
+        from rotorswarm.swarm.fleet import MocapConfig
+
+        return None if self.mocap is None else MocapConfig.from_dict(self.mocap, self.n)
 
     def _check_security(self) -> None:
         if not isinstance(self.security, bool):
@@ -183,12 +284,11 @@ class SwarmConfig:
             raise ConfigError("keys", "security is on: give the folder of the swarm's keys (`rotorswarm swarm keys`)")
         self.scheduled_shapes()  # every entry checked by the agents' rules, before anything flies
 
-    def scheduled_shapes(self) -> list[tuple[float, Shape, float | None, dict]]:
+    def scheduled_shapes(self) -> list[tuple[float, Shape | None, float | None, dict]]:
         """The :attr:`schedule` as ``(t, shape, altitude, spec)``, each shape checked as an operator's command
-        is (:func:`~rotorswarm.swarm.operator.check_shape`: fenced over its motion, room for every agent);
+        is (:func:`check_shape`: fenced over its motion, room for every agent); an entry ``{"t", "land": true}``
+        (the mission's landing, as the operator's land command) is ``(t, None, None, {"land": True})``;
         ConfigError naming ``schedule[k]...`` otherwise."""
-        from rotorswarm.swarm.operator import check_shape  # operator imports this module
-
         if not isinstance(self.schedule, list):
             raise ConfigError(
                 "schedule", f"must be a list of {{t, shape, altitude}}, got {type(self.schedule).__name__}"
@@ -196,14 +296,24 @@ class SwarmConfig:
         out, last = [], 0.0
         for k, entry in enumerate(self.schedule):
             where = f"schedule[{k}]"
-            if not isinstance(entry, dict) or set(entry) - {"t", "shape", "altitude"}:
-                raise ConfigError(where, f"must be an object with t, shape and altitude, got {str(entry)[:60]!r}")
+            if isinstance(entry, dict) and set(entry) == {"t", "land"} and entry["land"] is True:
+                shape_entry = False
+            elif not isinstance(entry, dict) or set(entry) - {"t", "shape", "altitude"}:
+                raise ConfigError(
+                    where, f"must be an object with t, shape and altitude (or t and land), got {str(entry)[:60]!r}"
+                )
+            else:
+                shape_entry = True
             t = entry.get("t")
             ok = isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)
             if not (ok and last < t < self.duration):
                 raise ConfigError(
                     f"{where}.t", f"must increase and lie in ({last:g}, duration {self.duration:g}), got {t!r}"
                 )
+            if not shape_entry:
+                out.append((float(t), None, None, {"land": True}))
+                last = t
+                continue
             shape, alt = check_shape(
                 entry.get("shape"),
                 entry.get("altitude", self.altitude),
@@ -225,7 +335,10 @@ class SwarmConfig:
         key = str(who)
         if key in self.endpoints:
             return self.endpoints[key]
-        port = self.base_port if key == "world" else self.base_port + 1 + int(key)
+        if key == "rig":
+            port = self.rig_port("rig")
+        else:
+            port = self.base_port if key == "world" else self.base_port + 1 + int(key)
         return f"{'tls' if self.security else 'tcp'}/{self.host}:{port}"
 
     def listen_endpoint(self, who: str | int) -> str:

@@ -26,6 +26,7 @@ from rotorswarm.formation.balancing import cycle_order
 from rotorswarm.formation.metrics import uses_cycle
 from rotorswarm.formation.specs import shape_from_spec
 from rotorswarm.swarm.config import SwarmConfig
+from rotorswarm.swarm.fleet import flies_real_vehicles
 
 
 def free_base_port(n: int, host: str = "127.0.0.1", start: int = 17400) -> int:
@@ -92,8 +93,16 @@ class SwarmProcesses:
         pids = {k: p.pid for k, p in self.procs.items() if p.poll() is None}
         (self.run / "pids.json").write_text(json.dumps(pids, indent=2))
 
+    @property
+    def ground(self) -> str:
+        """The process that senses for the vehicles and runs the clock: ``world`` (simulated vehicles) or
+        ``mocap`` (real ones: the motion-capture ground, :mod:`.mocap`)."""
+        return "mocap" if flies_real_vehicles(self.cfg.vehicles, self.cfg.n) else "world"
+
     def start(self, agents: list[int] | None = None) -> None:
-        self._spawn("world", ["world"])
+        if self.cfg.firmware:  # the rig's world (physics, SITLs, NatNet) beside the mocap ground
+            self._spawn("world", ["world"])
+        self._spawn(self.ground, [self.ground])
         for i in range(self.cfg.n) if agents is None else agents:
             self.start_agent(i)
 
@@ -108,8 +117,9 @@ class SwarmProcesses:
         self._write_pids()
 
     def wait_world(self, timeout: float | None = None) -> int | None:
-        try:
-            return self.procs["world"].wait(timeout)
+        """Wait for the ground process (:attr:`ground`) to end; its exit code, or None on ``timeout``."""
+        try:  # the firmware rig: its world (the physics) ends last
+            return self.procs["world" if self.cfg.firmware else self.ground].wait(timeout)
         except subprocess.TimeoutExpired:
             return None
 
@@ -129,7 +139,7 @@ class SwarmProcesses:
         if timeout is None:
             timeout = self.cfg.sensor_timeout + self.cfg.hold_time + self.cfg.rejoin_timeout + AGENT_LAND_GRACE_S
         end = time.monotonic() + timeout
-        while any(k != "world" for k in self.alive()):
+        while any(k not in ("world", "mocap") for k in self.alive()):
             if time.monotonic() > end:
                 return False
             time.sleep(0.1)

@@ -223,6 +223,7 @@ class OnboardNode:
         self.planar = uses_cycle(case.shape)  # the ring of ids is the cycle graph
         self.mode = Mode.FLYING
         self.reason = ""
+        self.killed = False  # the operator's kill: the agent disarms its vehicle
         self.ring = RingRecord()
         self.ring_now: tuple[int, int] | None = None
         self._listen_wide_until = -1.0  # the order repair listens to everyone until then (world time)
@@ -249,7 +250,7 @@ class OnboardNode:
     def law_tick(self) -> bool:
         """Whether the next :meth:`step` runs the balancing law. The agent then publishes its state first
         (and, in lock-step, waits for its neighbours' states of the same instant)."""
-        landing = bool(self._pending) and self._pending[0].type == "land"
+        landing = bool(self._pending) and self._pending[0].type in ("land", "kill")
         return self.steps % self.law_every == 0 and not landing
 
     def step(self, t: float, sensor: np.ndarray, neighbours: Mapping[int, Message]) -> tuple[np.ndarray | None, Mode]:
@@ -275,11 +276,16 @@ class OnboardNode:
         self.new_changes = []
         while self._schedule and t + 1e-9 >= self._schedule[0][0]:  # the mission's next shape is due
             _, shape, altitude, _ = self._schedule.popleft()
+            if shape is None:  # the mission's landing
+                self.mode, self.reason = Mode.LANDING, "the mission lands"
+                return None, self.mode
             self._set_shape(shape, altitude)
         cmd = self._pending.popleft() if self._pending else None
         if cmd is not None:
-            if cmd.type == "land":
-                self.mode, self.reason = Mode.LANDING, "the operator asked to land"
+            if cmd.type in ("land", "kill"):
+                self.killed = cmd.type == "kill"
+                self.mode = Mode.LANDING
+                self.reason = "the operator killed the motors" if self.killed else "the operator asked to land"
                 return None, self.mode
             self._set_shape(cmd.shape, cmd.altitude)
         p, v, R, w, a = split_sensor(sensor)

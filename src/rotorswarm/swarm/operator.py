@@ -31,10 +31,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from rotorswarm.errors import ConfigError
-from rotorswarm.formation.metrics import holds_altitude
 from rotorswarm.formation.shapes import Shape
-from rotorswarm.formation.specs import shape_from_spec
-from rotorswarm.swarm.config import Geofence, SwarmConfig
+from rotorswarm.swarm.config import SwarmConfig, check_shape
 
 COMMAND_VERSION = 1
 MAX_COMMAND_BYTES = 64 * 1024  # a command is a few hundred bytes; a drawn curve of 1000 points ~30 kB
@@ -51,7 +49,7 @@ class OperatorCommand:
     sender gave none, which the command gate refuses)."""
 
     seq: int
-    type: str  # "shape" or "land"
+    type: str  # "shape", "land" or "kill"
     shape: Shape | None = None
     altitude: float | None = None
     spec: dict | None = None
@@ -119,10 +117,10 @@ def parse_command(data: bytes | str | dict, cfg: SwarmConfig) -> OperatorCommand
         raise ConfigError("command.stamp", f"must be a wall time in s since the epoch, got {str(stamp)[:40]!r}")
     stamp = None if stamp is None else float(stamp)
     kind = data.get("type")
-    if kind == "land":
-        return OperatorCommand(seq, "land", op=op, stamp=stamp)
+    if kind in ("land", "kill"):  # kill: every vehicle disarms at once (its flight controller's motors off)
+        return OperatorCommand(seq, kind, op=op, stamp=stamp)
     if kind != "shape":
-        raise ConfigError("command.type", f"must be 'shape' or 'land', got {str(kind)[:40]!r}")
+        raise ConfigError("command.type", f"must be 'shape', 'land' or 'kill', got {str(kind)[:40]!r}")
     try:
         shape, altitude = check_shape(
             data.get("shape"),
@@ -137,40 +135,6 @@ def parse_command(data: bytes | str | dict, cfg: SwarmConfig) -> OperatorCommand
     except Exception as e:  # a shape's own checks missed a case: refuse it, never raise in a callback
         raise ConfigError("command.shape", f"malformed ({type(e).__name__}: {e})"[:200]) from None
     return OperatorCommand(seq, "shape", shape, altitude, data["shape"], op=op, stamp=stamp)
-
-
-def check_shape(
-    spec: Any,
-    altitude: Any,
-    geofence: Geofence,
-    min_separation: float,
-    n: int,
-    where: str = "command",
-    until: float | None = None,
-) -> tuple[Shape, float | None]:
-    """A shape for ``n`` agents: well formed, inside the geofence, holding them at ``min_separation``.
-    Returns the shape and the altitude a 2D shape flies at (None for 3D); raises ConfigError naming the
-    field. A moving shape must stay inside the geofence over its whole motion up to ``until`` (the end of
-    the flight, world time); with ``until`` None a moving shape is refused (its motion has no end). Every
-    agent checks operator commands with it, and so does the web page's server."""
-    if altitude is not None and (
-        not isinstance(altitude, (int, float)) or isinstance(altitude, bool) or not math.isfinite(altitude)
-    ):
-        raise ConfigError(f"{where}.altitude", f"must be a number, got {altitude!r}")
-    if until is None and isinstance(spec, dict) and spec.get("motion") is not None:
-        raise ConfigError(f"{where}.shape.motion", "a moving shape needs a flight of known length to be fenced")
-    shape, box = shape_from_spec(spec, f"{where}.shape", altitude, until)
-    planar = holds_altitude(shape)
-    if planar and altitude is None:
-        raise ConfigError(f"{where}.altitude", "a 2D shape needs an altitude")
-    geofence.check(box, altitude if planar else None, f"{where}.shape")
-    if min_separation > 0:
-        cap = shape.capacity(min_separation)
-        if cap < n:
-            raise ConfigError(
-                f"{where}.shape", f"holds {cap} agents at {min_separation} m separation, the swarm has {n}"
-            )
-    return shape, float(altitude) if planar else None
 
 
 def next_command_seq(last: int = 0) -> int:

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from rotorswarm.control.base import Command, Reference, StateEstimate
-from rotorswarm.control.mpc import AttitudeSetpoint
+from rotorswarm.control.laws import AttitudeSetpoint
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.case import onboard_model
 from rotorswarm.formation.metrics import formation_metrics
@@ -52,6 +52,7 @@ from rotorswarm.sim.formation import formation_parts
 from rotorswarm.sim.runner import Simulation
 from rotorswarm.swarm.autopilot import Autopilot, AutopilotSettings, Flight
 from rotorswarm.swarm.config import SwarmConfig
+from rotorswarm.swarm.ground import ROLL_CALL_S, roll_call
 from rotorswarm.swarm.messages import (
     CONTROL_START,
     CONTROL_STOP,
@@ -104,6 +105,41 @@ CRASH_SPEED_M_S = 1.0
 FENCE_MARGIN_M = 1.0
 
 
+class VehicleWatch:
+    """Flips and crashes of the plant's vehicles, from the true state: the world's record of a vehicle lost.
+
+    Attributes
+    ----------
+    flipped : ndarray of bool
+        Past :data:`FLIP_TILT_DEG` (reported once, again only after it righted past 60°).
+    crashed : ndarray of bool
+        A touchdown faster than :data:`CRASH_SPEED_M_S`, until the vehicle flies again.
+    """
+
+    def __init__(self, plant) -> None:
+        self.flipped = np.zeros(plant.n, bool)
+        self.crashed = np.zeros(plant.n, bool)
+        self._touchdowns = plant.touchdowns.copy()
+
+    def update(self, p) -> list[tuple[str, int, str]]:
+        """The new events ``(what, vehicle, why)`` since the last call."""
+        out: list[tuple[str, int, str]] = []
+        up = p.attitude[:, 2, 2]  # cos(tilt): body z against world z
+        over = up < np.cos(np.deg2rad(FLIP_TILT_DEG))
+        for i in np.flatnonzero(over & ~self.flipped):
+            out.append(("flipped", int(i), f"tilted {np.degrees(np.arccos(np.clip(up[i], -1, 1))):.0f}° (past 90°)"))
+        self.flipped = over | (self.flipped & (up < 0.5))  # righted: past 60° the other way
+        new = np.flatnonzero(p.touchdowns > self._touchdowns)
+        self._touchdowns = p.touchdowns.copy()
+        for i in new:
+            speed = float(p.touchdown_speed[i])
+            if speed > CRASH_SPEED_M_S:
+                self.crashed[i] = True
+                out.append(("crashed", int(i), f"hit the ground at {speed:.2f} m/s"))
+        self.crashed &= p.on_ground
+        return out
+
+
 class World(Simulation):
     """The swarm's vehicles, sensing and wind (``session``: an open Zenoh session, or one is opened on
     the world's endpoint)."""
@@ -146,9 +182,7 @@ class World(Simulation):
         self.playout = Playout(n, 1.0 / cfg.inner_hz, cfg.playout_delay, max_delay_s=PLAYOUT_MAX_S)
         self._inner_t = -1.0
         self.held_instants = np.zeros(n, int)  # control instants a vehicle was flown by its autopilot
-        self.flipped = np.zeros(n, bool)  # past FLIP_TILT_DEG (reported once, again only after it righted)
-        self.crashed = np.zeros(n, bool)  # a touchdown faster than CRASH_SPEED_M_S, until it flies again
-        self._touchdowns = plant.touchdowns.copy()
+        self.watch = VehicleWatch(plant)  # flips and crashes, from the true state
         self.agent_cmd = self.rotor_cmd.copy()  # each agent's newest rotor-speed command (rotor-speed mode)
         # Each agent's newest attitude setpoint (attitude mode): thrust, R_ref, ω_ref.
         self.agent_sp = AttitudeSetpoint(np.zeros(n), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)))
@@ -281,24 +315,11 @@ class World(Simulation):
         p.step(self.rotor_cmd, 1)
         p.state[:] = saved
 
-    def wait_for_agents(self, timeout: float = 60.0) -> list[int]:
-        """Block until every agent has said it is there (its first STATE), or ``timeout``; returns the missing.
-
-        Every second of the wait, the world says whom it is still waiting for (a CONTROL "waiting" for each
-        agent not heard yet): an agent that is announcing itself and hears that the world does not hear it
-        knows its link to the world is deaf, and dials again (:meth:`~.agent.Agent._check_link`; a
-        declaration lost on a ``udp/`` link had the world wait its whole minute for one agent in 2 of 10
-        runs across hosts)."""
-        end = time.monotonic() + timeout
-        ok = False
-        while not ok and time.monotonic() < end:
-            ok = self.states.wait(lambda: len(self.states.latest) >= self.cfg.n, min(1.0, end - time.monotonic()))
-            for i in [] if ok else [i for i in range(self.cfg.n) if i not in self.states.latest]:
-                self._control_msg(CONTROL_WAITING, i)
-        missing = [i for i in range(self.cfg.n) if i not in self.states.latest]
-        if not ok:
-            self.log.warning("starting without agents %s", missing)
-        return missing
+    def wait_for_agents(self, timeout: float = ROLL_CALL_S) -> list[int]:
+        """Block until every agent has said it is there (its first STATE), or ``timeout``; returns the missing
+        (:func:`~.ground.roll_call`: every second the world says whom it is still waiting for; a declaration
+        lost on a ``udp/`` link had the world wait its whole minute for one agent in 2 of 10 runs across hosts)."""
+        return roll_call(self.states, self.cfg.n, lambda i: self._control_msg(CONTROL_WAITING, i), self.log, timeout)
 
     def _control_msg(self, code: int, *args: float) -> None:
         self.seq += 1
@@ -311,6 +332,8 @@ class World(Simulation):
         self._t = t
         while self._schedule and t + 1e-9 >= self._schedule[0]["t"]:
             entry = self._schedule.popleft()
+            if "land" in entry:  # the mission's landing: the agents land, the shape stays
+                continue
             self.shapes.append({"t": t, "shape": entry["shape"], "altitude": entry.get("altitude", self.cfg.altitude)})
             self.log.info("t = %.2f s: scheduled shape %s", t, entry["shape"])
 
@@ -412,22 +435,19 @@ class World(Simulation):
         w = self.allocator.speeds_to_wrench(self.rotor_cmd)
         self.command = Command(w[:, 0], w[:, 1:])
 
+    @property
+    def flipped(self) -> np.ndarray:
+        return self.watch.flipped
+
+    @property
+    def crashed(self) -> np.ndarray:
+        return self.watch.crashed
+
     def _watch(self) -> None:
-        """Flips and crashes, from the true state, as events: the world's record of a vehicle lost."""
+        """Flips and crashes (:class:`VehicleWatch`), and the fence, as events."""
         p = self.plant
-        up = p.attitude[:, 2, 2]  # cos(tilt): body z against world z
-        over = up < np.cos(np.deg2rad(FLIP_TILT_DEG))
-        for i in np.flatnonzero(over & ~self.flipped):
-            self._event("flipped", int(i), f"tilted {np.degrees(np.arccos(np.clip(up[i], -1, 1))):.0f}° (past 90°)")
-        self.flipped = over | (self.flipped & (up < 0.5))  # righted: past 60° the other way
-        new = np.flatnonzero(p.touchdowns > self._touchdowns)
-        self._touchdowns = p.touchdowns.copy()
-        for i in new:
-            speed = float(p.touchdown_speed[i])
-            if speed > CRASH_SPEED_M_S:
-                self.crashed[i] = True
-                self._event("crashed", int(i), f"hit the ground at {speed:.2f} m/s")
-        self.crashed &= p.on_ground
+        for what, i, why in self.watch.update(p):
+            self._event(what, i, why)
         # Out of the flight area by more than FENCE_MARGIN_M (true position): the autopilot lands it where it
         # is, whatever its agent sends, and the run reports it.
         lo, hi = np.array(self.cfg.geofence.low), np.array(self.cfg.geofence.high)

@@ -12,11 +12,13 @@ matrix of (2.8)/(2.10).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numba as nb
 import numpy as np
 
-from rotorswarm.vehicle.airframe import Airframe
+if TYPE_CHECKING:  # for the annotations only: airframe.py checks a rotor layout with allocation_matrix
+    from rotorswarm.vehicle.airframe import Airframe
 
 
 @nb.njit(cache=True)

@@ -3,10 +3,11 @@
 Checked before anything flies (:meth:`rotorswarm.sim.scenario.Scenario.checked`), against the *true*
 vehicle (the plant's mass, rotors and motor limits, after any model mismatch and at the battery's lowest
 efficiency over the flight), so that a scenario the vehicle cannot fly is refused with the reason rather
-than flown into saturation.
+than flown into saturation. This module is the maths of it; :func:`rotorswarm.sim.demand.scenario_demand`
+samples a built simulation's reference and disturbances (every :data:`~rotorswarm.sim.demand.SAMPLE_S`
+seconds; a re-planning trajectory: at the planner's acceleration limits) and keeps the peaks.
 
-Demand, sampled along the reference every :data:`SAMPLE_S` seconds (a re-planning trajectory: at the
-planner's acceleration limits):
+Demand at one instant (:func:`instant_demand`):
 
 * **thrust** ``T(t) = m ‖a_ref(t) + g e3 − f_ext(t)/m‖ + ‖f_drag(t)‖``, the collective thrust of the flat
   outputs (3.1b) with the scheduled external force and the drag at the air-relative speed
@@ -37,8 +38,6 @@ from rotorswarm.vehicle.allocation import allocation_matrix
 from rotorswarm.vehicle.dynamics import GRAVITY
 
 THRUST_RESERVE = 0.10  # the share of the largest thrust kept for attitude control
-SAMPLE_S = 0.01  # the reference is sampled this often (s)
-TURBULENCE_SIGMAS = 3.0  # Dryden turbulence is counted at this many standard deviations
 
 
 def torque_authority(airframe, thrust: float) -> np.ndarray:
@@ -102,73 +101,51 @@ class Demand:
     origin: str = "the reference"
 
 
-def _wind_bound(wind, duration: float) -> np.ndarray:
-    """The wind's steady velocity plus every gust at its peak plus 3σ of turbulence, per axis (m/s)."""
-    w = np.abs(np.asarray(wind.constant.velocity, float)).copy()
-    for g in wind.gusts:
-        if g.t_on < duration:
-            w = w + np.abs(np.asarray(g.velocity, float))
-    turb = wind.turbulence
-    if turb is not None:
-        w = w + TURBULENCE_SIGMAS * np.abs(np.broadcast_to(np.asarray(turb.sigma, float), (3,)))
-    return w
-
-
-def scenario_demand(sim, duration: float) -> Demand:
-    """The peak thrust and yaw torque a built simulation's reference asks of its (first) vehicle.
+def instant_demand(
+    mass: float,
+    yaw_inertia: float,
+    acceleration: np.ndarray,
+    velocity: np.ndarray,
+    yaw_acceleration: float,
+    force: np.ndarray,
+    torque: np.ndarray,
+    wind: np.ndarray,
+    drag_linear: np.ndarray,
+    drag_quadratic: float,
+) -> tuple[float, float]:
+    """The collective thrust and the yaw torque one instant of a reference asks of a vehicle.
 
     Parameters
     ----------
-    sim : Simulation
-        The simulation a scenario builds (its plant is the true vehicle, its trajectory the reference).
-    duration : float
-        How long it flies (s).
+    mass : float
+        The vehicle's mass (kg).
+    yaw_inertia : float
+        Its ``J_zz`` (kg m²).
+    acceleration, velocity : ndarray, shape (3,)
+        The reference's acceleration (m/s²) and velocity (m/s).
+    yaw_acceleration : float
+        ``|ψ̈_ref|`` (rad/s²).
+    force, torque : ndarray, shape (3,)
+        The external force (N) and torque (N m) acting then.
+    wind : ndarray, shape (3,)
+        The largest wind speed per axis (m/s), added to ``|velocity|`` for the worst air-relative speed.
+    drag_linear : ndarray, shape (3,)
+        Linear drag coefficients (N s/m).
+    drag_quadratic : float
+        Quadratic drag coefficient (N s²/m²).
 
     Returns
     -------
-    Demand
+    thrust : float
+        ``m ‖a + g e3 − f/m‖ + ‖f_drag‖`` (N).
+    yaw_torque : float
+        ``J_zz |ψ̈| + |τ_z|`` (N m).
     """
-    from rotorswarm.trajectory import Planner
-
-    p = sim.plant.params
-    m, Jzz = float(p.mass[0]), float(p.inertia[0][2, 2])
-    dist = sim.disturbances
-    times = np.arange(0.0, duration + 1e-9, SAMPLE_S)
-    wind = _wind_bound(dist.wind, duration)
-    k_lin, k_quad = p.drag_linear[0], float(p.drag_quadratic[0])
-    traj = sim.trajectory
-    planner_acc = None
-    if isinstance(traj, Planner) and hasattr(traj, "limits"):
-        planner_acc = np.asarray(traj.limits.acceleration, float)
-    best_T, best_T_t, best_Y, best_Y_t, T_at_Y = 0.0, 0.0, 0.0, 0.0, m * GRAVITY
-    for t in times:
-        if planner_acc is not None:
-            a, v, yaw_acc = planner_acc * np.array([1.0, 0.0, 1.0]), np.asarray(traj.limits.velocity, float), 0.0
-        else:
-            try:
-                with np.errstate(over="raise", invalid="raise", divide="raise"):
-                    ref = traj(float(t))
-                a = np.asarray(ref.acceleration, float).reshape(-1, 3)[0]
-                v = np.asarray(ref.velocity, float).reshape(-1, 3)[0]
-                yaw_acc = float(np.abs(np.asarray(ref.yaw_acceleration, float)).ravel()[0])
-            except (ArithmeticError, ValueError, FloatingPointError) as exc:
-                raise ConfigError("reference", f"cannot be evaluated at t = {t:.2f} s: {exc}") from None
-            if not (np.isfinite(a).all() and np.isfinite(v).all() and np.isfinite(yaw_acc)):
-                raise ConfigError("reference", f"is not finite at t = {t:.2f} s (acceleration {a}, velocity {v})")
-        f_ext, tau_ext = dist.wrench(float(t))
-        air = np.abs(v) + wind  # the worst air-relative speed per axis
-        drag = np.linalg.norm((k_lin + k_quad * np.linalg.norm(air)) * air)
-        T = m * np.linalg.norm(a + np.array([0.0, 0.0, GRAVITY]) - np.asarray(f_ext, float) / m) + drag
-        Y = Jzz * yaw_acc + abs(float(np.asarray(tau_ext, float)[2]))
-        if T > best_T:
-            best_T, best_T_t = float(T), float(t)
-        if Y > best_Y:
-            best_Y, best_Y_t, T_at_Y = float(Y), float(t), float(T)
-        if planner_acc is not None:
-            break  # the limits do not change along the flight
-    eff = min(float(dist.battery.efficiency(float(t))) for t in (0.0, duration))
-    origin = "the reference" if planner_acc is None else "the planner's acceleration limits ([planner] limits)"
-    return Demand(best_T, best_T_t, best_Y, best_Y_t, T_at_Y, eff, origin)
+    air = np.abs(velocity) + wind  # the worst air-relative speed per axis
+    drag = np.linalg.norm((drag_linear + drag_quadratic * np.linalg.norm(air)) * air)
+    T = mass * np.linalg.norm(acceleration + np.array([0.0, 0.0, GRAVITY]) - np.asarray(force, float) / mass) + drag
+    Y = yaw_inertia * yaw_acceleration + abs(float(np.asarray(torque, float)[2]))
+    return float(T), float(Y)
 
 
 def check_capacity(airframe, demand: Demand, source: str | None = None) -> None:
@@ -179,7 +156,7 @@ def check_capacity(airframe, demand: Demand, source: str | None = None) -> None:
     airframe : Airframe
         The true vehicle (mass after mismatch).
     demand : Demand
-        What the scenario asks (:func:`scenario_demand`).
+        What the scenario asks (:func:`rotorswarm.sim.demand.scenario_demand`).
     source : str, optional
         The scenario's file, for the error.
 

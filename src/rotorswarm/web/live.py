@@ -35,8 +35,8 @@ from rotorswarm.formation import metrics
 from rotorswarm.formation.metrics import holds_altitude, uses_cycle
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, Sphere
 from rotorswarm.formation.specs import local_shape, moved_spec, shape_from_spec, spec_center
-from rotorswarm.swarm.config import Geofence, SwarmConfig
-from rotorswarm.swarm.operator import check_shape, next_command_seq, shape_command
+from rotorswarm.swarm.config import Geofence, SwarmConfig, check_shape
+from rotorswarm.swarm.operator import next_command_seq, shape_command
 from rotorswarm.vehicle.airframe import DEFAULT_SWARM_AIRFRAME
 
 _F = TypeVar("_F", bound=Callable[..., Any])

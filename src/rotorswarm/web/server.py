@@ -199,14 +199,14 @@ def check_spec(spec: dict[str, Any], where: str = "command.shape") -> None:
     are at most 10⁶ in size, a length field's ≥ 0. ``motion`` holds ``velocity`` (3 numbers), ``scale_rate`` and
     ``t0`` (numbers). The whole specification holds at most ``MAX_SPEC_ITEMS`` numbers and lists. What the
     values mean (a positive radius, a convex polygon, the flight area) is checked by the shape's type and
-    :func:`rotorswarm.swarm.operator.check_shape` afterwards.
+    :func:`rotorswarm.swarm.config.check_shape` afterwards.
 
     Parameters
     ----------
     spec : dict
         The specification (``{"type": "circle", "center": [0, 0], "radius": 1}``).
     where : str
-        The field it came from, for errors (as :func:`~rotorswarm.swarm.operator.check_shape` names it).
+        The field it came from, for errors (as :func:`~rotorswarm.swarm.config.check_shape` names it).
 
     Raises
     ------

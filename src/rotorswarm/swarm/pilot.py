@@ -1,0 +1,260 @@
+"""The agent's side of its own flight controller: pre-flight checks, arming, the IMU in the sample, setpoints out.
+
+When an agent flies a real vehicle (``--vehicle betaflight:…`` or ``mavlink:…``, :mod:`rotorswarm.bridges.link`),
+its position comes from motion capture (the ground's SENSOR samples, :mod:`.mocap`) and its flight
+controller closes the attitude loop. :class:`Pilot` sits between the onboard node (:mod:`.node`, unchanged:
+the same control code for every vehicle) and the link:
+
+* :meth:`Pilot.fuse` puts the flight controller's own attitude and gyro rates into the sample where the link
+  gives them fresh (the IMU runs at kHz next to the vehicle; the capture's attitude is its fallback), its
+  accelerometer as the acceleration (world frame, gravity removed), and says which command the vehicle
+  flies: the previous setpoint while the flight controller is armed, in the mode that takes setpoints, and
+  not in its own failsafe, else −1 (the node's observer then learns nothing from the interval);
+* :meth:`Pilot.preflight` refuses to arm on a stale pose stream, a vehicle outside the geofence, or anything
+  the link reports (:meth:`~rotorswarm.bridges.link.VehicleLink.check`: no heartbeat, a low battery, a
+  configuration that lacks what the link needs); :meth:`Pilot.ready` arms once everything passes;
+* :meth:`Pilot.fly` hands each setpoint to the link (never blocking); :meth:`Pilot.kill` disarms at once
+  (``rotorswarm operator kill``);
+* landing (the operator's, or the end of the run): a flight controller that lands by itself (PX4, ArduPilot:
+  :attr:`~rotorswarm.bridges.link.VehicleLink.lands_itself`) is told to (:meth:`Pilot.land`); one that
+  cannot (Betaflight) is flown down by the agent on its poses (:meth:`Pilot.descend`), with the descent law
+  of the simulated vehicles' autopilot (:class:`~.autopilot.Autopilot`: over the point where the landing
+  began, at ``descent_m_s`` then ``final_descent_m_s``, the force estimate of the agent's observer in the
+  thrust), and disarmed once on the ground;
+* without poses (the capture lost), a rate-input flight controller is held level on its own IMU at the
+  hover thrust the agent's observer last knew (:meth:`Pilot.hold_level`) for the failsafe's hold time;
+  then nothing more is sent, and the flight controller's own failsafe lands it (Betaflight's ``AUTO-LAND``
+  on losing the MSP frames, PX4's offboard loss).
+
+Times are arguments (``now``: the agent's monotonic clock, s), as in :mod:`.failsafe`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from rotorswarm.bridges.link import LinkError, VehicleLink
+from rotorswarm.control.base import StateEstimate
+from rotorswarm.swarm.autopilot import Autopilot, AutopilotSettings, Flight
+from rotorswarm.swarm.config import SwarmConfig
+from rotorswarm.swarm.messages import split_sensor, split_setpoint
+
+LINK_WAIT_S = 30.0  # a flight controller that does not answer yet (booting) is tried again this long
+TELEMETRY_FRESH_S = 0.1  # telemetry older than this is not fused into the sample
+POSE_STREAM_SAMPLES = 5  # pre-flight: this many poses, the last within POSE_FRESH_S, make a live stream
+POSE_FRESH_S = 0.2
+GRAVITY = 9.81
+GROUND_Z_M = 0.05  # a vehicle this low and this slow is on the ground: its landing is over
+GROUND_SPEED_M_S = 0.1
+HOLD_LEVEL_PERIOD_S = 0.02  # the level hold's setpoints, at most this often (50 Hz)
+# Flight-controller modes in which it flies the companion's setpoints (MAVLink offboard / guided; Betaflight
+# flies the MSP-override sticks in its rate mode).
+SETPOINT_MODES = frozenset({"OFFBOARD", "GUIDED", "MSP OVERRIDE"})
+
+
+class Pilot:
+    """Agent ``agent_id``'s flight controller, through ``link`` (see the module's description).
+
+    Parameters
+    ----------
+    link : VehicleLink
+        The opened link.
+    cfg : SwarmConfig
+        The swarm (its geofence, its control rate).
+    agent_id : int
+        The agent.
+    log : logging.Logger
+        Where the pilot logs.
+    """
+
+    def __init__(self, link: VehicleLink, cfg: SwarmConfig, agent_id: int, log: logging.Logger) -> None:
+        self.link, self.cfg, self.i, self.log = link, cfg, agent_id, log
+        self.armed_requested = False
+        self.landing_requested = False
+        self.killed = False
+        self.poses: list[float] = []  # arrival times (monotonic) of the first poses, for the stream check
+        self.last_sent_stamp = -1.0
+        self.fused = {"attitude": 0, "rates": 0, "acceleration": 0, "capture": 0}
+        self.refused_setpoints = 0
+        self.problems: list[str] = []
+        self.hover_thrust: float | None = None  # N: the last setpoint's vertical thrust while flying level-ish
+        self.last_attitude = np.eye(3)
+        self._descent: Autopilot | None = None
+        self.touched_down = False
+        self._held_at = -np.inf
+
+    # -- the sample ------------------------------------------------------------------------------------
+    def fuse(self, body: np.ndarray, now: float) -> np.ndarray:
+        """The SENSOR body ``body`` (from motion capture) with the flight controller's IMU where fresh."""
+        out = np.array(body, float, copy=True)
+        tm = self.link.telemetry()
+        fresh = tm is not None and now - tm.received <= TELEMETRY_FRESH_S
+        if fresh and tm.attitude is not None:
+            out[6:15] = np.asarray(tm.attitude, float).ravel()
+            self.fused["attitude"] += 1
+        else:
+            self.fused["capture"] += 1
+        if fresh and tm.rates is not None:
+            out[15:18] = tm.rates
+            self.fused["rates"] += 1
+        if fresh and tm.acceleration is not None:
+            R = out[6:15].reshape(3, 3)
+            out[18:21] = R @ np.asarray(tm.acceleration, float) - np.array([0.0, 0.0, GRAVITY])
+            self.fused["acceleration"] += 1
+        # Betaflight names its active modes together ("ACRO+MSP OVERRIDE"): any one that takes setpoints.
+        flying = fresh and tm.armed and not tm.failsafe and any(m in tm.mode.upper() for m in SETPOINT_MODES)
+        out[21] = self.last_sent_stamp if flying and self.last_sent_stamp >= 0 else -1.0
+        return out
+
+    # -- before the flight ------------------------------------------------------------------------------
+    def preflight(self, body: np.ndarray, now: float) -> list[str]:
+        """What forbids arming now (one line each; empty: ready) for the pose ``body`` taken at ``now``."""
+        self.poses = [*self.poses[-(POSE_STREAM_SAMPLES - 1) :], now]
+        out: list[str] = []
+        if len(self.poses) < POSE_STREAM_SAMPLES or now - self.poses[0] > POSE_STREAM_SAMPLES * POSE_FRESH_S:
+            out.append(f"pose stream not live yet ({len(self.poses)} poses)")
+        p = np.asarray(body[0:3], float)
+        lo, hi = np.array(self.cfg.geofence.low, float), np.array(self.cfg.geofence.high, float)
+        lo[2] = -0.5  # on the ground is inside; the floor of the geofence is the formation's
+        if (p < lo).any() or (p > hi).any():
+            out.append(f"vehicle outside the geofence at {np.round(p, 2).tolist()}")
+        out.extend(self.link.check())
+        self.problems = out
+        return out
+
+    def ready(self, body: np.ndarray, now: float) -> bool:
+        """Run the pre-flight check and arm once it passes; whether the vehicle may be flown."""
+        if self.armed_requested:
+            return True
+        if self.preflight(body, now):
+            return False
+        self.log.info(
+            "pre-flight check passed: arming %s%s", self.link.address, " (bench: not armed)" * self.link.bench
+        )
+        self.link.arm()
+        self.armed_requested = True
+        return True
+
+    # -- in flight --------------------------------------------------------------------------------------
+    def fly(self, t: float, setpoint: np.ndarray, current: np.ndarray) -> None:
+        """Send the node's SETPOINT body (thrust, quaternion, rates) at sample time ``t``."""
+        if self.killed or self.landing_requested:
+            return
+        thrust, R_ref, w_ref = split_setpoint(setpoint)
+        self.link.send(t, float(thrust), R_ref, w_ref, current)
+        self.last_sent_stamp = t
+        self.last_attitude = np.asarray(current, float)
+        if R_ref[2, 2] > 0.9:  # near level: its vertical thrust is what holds the vehicle up
+            self.hover_thrust = float(thrust) * R_ref[2, 2]
+
+    def descend(self, t: float, body: np.ndarray, force_estimate: np.ndarray, model, allocator) -> None:
+        """Fly the vehicle down on pose ``body`` (a flight controller that does not land by itself); disarm on
+        the ground. ``force_estimate``: the agent's b̂_F (N, world), ``model``/``allocator`` its beliefs."""
+        if self.killed or self.touched_down:
+            return
+        if self._descent is None:
+            settings = AutopilotSettings(hold_after_s=1e-3, land_after_s=1e-3, inner_hz=self.cfg.control_hz)
+            self._descent = Autopilot(model, allocator, 1, settings, attitude=True)
+            self.log.info("landing: the agent flies its vehicle down from z = %.2f m", float(body[2]))
+        p, v, R, w, a = (np.asarray(x)[None] for x in split_sensor(body))
+        est = StateEstimate(p, v, R, w, a)
+        ap = self._descent
+        ap.force_estimate[:] = np.asarray(force_estimate, float).reshape(1, 3)
+        on_ground = np.array([p[0, 2] < GROUND_Z_M and abs(v[0, 2]) < GROUND_SPEED_M_S])
+        ap.decide(t, est, np.array([-np.inf]), on_ground)
+        if ap.flight[0] == Flight.LANDED:
+            self.log.info("landed at t = %.2f s: disarming", t)
+            self.link.disarm()
+            self.touched_down = True
+            return
+        self.link.send(t, float(ap.own.thrust[0]), ap.own.attitude[0], ap.own.rate[0], R[0])
+        self.last_sent_stamp = t
+
+    def hold_level(self, now: float) -> None:
+        """No pose: hold a rate-input flight controller level on its own attitude at the last hover thrust."""
+        if self.killed or self.touched_down or self.hover_thrust is None or self.link.lands_itself:
+            return
+        if now - self._held_at < HOLD_LEVEL_PERIOD_S:
+            return
+        self._held_at = now
+        tm = self.link.telemetry()
+        R = tm.attitude if tm is not None and tm.attitude is not None else self.last_attitude
+        heading = np.array([R[0, 0], R[1, 0], 0.0])
+        heading = heading / max(float(np.linalg.norm(heading)), 1e-9)
+        level = np.column_stack([heading, [-heading[1], heading[0], 0.0], [0.0, 0.0, 1.0]])
+        self.link.send(self.last_sent_stamp, self.hover_thrust, level, np.zeros(3), R)
+        self.fused["held level"] = self.fused.get("held level", 0) + 1
+
+    def land(self, why: str) -> None:
+        """Ask a flight controller that lands by itself to land (once); for one that does not, from now on
+        the agent flies it down (:meth:`descend`)."""
+        if not self.landing_requested and not self.killed and not self.link.lands_itself:
+            self.log.info("landing: %s", why)
+            self.landing_requested = True
+            return
+        if not self.landing_requested and not self.killed:
+            self.log.info("landing: %s", why)
+            self.link.land()
+            self.landing_requested = True
+
+    def kill(self) -> None:
+        """Disarm now (the operator's kill)."""
+        if not self.killed:
+            self.log.warning("kill: disarming %s", self.link.address)
+            self.link.disarm()
+            self.killed = True
+
+    def summary(self) -> dict[str, Any]:
+        """The link's counters, the last telemetry and what was fused."""
+        tm = self.link.telemetry()
+        return {
+            "vehicle": str(self.link.address),
+            "bench": self.link.bench,
+            "armed_requested": self.armed_requested,
+            "landing_requested": self.landing_requested,
+            "killed": self.killed,
+            "touched_down": self.touched_down,
+            "preflight_problems": self.problems,
+            "counters": dict(self.link.counters),
+            "fused": dict(self.fused),
+            "telemetry": None
+            if tm is None
+            else {"armed": tm.armed, "mode": tm.mode, "failsafe": tm.failsafe, "battery_v": tm.battery_v},
+        }
+
+
+def open_link(address, cfg: SwarmConfig, bench: bool = False, wait_s: float = LINK_WAIT_S) -> VehicleLink:
+    """The :class:`~rotorswarm.bridges.link.VehicleLink` of ``address`` (not ``sim``) for a vehicle of the
+    swarm's airframe, opened; a flight controller still booting is tried again for ``wait_s`` (raises the last
+    :class:`~rotorswarm.bridges.link.LinkError`, naming the address, after that)."""
+    from rotorswarm.vehicle.airframe import load_airframe
+
+    airframe = load_airframe(cfg.airframe)
+
+    def make() -> VehicleLink:
+        if address.kind == "betaflight":
+            from rotorswarm.bridges.frames import ThrustScale
+            from rotorswarm.bridges.msp_link import BetaflightLink
+
+            return BetaflightLink(address, bench=bench, thrust_scale=ThrustScale.of(airframe))
+        if address.kind == "mavlink":
+            from rotorswarm.bridges.mavlink_link import MavlinkLink
+
+            return MavlinkLink(address, bench=bench, airframe=airframe)
+        raise ValueError(f"no link for vehicle kind {address.kind!r}")
+
+    end = time.monotonic() + wait_s
+    while True:
+        link = make()
+        try:
+            link.open()
+            return link
+        except LinkError:
+            link.close()
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.5)
