@@ -20,6 +20,7 @@ BENCHES = [
     "bench_envs",
     "bench_sweep",
     "bench_bridges",
+    "bench_fleet",
     "bench_swarm_tls",
     "bench_import",
 ]

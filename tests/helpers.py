@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Collection
 from pathlib import Path
 
 import numpy as np
@@ -58,12 +59,49 @@ def rig_config(n: int = 4, duration: float = 20.0, schedule: list | None = None,
     )
 
 
-def fly_rig(cfg: SwarmConfig, run: Path, timeout_s: float = 240.0) -> tuple[dict, dict[str, np.ndarray], float]:
-    """Run the rig to its end: (results, the world's log, wall seconds)."""
-    procs = SwarmProcesses(cfg, run)
+class RigProcesses(SwarmProcesses):
+    """The rig's processes, the agents of ``bench`` started in bench mode (``rotorswarm agent --bench``)."""
+
+    def __init__(self, cfg: SwarmConfig, run: Path, bench: Collection[int] = ()) -> None:
+        super().__init__(cfg, run)
+        self.bench = set(bench)
+
+    def start_agent(self, i: int):
+        return self._spawn(f"agent-{i}", ["agent", "--id", str(i), *(["--bench"] * (i in self.bench))])
+
+
+def wait_rig_time(run: Path, t: float, timeout_s: float = 120.0) -> float:
+    """Wait until the rig's world has logged simulated time ``t`` (its ``world.parts/``, written every wall
+    second: about 0.3 s of simulated time late with 4 vehicles); the time logged then."""
+    from rotorswarm.sim.chunks import logged_until
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            if (got := logged_until(run, "world")) >= t:
+                return got
+        except (FileNotFoundError, OSError, ValueError):  # no part yet, or one being renamed into place
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"the rig did not reach t = {t:g} s within {timeout_s:g} s")
+
+
+def fly_rig(
+    cfg: SwarmConfig,
+    run: Path,
+    timeout_s: float = 240.0,
+    during: Callable[[RigProcesses], None] | None = None,
+    bench: Collection[int] = (),
+) -> tuple[dict, dict[str, np.ndarray], float]:
+    """Run the rig to its end: (results, the world's log, wall seconds). ``during(procs)`` runs once every
+    process has started (a fault drill: kill one); the agents of ``bench`` run in bench mode. The log holds
+    ``t``, ``position`` and ``velocity`` (each (T, N, 3))."""
+    procs = RigProcesses(cfg, run, bench)
     t0 = time.monotonic()
     try:
         procs.start()
+        if during is not None:
+            during(procs)
         code = procs.wait_world(timeout_s)
         assert code == 0, (code, (run / "logs" / "world.out").read_text()[-2000:])
         procs.wait_agents_landed(20.0)
@@ -72,5 +110,8 @@ def fly_rig(cfg: SwarmConfig, run: Path, timeout_s: float = 240.0) -> tuple[dict
     wall = time.monotonic() - t0
     table = pq.read_table(run / "world.parquet").to_pydict()
     t = np.array(table["t"])
-    pos = np.stack([np.column_stack([table[f"position_{a}_{i}"] for a in "xyz"]) for i in range(cfg.n)], axis=1)
-    return procs.results(), {"t": t, "position": pos}, wall
+
+    def vectors(what: str) -> np.ndarray:
+        return np.stack([np.column_stack([table[f"{what}_{a}_{i}"] for a in "xyz"]) for i in range(cfg.n)], axis=1)
+
+    return procs.results(), {"t": t, "position": vectors("position"), "velocity": vectors("velocity")}, wall

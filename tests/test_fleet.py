@@ -231,3 +231,63 @@ def test_the_pilot_lands_once_kills_at_once_and_sends_nothing_after():
     pilot.kill()
     assert link.calls == ["land", "disarm"] and len(link.sent) == 1
     assert pilot.summary()["killed"] and pilot.summary()["landing_requested"]
+
+
+# -- the operator's kill and the mission's landing ----------------------------------------------------------------
+def test_the_operators_kill_is_parsed_and_makes_the_node_stop_commanding():
+    import time as _time
+
+    from rotorswarm.swarm.node import OnboardNode
+    from rotorswarm.swarm.operator import parse_command
+
+    cfg = _cfg()
+    cmd = parse_command({"v": 1, "seq": int(_time.time() * 1000), "stamp": _time.time(), "type": "kill"}, cfg)
+    assert cmd.type == "kill"
+    node = OnboardNode(cfg, 0)
+    assert node.offer(cmd, _time.time()) is None
+    assert not node.law_tick  # a kill pending: no law tick, no state out
+    body = _sample((1.0, 0.0, 1.0))
+    out, mode = node.step(0.0, body, {})
+    assert out is None and node.killed and mode.name == "LANDING"
+    with pytest.raises(ConfigError, match="'shape', 'land' or 'kill'"):
+        parse_command({"v": 1, "seq": 1, "type": "explode"}, cfg)
+
+
+def test_a_mission_lands_at_its_scheduled_time_and_a_bad_entry_is_refused():
+    from rotorswarm.swarm.node import OnboardNode
+
+    cfg = _cfg(duration=10.0, schedule=[{"t": 2.0, "land": True}])
+    assert cfg.scheduled_shapes() == [(2.0, None, None, {"land": True})]
+    node = OnboardNode(cfg, 0)
+    assert node.step(1.99, _sample((1.0, 0.0, 1.0)), {})[0] is not None
+    out, mode = node.step(2.0, _sample((1.0, 0.0, 1.0)), {})
+    assert out is None and mode.name == "LANDING" and node.reason == "the mission lands"
+    for bad in ([{"t": 2.0, "land": False}], [{"t": 2.0, "land": True, "shape": {}}], [{"t": 20.0, "land": True}]):
+        with pytest.raises(ConfigError, match=r"schedule\[0\]"):
+            _cfg(duration=10.0, schedule=bad)
+
+
+def test_rig_faults_are_checked_and_belong_to_the_rig():
+    from rotorswarm.swarm.fleet import check_faults
+
+    assert check_faults([{"t": 1.0, "lose_body": 1, "for_s": 0.5}, {"t": 2.0, "cut_msp": 0}], 2)
+    for bad, where in (
+        ([{"t": 1.0}], "faults[0]"),
+        ([{"t": -1.0, "cut_msp": 0}], "faults[0].t"),
+        ([{"t": 1.0, "cut_msp": 5}], "faults[0]"),
+        ([{"t": 1.0, "lose_body": 0, "for_s": float("inf")}], "faults[0].for_s"),
+        ([{"t": 1.0, "cut_msp": 0, "why": 1}], "faults[0].why"),
+    ):
+        with pytest.raises(ConfigError) as e:
+            check_faults(bad, 2)
+        assert e.value.field == where
+    with pytest.raises(ConfigError) as e:
+        _cfg(faults=[{"t": 1.0, "cut_msp": 0}])  # not a rig
+    assert e.value.field == "faults"
+
+
+def test_the_rig_clock_body_keeps_every_instant_exact_in_float32():
+    from rotorswarm.swarm.fleet import clock_index, clock_position
+
+    for k in (-1, 0, 1, 99, 2433, 10**5, 10**6 - 1):
+        assert clock_index(clock_position(k).astype(np.float32)) == k

@@ -185,6 +185,15 @@ def _die_with_parent() -> None:
         pass
 
 
+def last_log_line(path: Path) -> str:
+    """The last non-empty line of a SITL's log (what a one-line error quotes), or ``(no output)``."""
+    try:
+        lines = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return "(no output)"
+    return lines[-1] if lines else "(no output)"
+
+
 def in_private_netns() -> bool:
     """True if this process's network namespace has only the loopback interface."""
     try:
@@ -279,11 +288,7 @@ class BetaflightSitl:
             time.sleep(0.05)
 
     def _last_line(self) -> str:
-        try:
-            lines = [ln for ln in (self.workdir / "sitl.log").read_text(errors="replace").splitlines() if ln.strip()]
-        except OSError:
-            return "(no output)"
-        return lines[-1] if lines else "(no output)"
+        return last_log_line(self.workdir / "sitl.log")
 
     def start(self) -> None:
         """Start, write the configuration through the CLI and ``save`` (it reboots: exits), start again."""

@@ -88,6 +88,7 @@ from rotorswarm.bridges.betaflight import (
     BetaflightConfig,
     fdm_bytes,
     in_private_netns,
+    last_log_line,
 )
 from rotorswarm.bridges.firmware import SitlError, find_sitl
 from rotorswarm.bridges.msp import MspClient, MspError
@@ -529,11 +530,7 @@ class LockstepSitl:
 
     def last_line(self) -> str:
         """The SITL's last line of output."""
-        try:
-            lines = [ln for ln in (self.workdir / "sitl.log").read_text(errors="replace").splitlines() if ln.strip()]
-        except OSError:
-            return "(no output)"
-        return lines[-1] if lines else "(no output)"
+        return last_log_line(self.workdir / "sitl.log")
 
     def _eeprom_key(self) -> str:
         h = hashlib.sha256(self.binary.read_bytes())

@@ -1,6 +1,6 @@
 """The thesis's reported numbers, in one table: what every reproduction is compared with.
 
-Sources (thesis and ``../shared/THESIS-NOTES.md``): Exp. 2 waypoints, Fig. 3.10 and Table 3.2 (RMSE per
+Sources (the thesis, and its numbers as collected in ``docs/thesis-notes.md``): Exp. 2 waypoints, Fig. 3.10 and Table 3.2 (RMSE per
 controller over 13 trials, mean and range; the planner's peaks, 3.6.3); Exp. 3 the tilted eight, Table 3.3
 (V = 1.25 m/s, max tilt 40.3°); Exp. 4 gusts (RobOR+ in front of the fans); Table 4.1 (the square, nominal /
 tube / robust MPC); Fig. 4.5 (the three obstacle scenarios, outcomes only); 5.4 (formations: every case

@@ -486,6 +486,10 @@ class Agent:
                     self.status.event("refused", self.reason)
                     self.stop.set()
                 return
+            if why := self.pilot.lost(now):  # its vehicle no longer hears it: out of the formation, landing
+                self.status.event("vehicle link lost", why)
+                self.failsafe.land(now, f"vehicle link lost: {why}")
+                return
             self.pilot.link.forward_pose(t, msg.body[0:3], msg.body[6:15].reshape(3, 3))
         law = node.law_tick
         if law:
@@ -523,9 +527,12 @@ class Agent:
 
     def _pilot_failsafe(self, action: Action, msg: Message | None, now: float) -> None:
         """The failsafe's hold and landing on a real vehicle (:mod:`.pilot`): no pose → held level on its IMU,
-        then left to its flight controller's own failsafe; a landing with poses → told to land, or flown down."""
+        then left to its flight controller's own failsafe; a landing with poses → told to land, or flown down;
+        a vehicle link lost in flight → nothing (its flight controller's own failsafe lands it)."""
         p = self.pilot
         assert p is not None
+        if p.link_lost:
+            return
         if action == Action.HOVER:
             p.hold_level(now)
             return
@@ -541,10 +548,10 @@ class Agent:
         p.descend(msg.stamp, p.fuse(msg.body, now), force, self.node.model, self.node.allocator)
 
     def _landing_over(self, now: float) -> bool:
-        """Whether a real vehicle's landing is over (touched down, killed, left to its flight controller, or
-        LANDING_MAX_S since it began), so that the agent may end."""
+        """Whether a real vehicle's landing is over (touched down, killed, left to its flight controller — it
+        lands by itself, or its link is lost —, or LANDING_MAX_S since it began), so that the agent may end."""
         p = self.pilot
-        if p is None or p.killed or p.touched_down or p.link.lands_itself or not p.armed_requested:
+        if p is None or p.killed or p.touched_down or p.link.lands_itself or p.link_lost or not p.armed_requested:
             return True
         if self._landing_since is None or now - self._sample_at > LANDING_NO_POSE_S:
             return True  # no pose to fly it down on: its flight controller's failsafe lands it
@@ -689,8 +696,8 @@ def _percentiles(a: np.ndarray) -> dict[str, float] | None:
 
 def run_agent(cfg: SwarmConfig, agent_id: int, run_dir=None, vehicle: str | None = None, bench: bool = False) -> int:
     """The ``rotorswarm agent`` process: fly agent ``agent_id``, write its summary to ``run_dir``; the exit
-    code is 1 if another process already flies as this agent, 2 if its vehicle link cannot be used (one line
-    says why, before anything arms), else 0.
+    code is 1 if another process already flies as this agent, 2 if its vehicle link cannot be used or its
+    pre-flight check refused to arm (one line says why, before anything arms), else 0.
 
     ``vehicle`` (``KIND:ADDRESS``, :func:`~rotorswarm.bridges.link.parse_vehicle`) overrides the config's
     ``vehicles``; ``bench``: connect and read telemetry, never arm (every message not sent is logged to
@@ -737,4 +744,6 @@ def run_agent(cfg: SwarmConfig, agent_id: int, run_dir=None, vehicle: str | None
             with (Path(run_dir) / f"agent-{agent_id}.bench.jsonl").open("w") as f:
                 f.writelines(json.dumps(m, default=float) + "\n" for m in link.bench_log)
     log.info("agent %d done: %s", agent_id, summary["reason"])
+    if summary["reason"].startswith("pre-flight check failed"):
+        return 2  # refused to arm: the one line is in the log and the status channel
     return 1 if summary["reason"].startswith("another process") else 0

@@ -43,6 +43,15 @@ def roll_call(
     return missing
 
 
+def accept_state(msg: Message, n: int) -> str | None:
+    """Why an agent's STATE (its roll-call "I am here") is refused by the ground, or None."""
+    if msg.kind != Kind.STATE:
+        return f"{msg.kind.name} on a state key"
+    if msg.sender >= n:
+        return f"unknown agent id {msg.sender} (the swarm has {n})"
+    return None
+
+
 class GroundLink:
     """The ground process's Zenoh session: sensor publishers, the control key, status, the roll call.
 
@@ -72,11 +81,7 @@ class GroundLink:
         self.status = Status(self.session, key(cfg.name, "status", "world"), "world", log)
 
     def _accept_state(self, msg: Message) -> str | None:
-        if msg.kind != Kind.STATE:
-            return f"{msg.kind.name} on a state key"
-        if msg.sender >= self.cfg.n:
-            return f"unknown agent id {msg.sender} (the swarm has {self.cfg.n})"
-        return None
+        return accept_state(msg, self.cfg.n)
 
     def control(self, code: int, *args: float) -> None:
         """Send a CONTROL message (start, stop, or waiting for agent ``args[0]``)."""

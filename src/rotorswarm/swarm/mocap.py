@@ -149,6 +149,8 @@ class MocapGround:
         self.frame_clock = False  # the frames carry the firmware rig's clock (CLOCK_BODY)
         self.repeated = 0  # rig frames received again (sent again by a world that waited for them)
         self._sent: dict[int, np.ndarray] = {}  # the samples of the last frame (sent again with it)
+        self._published_at = -np.inf  # the stamp of the last frame published (on the system's clock)
+        self.thinned = 0  # frames not published: the system streams faster than mocap.rate_hz
 
     def _stamp(self, frame_time: float | None) -> float:
         if frame_time is not None:
@@ -180,7 +182,8 @@ class MocapGround:
 
     def step(self, frame_time: float | None, bodies: dict[str, tuple[np.ndarray, np.ndarray]]) -> float | None:
         """One frame: check and publish every known body's pose; note dropouts. Returns the frame's stamp, or
-        None for a firmware-rig frame from before the start (its clock body below 0)."""
+        None for a frame not published: a rig frame from before the start (its clock body below 0) or sent again,
+        one without the rig's clock, or one sooner than ``1 / mocap.rate_hz`` after the last."""
         if CLOCK_BODY in bodies and CLOCK_BODY not in self.mocap.bodies:  # the firmware rig's frame clock
             bodies = dict(bodies)
             index = clock_index(bodies.pop(CLOCK_BODY)[0])
@@ -197,6 +200,11 @@ class MocapGround:
             self.unknown_bodies["(frame without the rig's clock)"] += 1
             return None
         t = self._stamp(frame_time)
+        if not self.frame_clock and bodies and t - self._published_at < 1.0 / self.mocap.rate_hz - 1e-3:
+            self.thinned += 1  # a system faster than mocap.rate_hz: poses at that rate (the agents' control rate)
+            return None
+        if bodies:
+            self._published_at = t
         self.t = t
         self.frames += 1 if bodies else 0
         self._sent = {}
@@ -254,6 +262,7 @@ class MocapGround:
             "missing_at_start": missing,
             "frames": self.frames,
             "repeated_frames": self.repeated,
+            "thinned_frames": self.thinned,
             "published": self.published.tolist(),
             "refused": dict(self.gate.refused),
             "unknown_bodies": dict(self.unknown_bodies),

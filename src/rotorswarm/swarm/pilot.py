@@ -22,9 +22,13 @@ the same control code for every vehicle) and the link:
   began, at ``descent_m_s`` then ``final_descent_m_s``, the force estimate of the agent's observer in the
   thrust), and disarmed once on the ground;
 * without poses (the capture lost), a rate-input flight controller is held level on its own IMU at the
-  hover thrust the agent's observer last knew (:meth:`Pilot.hold_level`) for the failsafe's hold time;
+  hover thrust of its recent setpoints (their vertical thrust's mean over :data:`HOVER_THRUST_S`, not the
+  last one's: :meth:`Pilot.hold_level`) for the failsafe's hold time;
   then nothing more is sent, and the flight controller's own failsafe lands it (Betaflight's ``AUTO-LAND``
-  on losing the MSP frames, PX4's offboard loss).
+  on losing the MSP frames, PX4's offboard loss);
+* a link that goes dead in flight (the connection closed, or no telemetry over :data:`LINK_LOST_SAMPLES`
+  samples and :data:`LINK_LOST_S`: :meth:`Pilot.lost`) is given up for good: nothing the agent sends reaches
+  its vehicle, whose flight controller's own failsafe lands it; the agent leaves the formation (it lands).
 
 Times are arguments (``now``: the agent's monotonic clock, s), as in :mod:`.failsafe`.
 """
@@ -51,6 +55,16 @@ GRAVITY = 9.81
 GROUND_Z_M = 0.05  # a vehicle this low and this slow is on the ground: its landing is over
 GROUND_SPEED_M_S = 0.1
 HOLD_LEVEL_PERIOD_S = 0.02  # the level hold's setpoints, at most this often (50 Hz)
+# The level hold's thrust: the vertical thrust of the near-level setpoints, averaged with this time constant
+# (s). One setpoint's varies by ±2 % from the next on the rig (the loop rejecting noise and delay): a hold at
+# the last one's sank 12 cm in 0.8 s.
+HOVER_THRUST_S = 0.5
+# In flight, a link whose telemetry has not changed over this many samples (the vehicle's clock ran: a paused
+# lock-step rig, whose flight controllers pause with it, is not a lost link) and for this long is lost; one
+# whose connection has closed, as soon as its telemetry has not changed over LINK_CHECK_SAMPLES samples.
+LINK_LOST_SAMPLES = 50
+LINK_LOST_S = 0.5
+LINK_CHECK_SAMPLES = 5
 # Flight-controller modes in which it flies the companion's setpoints (MAVLink offboard / guided; Betaflight
 # flies the MSP-override sticks in its rate mode).
 SETPOINT_MODES = frozenset({"OFFBOARD", "GUIDED", "MSP OVERRIDE"})
@@ -81,11 +95,14 @@ class Pilot:
         self.fused = {"attitude": 0, "rates": 0, "acceleration": 0, "capture": 0}
         self.refused_setpoints = 0
         self.problems: list[str] = []
-        self.hover_thrust: float | None = None  # N: the last setpoint's vertical thrust while flying level-ish
+        self.hover_thrust: float | None = None  # N: the near-level setpoints' vertical thrust, averaged
         self.last_attitude = np.eye(3)
         self._descent: Autopilot | None = None
         self.touched_down = False
         self._held_at = -np.inf
+        self.link_lost = ""  # why the link was given up in flight ("" while it works)
+        self._telemetry_at: float | None = None  # the telemetry's time when last seen to change
+        self._unchanged = 0  # samples since then
 
     # -- the sample ------------------------------------------------------------------------------------
     def fuse(self, body: np.ndarray, now: float) -> np.ndarray:
@@ -142,19 +159,47 @@ class Pilot:
     # -- in flight --------------------------------------------------------------------------------------
     def fly(self, t: float, setpoint: np.ndarray, current: np.ndarray) -> None:
         """Send the node's SETPOINT body (thrust, quaternion, rates) at sample time ``t``."""
-        if self.killed or self.landing_requested:
+        if self.killed or self.landing_requested or self.link_lost:
             return
         thrust, R_ref, w_ref = split_setpoint(setpoint)
         self.link.send(t, float(thrust), R_ref, w_ref, current)
         self.last_sent_stamp = t
         self.last_attitude = np.asarray(current, float)
         if R_ref[2, 2] > 0.9:  # near level: its vertical thrust is what holds the vehicle up
-            self.hover_thrust = float(thrust) * R_ref[2, 2]
+            vertical = float(thrust) * R_ref[2, 2]
+            if self.hover_thrust is None:
+                self.hover_thrust = vertical
+            else:
+                gain = min(1.0, 1.0 / (HOVER_THRUST_S * self.cfg.control_hz))
+                self.hover_thrust += gain * (vertical - self.hover_thrust)
+
+    def lost(self, now: float) -> str:
+        """Once armed, called on each sample: why the link is lost for good ("" while it works) — its
+        telemetry unchanged over :data:`LINK_CHECK_SAMPLES` samples and its connection closed (its check says
+        so), or unchanged over :data:`LINK_LOST_SAMPLES` samples and older than :data:`LINK_LOST_S`. Then
+        nothing is sent any more (its flight controller's failsafe has the vehicle)."""
+        if self.link_lost or not self.armed_requested or self.killed or self.touched_down:
+            return self.link_lost
+        tm = self.link.telemetry()
+        at = tm.received if tm is not None else None
+        if at != self._telemetry_at:
+            self._telemetry_at, self._unchanged = at, 0
+            return ""
+        self._unchanged += 1
+        if self._unchanged < LINK_CHECK_SAMPLES:
+            return ""
+        age = now - at if at is not None else np.inf
+        dead = [line for line in self.link.check() if "connection" in line]  # lost, or closed by the other end
+        if not dead and (self._unchanged < LINK_LOST_SAMPLES or age <= LINK_LOST_S):
+            return ""
+        self.link_lost = dead[0] if dead else f"{self.link.address}: no telemetry for {age:.1f} s"
+        self.log.error("vehicle link lost: %s (its flight controller's failsafe lands it)", self.link_lost)
+        return self.link_lost
 
     def descend(self, t: float, body: np.ndarray, force_estimate: np.ndarray, model, allocator) -> None:
         """Fly the vehicle down on pose ``body`` (a flight controller that does not land by itself); disarm on
         the ground. ``force_estimate``: the agent's b̂_F (N, world), ``model``/``allocator`` its beliefs."""
-        if self.killed or self.touched_down:
+        if self.killed or self.touched_down or self.link_lost:
             return
         if self._descent is None:
             settings = AutopilotSettings(hold_after_s=1e-3, land_after_s=1e-3, inner_hz=self.cfg.control_hz)
@@ -175,8 +220,9 @@ class Pilot:
         self.last_sent_stamp = t
 
     def hold_level(self, now: float) -> None:
-        """No pose: hold a rate-input flight controller level on its own attitude at the last hover thrust."""
-        if self.killed or self.touched_down or self.hover_thrust is None or self.link.lands_itself:
+        """No pose: hold a rate-input flight controller level on its own attitude at the hover thrust of the
+        recent setpoints (:data:`HOVER_THRUST_S`)."""
+        if self.killed or self.touched_down or self.link_lost or self.hover_thrust is None or self.link.lands_itself:
             return
         if now - self._held_at < HOLD_LEVEL_PERIOD_S:
             return
@@ -209,7 +255,8 @@ class Pilot:
             self.killed = True
 
     def summary(self) -> dict[str, Any]:
-        """The link's counters, the last telemetry and what was fused."""
+        """The link's counters, the last telemetry, what was fused, why the link was lost in flight (if it
+        was) and what its check says at the end."""
         tm = self.link.telemetry()
         return {
             "vehicle": str(self.link.address),
@@ -219,6 +266,8 @@ class Pilot:
             "killed": self.killed,
             "touched_down": self.touched_down,
             "preflight_problems": self.problems,
+            "link_lost": self.link_lost,
+            "check": self.link.check(),
             "counters": dict(self.link.counters),
             "fused": dict(self.fused),
             "telemetry": None

@@ -464,6 +464,8 @@ def run_rig(cfg: SwarmConfig, run_dir: str | Path | None = None) -> dict[str, An
     if res is not None:
         flying = ~world.watch.crashed & ~world.watch.flipped & (world.plant.position[:, 2] > 0.2)
         summary["lost"] = np.flatnonzero(world.watch.crashed | world.watch.flipped).tolist()
+        # Each vehicle's fastest touchdown (m/s, 0 if it never came down; "crashed" past CRASH_SPEED_M_S).
+        summary["impact_speed_m_s"] = world.plant.impact_speed.tolist()
         summary.update(swarm_metrics(cfg, res.log, flying))
         summary["realtime_factor"] = res.info["realtime_factor"]
         summary["late_answers"] = [int(world.late[i]) for i in range(cfg.n)]

@@ -52,7 +52,7 @@ from rotorswarm.sim.formation import formation_parts
 from rotorswarm.sim.runner import Simulation
 from rotorswarm.swarm.autopilot import Autopilot, AutopilotSettings, Flight
 from rotorswarm.swarm.config import SwarmConfig
-from rotorswarm.swarm.ground import ROLL_CALL_S, roll_call
+from rotorswarm.swarm.ground import ROLL_CALL_S, accept_state, roll_call
 from rotorswarm.swarm.messages import (
     CONTROL_START,
     CONTROL_STOP,
@@ -274,11 +274,7 @@ class World(Simulation):
         return None
 
     def _accept_state(self, msg: Message) -> str | None:
-        if msg.kind != Kind.STATE:
-            return f"{msg.kind.name} on a state key"
-        if msg.sender >= self.cfg.n:
-            return f"unknown agent id {msg.sender} (the swarm has {self.cfg.n})"
-        return None
+        return accept_state(msg, self.cfg.n)
 
     def _on_command(self, sample) -> None:
         """The world follows the operator's accepted shapes too (by the agents' rules: a well-formed,
