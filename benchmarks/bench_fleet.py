@@ -17,12 +17,19 @@ machine, in one run:
   one mocap and N agent processes), on the ground at the start, a circle of radius 1.0 m (2), 1.2 m (4) and
   2.0 m (8), ``--duration`` s of simulated flight; and the same flight (same starts, shape, airframe, seed)
   on the plain simulated world in lock-step attitude mode (``swarm up --lockstep --command-mode attitude``).
+  Two agents take off and hold where they are (an agent flies the law only with a neighbour on each side,
+  swarm/ring.py ``arc_neighbours``): the 2-vehicle rows time the pipeline, not a formation.
 
 For each: the real-time factor (simulated s / wall s of the flight, boot excluded: world.json's
 ``realtime_factor``), the wall time of a control instant p50/p99 (world.json's ``instant_wall_ms``) and the
 part of it the world waited for the mocap process and the agents (``lockstep_wait_ms``), the boot (from
-the processes' start to the flight's t = 0: SITLs up and calibrated, then mocap and agents connected), and
-whether the formation converged. Each flight ``--repeat`` times (default 2), interleaved; medians quoted.
+the processes' start to the flight's t = 0: SITLs up and calibrated, then mocap and agents connected),
+whether the formation converged (5 cm, 3 % balance), and the CPU the processes used during the flight by
+role (``/proc``: the world's Python process, its SITLs, the mocap process, the agents; and the rest of the
+machine, since this machine is shared). Each flight ``--repeat`` times (default 2), interleaved; medians
+quoted. A run that fails (e.g. the mocap process giving up before the SITLs stream, swarm/mocap.py
+``FIRST_FRAME_S``) is reported with each process's error line and its logs are kept in
+``$TMPDIR/bench_fleet_failed``.
 
 Run: ``python benchmarks/bench_fleet.py [--repeat 2] [--duration 10]`` (or ``make bench``; needs ``make
 sitl``, skipped with a message without the rig SITL; about 10 minutes on 2 cores).
@@ -463,7 +470,13 @@ def main(repeat: int = 2, duration: float = 10.0, sizes: tuple[int, ...] = (2, 4
     swarm: dict[str, list[dict]] = {f"{w}_{n}": [] for n in sizes for w in ("rig", "plain")}
     for k in range(repeat):
         one.append(one_vehicle(duration))
-        print(f"- repeat {k + 1}, 1 vehicle: {json.dumps(one[-1], default=float)}", flush=True)
+        o = one[-1]
+        brief = (
+            {part: o[part]["realtime_factor"] for part in ("sitl_and_physics", "physics_only")}
+            if "failed" not in o
+            else o
+        )
+        print(f"- repeat {k + 1}, 1 vehicle: real-time factor {brief}", flush=True)
         for n in sizes:
             for firmware in (True, False):
                 r = fly(n, duration, firmware)

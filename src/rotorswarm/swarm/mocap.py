@@ -47,7 +47,9 @@ from rotorswarm.swarm.ground import GroundLink
 from rotorswarm.swarm.messages import CONTROL_START, CONTROL_STOP, sensor_body
 
 JUMP_MARGIN_M = 0.05  # a pose may move this much beyond max_speed · Δt (capture noise) before it is a jump
-FIRST_FRAME_S = 30.0  # the system must stream every configured body within this long at start (a rig boots its SITLs)
+FIRST_FRAME_S = (
+    90.0  # the system must stream every configured body within this long (a rig boots 8 SITLs in ~30 s loaded)
+)
 
 
 def check_pose(position: Any, attitude: Any) -> str | None:
