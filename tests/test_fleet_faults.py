@@ -130,7 +130,8 @@ def test_a_rigid_body_lost_for_a_second_its_agent_holds_and_rejoins_and_the_ring
     assert drift < 0.15, drift
     # The ring re-formed: the circle within 5 cm and 5 % of balance over the last 2 s, all four flying.
     circle = world["phases"][0]
-    assert circle["flying"] == [0, 1, 2, 3] and circle["converged"], circle
+    # (not "converged": on the rig the circle's balance hovers about the metric's 3 % threshold, docs/fleet.md)
+    assert circle["flying"] == [0, 1, 2, 3], circle
     assert circle["shape_error_m"] < 0.05 and circle["balance_error"] < 0.05, circle
     again = re_formed_at(log, [0, 1, 2, 3], found_t)
     assert again < found_t + 4.0, again

@@ -29,11 +29,24 @@ from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.fleet import flies_real_vehicles
 
 
+def ephemeral_ports() -> tuple[int, int]:
+    """The kernel's range of ephemeral ports (those it gives outgoing connections), or Linux's default."""
+    try:
+        lo, hi = (int(x) for x in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
 def free_base_port(n: int, host: str = "127.0.0.1", start: int = 17400) -> int:
-    """A base port with ``n + 1`` free consecutive ports after it."""
+    """A base port with ``n + 1`` free consecutive ports after it, below the ephemeral range: a port of that range,
+    free when checked, can be taken by any outgoing connection before its process binds it (the firmware rig's
+    MSP forwarders, bound a few seconds after the agents start dialling, lost one that way)."""
     rng = np.random.default_rng()
+    top = ephemeral_ports()[0] - (n + 1)
+    span = max(1, min(20000, top - start))
     for _ in range(200):
-        base = int(start + rng.integers(0, 20000))
+        base = int(start + rng.integers(0, span))
         ok = True
         for port in range(base, base + n + 1):
             with socket.socket() as s:
