@@ -294,7 +294,7 @@ def one_vehicle_loop(duration: float) -> dict:
     from rotorswarm.sim.formation import formation_parts
     from rotorswarm.sim.runner import Simulation
     from rotorswarm.swarm.node import case_of
-    from rotorswarm.swarm.rig import LOOP_HZ, PRE_ROLL_S
+    from rotorswarm.swarm.rig import LOOP_HZ, PRE_ROLL_S, flight_controller_imu
     from rotorswarm.trajectory import Hover
     from rotorswarm.vehicle.airframe import load_airframe
 
@@ -308,7 +308,8 @@ def one_vehicle_loop(duration: float) -> dict:
                 plant, ctrl, alloc, Hover(np.zeros(3)), est, dist, clock=SimulatedClock(), command_source=self._instant
             )
             af = load_airframe(cfg.airframe)
-            self.order, self.scale, self.imu = motor_to_rotor_order(af), ThrustScale.of(af), est.imu
+            self.order, self.scale = motor_to_rotor_order(af), ThrustScale.of(af)
+            self.imu, self.gyro_zero = flight_controller_imu(est.imu, cfg.seed)
             plant.state[:, 2] = 0.0  # on the ground, rotors stopped (as the rig)
             plant.state[:, 18:] = 0.0
             weight = float(plant.params.mass[0] * plant.params.gravity)
@@ -343,6 +344,7 @@ def one_vehicle_loop(duration: float) -> dict:
         def _exchange(self, t: float) -> None:  # RigWorld._exchange for one vehicle, the radio flying it
             p = self.plant
             gyro, accel = self.imu.measure(p.angular_velocity, p.acceleration, p.attitude)
+            gyro = gyro - self.gyro_zero
             self.k += 1
             st = self.k / LOOP_HZ
             if self.k % 10 == 0:

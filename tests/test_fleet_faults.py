@@ -128,11 +128,10 @@ def test_a_rigid_body_lost_for_a_second_its_agent_holds_and_rejoins_and_the_ring
     span = (log["t"] >= FAULT_AT) & (log["t"] <= found_t + 0.5)
     drift = np.linalg.norm(log["position"][span, 2] - log["position"][k0, 2], axis=1).max()
     assert drift < 0.15, drift
-    # The ring re-formed: the circle within 5 cm and 5 % of balance over the last 2 s, all four flying.
+    # The ring re-formed: the circle within 5 cm and 3 % of balance over the last 2 s, all four flying.
     circle = world["phases"][0]
-    # (not "converged": on the rig the circle's balance hovers about the metric's 3 % threshold, docs/fleet.md)
     assert circle["flying"] == [0, 1, 2, 3], circle
-    assert circle["shape_error_m"] < 0.05 and circle["balance_error"] < 0.05, circle
+    assert circle["shape_error_m"] < 0.05 and circle["balance_error"] < 0.03 and circle["converged"], circle
     again = re_formed_at(log, [0, 1, 2, 3], found_t)
     assert again < found_t + 4.0, again
     _report(

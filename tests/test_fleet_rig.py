@@ -58,11 +58,11 @@ def test_four_betaflight_sitls_fly_the_mission_in_lockstep_on_mocap_and_repeat_i
     for phase in (circle, square):  # each shape reached and held after its switch
         assert phase["shape_error_m"] < 0.05, phase
         assert phase["min_separation_m"] > cfg.min_separation - 0.05
-    # Balance: the issue asks < 3 % after each switch. On the rig the circle settles at 2.4–3.6 % and the square at
-    # 4–6 % (1.3 % in the single-process simulation of the same case): not met; docs/fleet.md, "Known limits". What
-    # is asserted is what the rig holds in every run seen, so that a regression shows.
-    assert circle["balance_error"] < 0.05, circle
-    assert square["balance_error"] < 0.07, square
+    # Balance < 3 % after each switch, and each shape converged (formation/metrics.py: 5 cm and 3 % held from
+    # then on). Until the rig calibrated its gyros as Betaflight does at boot (swarm/rig.py), the rate loop
+    # flew each gyro's bias and the square settled at 4–6 % (docs/fleet.md).
+    for phase in (circle, square):
+        assert phase["balance_error"] < 0.03 and phase["converged"], phase
     # Positions only from the rig's motion-capture stream: the mocap process published every agent's poses.
     assert ground["complete"] and min(ground["published"]) > 0.9 * DURATION * cfg.control_hz, ground["published"]
     for i in range(N):

@@ -31,10 +31,12 @@ from rotorswarm.bridges.msp_link import (
     BetaflightLink,
     BetaflightLinkConfig,
     FcInfo,
+    StickDither,
     land_thrust,
     link_summary,
     raw_channels,
     rotation_from_betaflight,
+    stick_targets,
     stick_values,
 )
 from rotorswarm.control.laws import rate_command
@@ -208,6 +210,35 @@ def test_sticks_are_the_sitl_bridges_mapping():
     # roll NaN → centre, pitch huge → full, yaw -huge → full right stick (reversed), throttle NaN → lowest
     sticks = stick_values(np.array([np.nan, 1e9, -1e9]), float("nan"), (500, 500, 500), (0, 1))
     assert sticks == (1500, 2000, 2000, 1000)
+
+
+def test_dithered_sticks_carry_their_rounding_so_their_running_sum_is_the_exact_one():
+    """StickDither: every frame is whole microseconds in 1000..2000, and over any run of frames the sum sent
+    differs from the exact sum by at most ½ µs per channel; rounding each frame alone loses a small rate."""
+    rng = np.random.default_rng(11)
+    dither = StickDither()
+    exact = sent = np.zeros(4)
+    for _ in range(2000):
+        x = np.array([1500.0, 1500.0, 1500.0, 1300.0]) + rng.normal(scale=3.0, size=4)
+        got = np.array(dither(x))
+        assert np.all(got == np.round(got)) and np.all((got >= 1000) & (got <= 2000))
+        exact, sent = exact + x, sent + got
+        assert np.abs(sent - exact).max() <= 0.5 + 1e-9
+    # A steady 1.4 deg/s at 1000 deg/s full stick is 0.7 µs off centre: rounded alone, every frame says 1501
+    # (2 deg/s, 43 % too much); 0.4 µs (0.8 deg/s) rounds to nothing at all. Dithered, the mean is exact.
+    for rate_deg_s in (1.4, 0.8, -0.3):
+        w = np.radians([rate_deg_s, 0.0, 0.0])
+        target = stick_targets(w, 0.5, (1000.0, 1000.0, 1000.0), (0.0, 1.0))
+        alone = stick_values(w, 0.5, (1000.0, 1000.0, 1000.0), (0.0, 1.0))[0]
+        d = StickDither()
+        mean = np.mean([d(target)[0] for _ in range(1000)])
+        assert abs(mean - target[0]) < 1e-3 < abs(alone - target[0])
+    # At the ends of the stick the residual is bounded: a long saturation leaves no wind-up.
+    d = StickDither()
+    for _ in range(100):
+        assert d(np.array([2400.0, 600.0, 1500.0, 1000.0])) == (2000, 1000, 1500, 1000)
+    assert np.abs(d.residual).max() <= 0.5
+    assert d(np.full(4, 1500.0)) == (1500, 1500, 1500, 1500)
 
 
 def test_channels_go_to_the_receivers_order():

@@ -102,11 +102,11 @@ def rotation_from_betaflight(roll_deg: float, pitch_deg: float, yaw_deg: float) 
     return rotation_from_ned_frd(_rot(2, h) @ _rot(1, -p) @ _rot(0, r))
 
 
-def stick_values(
+def stick_targets(
     rates_flu: np.ndarray, motor: float, max_rate_deg_s: tuple[float, float, float], throttle_map: tuple[float, float]
-) -> tuple[int, int, int, int]:
-    """Roll, pitch, yaw and throttle channels (µs, Betaflight's internal order) for body rates and a motor
-    command, for linear rates of ``max_rate_deg_s`` at full stick.
+) -> np.ndarray:
+    """Roll, pitch, yaw and throttle channels (µs, Betaflight's internal order, not yet whole microseconds)
+    for body rates and a motor command, for linear rates of ``max_rate_deg_s`` at full stick.
 
     The same mapping as :func:`~rotorswarm.bridges.betaflight.rc_channels`: roll and pitch sticks
     ``1500 + 500 ω/ω_max`` of the FLU rates, yaw ``1500 − 500 r/ω_max`` (Betaflight reverses the yaw stick),
@@ -118,13 +118,46 @@ def stick_values(
     s = np.clip(w / np.deg2rad(np.asarray(max_rate_deg_s, float)), -1.0, 1.0)
     a, b = throttle_map
     thr = (float(motor) - a) / b if math.isfinite(motor) else 0.0
-    vals = (
-        1500.0 + 500.0 * s[0],
-        1500.0 + 500.0 * s[1],
-        1500.0 - 500.0 * s[2],
-        1000.0 + 1000.0 * min(max(thr, 0.0), 1.0),
+    return np.array(
+        [1500.0 + 500.0 * s[0], 1500.0 + 500.0 * s[1], 1500.0 - 500.0 * s[2], 1000.0 + 1000.0 * min(max(thr, 0.0), 1.0)]
     )
+
+
+def stick_values(
+    rates_flu: np.ndarray, motor: float, max_rate_deg_s: tuple[float, float, float], throttle_map: tuple[float, float]
+) -> tuple[int, int, int, int]:
+    """:func:`stick_targets` rounded to whole microseconds (each frame on its own, no :class:`StickDither`)."""
+    vals = stick_targets(rates_flu, motor, max_rate_deg_s, throttle_map)
     return tuple(int(min(max(round(v), 1000), 2000)) for v in vals)  # type: ignore[return-value]
+
+
+@dataclass
+class StickDither:
+    """Whole-microsecond channels whose running sum follows the exact stick values: first-order error
+    feedback (a sigma-delta quantiser). Each frame sends ``round(x_k + r_k)`` and keeps ``r_{k+1} = x_k +
+    r_k − sent_k``, so over any K frames ``|Σ sent − Σ x| ≤ 1/2`` µs (the residual stays in ±½; it is clipped
+    there when a channel sits at its 1000/2000 end).
+
+    Rounding each frame on its own is a dead band and a gain error on small rates: at 1000 deg/s full stick
+    one microsecond is 2 deg/s, so a rate below 1 deg/s is sent as none and 1.4 deg/s as 2; with the
+    attitude-to-rate gain ``k_R = 4 /s`` attitude errors below 0.25° ask for nothing. Carrying the residual
+    over, the mean rate Betaflight receives (through its RC smoothing) is the one asked for. On the firmware
+    rig's mission (``tests/test_fleet_rig.py``) this makes no difference that the runs can show (balance
+    0.8–1.7 % with and without, 2026-12-25): the dead band matters for a vehicle with higher rates or a
+    softer attitude gain, and costs a ±1 µs ripple.
+    """
+
+    residual: np.ndarray = field(default_factory=lambda: np.zeros(4))
+
+    def __call__(self, values: np.ndarray) -> tuple[int, int, int, int]:
+        v = np.asarray(values, float) + self.residual
+        out = np.clip(np.round(v), 1000.0, 2000.0)
+        self.residual = np.clip(v - out, -0.5, 0.5)
+        return tuple(int(x) for x in out)  # type: ignore[return-value]
+
+    def reset(self) -> None:
+        """Start again from no residual (after frames that were not flown: arming, disarming)."""
+        self.residual = np.zeros(4)
 
 
 def raw_channels(internal: list[int], rcmap: tuple[int, ...], n: int) -> list[int]:
@@ -520,6 +553,7 @@ class BetaflightLink(VehicleLink):
         self._thrust_avg: float | None = None
         self._last_rates = np.zeros(3)
         self._last_motor = 0.0
+        self._dither = StickDither()
         self._max_rates = (1000.0, 1000.0, 1000.0)
         self._rcmap: tuple[int, ...] = (0, 1, 3, 2, 4, 5, 6, 7)
         self._arm_channel: tuple[int, int, int] | None = None  # (internal index, on µs, off µs)
@@ -677,11 +711,21 @@ class BetaflightLink(VehicleLink):
         return mask
 
     # -- frames ---------------------------------------------------------------------------------------------
-    def _frame(self, rates: np.ndarray, motor: float, armed: bool) -> tuple[bytes, tuple[int, ...]]:
-        """(MSP_SET_RAW_RC frame, channels in Betaflight's internal order)."""
-        roll, pitch, yaw, thr = stick_values(rates, motor, self._max_rates, self.config.throttle_map)
+    def _frame(
+        self, rates: np.ndarray, motor: float, armed: bool, dither: bool = False
+    ) -> tuple[bytes, tuple[int, ...]]:
+        """(MSP_SET_RAW_RC frame, channels in Betaflight's internal order). ``dither``: a frame of the flight
+        (a setpoint, the blind landing), its sticks through the link's :class:`StickDither`; the others
+        (arming, disarming) are rounded on their own and start the dither afresh."""
+        targets = stick_targets(rates, motor, self._max_rates, self.config.throttle_map)
+        if dither:
+            roll, pitch, yaw, thr = self._dither(targets)
+        else:
+            self._dither.reset()
+            roll, pitch, yaw, thr = stick_values(rates, motor, self._max_rates, self.config.throttle_map)
         if self._want_armed and not self._armed_seen:
             thr = 1000  # Betaflight arms only with the throttle low: hold it there until it reports armed
+            self._dither.residual[3] = 0.0
         internal = [roll, pitch, yaw, thr] + [1000] * (self.config.rc_channels - NON_AUX_CHANNELS)
         if self._arm_channel is not None and self._arm_channel[0] < len(internal):
             i, on, off = self._arm_channel
@@ -734,7 +778,7 @@ class BetaflightLink(VehicleLink):
                 self.count("ignored setpoint (landing)")
                 return
             self._last_rates, self._last_motor = w, motor
-            frame = self._frame(w, motor, self._want_armed)
+            frame = self._frame(w, motor, self._want_armed, dither=True)
             if self.bench:
                 self.log_bench(t, "MSP_SET_RAW_RC", channels=list(frame[1]), rates=w.tolist(), motor=round(motor, 4))
                 return
@@ -943,7 +987,7 @@ class BetaflightLink(VehicleLink):
         R = self._att[0] if self._att is not None else np.eye(3)
         w = rate_command(R, _yaw_only(R), np.zeros(3), cfg.k_R)
         motor = float(self.thrust_scale.motor_command(thrust))
-        self._queue_rc(self._frame(w, motor, True))
+        self._queue_rc(self._frame(w, motor, True, dither=True))
 
     def _on_frame(self, f: msp.MspFrame, now: float) -> None:
         idx = next((i for i, r in enumerate(self._inflight) if r.cmd == f.command), None)

@@ -10,8 +10,9 @@ process (the rig's ``rotorswarm world``)
   SITL in its own network namespace, **in lock-step** (:class:`~rotorswarm.bridges.sitl_lockstep.LockstepRig`:
   one state packet per 1 ms physics step, the SITL's clock the packets' simulated time, its motor outputs the
   vehicle's rotor commands; Betaflight's ``QUADP`` mixer on a "+" quadrotor);
-* is each vehicle's sensors for its flight controller (the IMU model of the scenario's sensing, into every
-  state packet; the attitude as the NED/FRD quaternion Betaflight reads) and the pilot's radio (the UDP RC
+* is each vehicle's sensors for its flight controller (the IMU model of the scenario's sensing at 1 kHz, into
+  every state packet, the gyro's bias at the start calibrated out as Betaflight does at boot on a real
+  vehicle; the attitude as the NED/FRD quaternion Betaflight's SITL takes as its estimate) and the pilot's radio (the UDP RC
   receiver: arm switch low, the MSP-override switch high; silent from ``RADIO_OFF_AFTER_S`` after the start,
   so that Betaflight's failsafe watches the agent's MSP frames, ``msp_override_failsafe = ON``);
 * streams every vehicle's pose as OptiTrack Motive does (:class:`~rotorswarm.sensing.natnet.NatNetServer`,
@@ -31,9 +32,9 @@ link cut) is waited for no longer after ``ANSWERING_PERIODS`` instants, and is w
 answers; without the mocap process (no pose published for ``MOCAP_GONE_S``) the world paces itself to the wall
 clock (the vehicles' flight controllers fly on).
 
-Before the start the SITLs boot and run ``PRE_ROLL_S`` of simulated time on still, noise-free sensors (gyro
-and barometer calibration; Betaflight watches its receiver only from 5 s of uptime), then the world idles at
-the wall clock's pace on still packets, streaming the vehicles' poses at rest so that the mocap process and
+Before the start the SITLs boot and run ``PRE_ROLL_S`` of simulated time on still, noise-free sensors
+(barometer calibration; the gyro's is the rig's own, in :class:`RigWorld`; Betaflight watches its receiver
+only from 5 s of uptime), then the world idles at the wall clock's pace on still packets, streaming the vehicles' poses at rest so that the mocap process and
 the agents can connect, until the mocap process starts the run (CONTROL start). The simulation (t = 0) and its
 random draws begin there, so that two runs of the same seed fly the same inputs.
 
@@ -48,6 +49,7 @@ import json
 import os
 import time
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +58,7 @@ import numpy as np
 from rotorswarm.bridges.betaflight import fdm_bytes, motor_to_rotor_order
 from rotorswarm.bridges.frames import ThrustScale
 from rotorswarm.errors import ConfigError
+from rotorswarm.sensing.imu import IMU
 from rotorswarm.sim.clock import SimulatedClock
 from rotorswarm.sim.formation import formation_parts
 from rotorswarm.sim.runner import Simulation
@@ -69,6 +72,7 @@ from rotorswarm.trajectory import Hover
 from rotorswarm.vehicle.airframe import load_airframe
 
 LOOP_HZ = 1000.0  # one SITL exchange per physics step
+IMU_STREAM = 7  # the flight controllers' IMUs draw from the seed's stream [seed, IMU_STREAM]
 PRE_ROLL_S = 5.5  # simulated seconds of still sensors before the start (Betaflight watches its receiver from 5 s)
 RADIO_OFF_AFTER_S = 3.0  # the pilot's radio falls silent this long after the start (simulated time)
 START_WAIT_S = 120.0  # wall seconds the rig waits for the mocap process to start the run
@@ -106,6 +110,21 @@ def rig_fields(n: int, base_port: int, airframe: str = "quadroxl") -> dict[str, 
             "options": {"port_command": str(probe.rig_port("natnet"))},
         },
     }
+
+
+def flight_controller_imu(imu: IMU, seed: int) -> tuple[IMU, np.ndarray]:
+    """(IMU, gyro zero) of the flight controllers: the scenario's IMU model ``imu`` sampled at the SITLs'
+    :data:`LOOP_HZ` (its noise density and bias walk per second, as specified; the estimator's own IMU runs at
+    its own rate), drawing from its own stream ``[seed, IMU_STREAM]``, and the gyro's bias at the start.
+
+    A real Betaflight calibrates its gyro at boot (the bias it reads at rest becomes the gyro's zero) but skips
+    that on its SITL's virtual gyro (``gyroSetCalibrationCycles``, ``sensors/gyro.c``), so the rig takes the
+    zero off every packet, and what Betaflight flies is the bias's walk since, as on a real vehicle.
+    Uncalibrated, the rate loop held the whole bias (0.01 rad/s per axis at one standard deviation) and the
+    attitude-to-rate law met it with a steady attitude error of bias/k_R: tilt the position loop asked for and
+    never got (docs/fleet.md, "The gyro's calibration")."""
+    fc = replace(imu, rate_hz=LOOP_HZ, rng=np.random.default_rng([seed, IMU_STREAM]))
+    return fc, fc.gyro_bias.copy()
 
 
 def pilot_channels(override: bool = True) -> list[int]:
@@ -164,7 +183,9 @@ class RigWorld(Simulation):
         plant.state[:, 2] = 0.0  # on the ground at their starts, rotors stopped
         plant.state[:, 18:] = 0.0
         self.rotor_cmd = np.zeros_like(self.rotor_cmd)
-        self.imu = est.imu if est is not None else None
+        self.imu = None
+        if est is not None:
+            self.imu, self.gyro_zero = flight_controller_imu(est.imu, cfg.seed)
         true_mass = float(np.max(plant.params.mass))
         lc = LockstepConfig(
             msp_override_failsafe=True,
@@ -290,6 +311,7 @@ class RigWorld(Simulation):
         p = self.plant
         if self.imu is not None:
             gyro, accel = self.imu.measure(p.angular_velocity, p.acceleration, p.attitude)
+            gyro = gyro - self.gyro_zero  # the boot calibration (above)
         else:
             gyro = p.angular_velocity
             accel = np.einsum("nji,nj->ni", p.attitude, p.acceleration + np.array([0.0, 0.0, p.params.gravity]))
