@@ -19,6 +19,7 @@ import pytest
 from helpers import fly_rig as fly
 from helpers import needs_rig, rig_config
 from rotorswarm.formation.specs import preset_spec
+from rotorswarm.swarm.pilot import LOCKSTEP_TAKEOFF_S
 
 pytestmark = [pytest.mark.serial]
 
@@ -26,6 +27,7 @@ HOG_S = 600.0
 N = 4
 SQUARE_AT, LAND_AT, DURATION = 18.0, 30.0, 36.0
 REPEAT_S = 12.0  # the second run flies the circle this long
+FORMED_S = 3.0  # the climb, before it
 
 
 def mission() -> list[dict]:
@@ -76,8 +78,35 @@ def test_four_betaflight_sitls_fly_the_mission_in_lockstep_on_mocap_and_repeat_i
     # The same seed again: the same trajectories, to the MSP link's timing (docs/fleet.md).
     _, log2, _ = fly(rig_config(duration=REPEAT_S, seed=3), tmp_path / "b")
     k = min(len(log["t"]), len(log2["t"]))
-    diff = np.abs(log["position"][:k] - log2["position"][:k]).max()
-    print(f"two runs of seed 3: largest position difference {diff * 1e3:.2f} mm over {log['t'][k - 1]:.1f} s")
-    # Not bit-identical: the MSP frames reach each SITL through its TCP thread, whose timing against the lock-step
-    # packets is not deterministic, and the agents' failsafe timers run on the wall clock (docs/fleet.md).
-    assert diff < 0.1
+    diff = np.linalg.norm(log["position"][:k] - log2["position"][:k], axis=2).max(axis=1)
+    climb = log["t"][:k] < FORMED_S
+    holds = [_holds(run) for run in (tmp_path / "a", tmp_path / "b")]
+    print(
+        f"two runs of seed 3: largest position difference {diff.max() * 1e3:.2f} mm over {log['t'][k - 1]:.1f} s, "
+        f"{diff[climb].max() * 1e3:.2f} mm before t = {FORMED_S:g} s; agents' holds on a lock-step pause: {holds}"
+    )
+    # Every vehicle took off at the same instant in both runs (the lock-step take-off gate, swarm/pilot.py).
+    for run in (tmp_path / "a", tmp_path / "b"):
+        for i in range(N):
+            assert _take_off_s(run, i) == pytest.approx(LOCKSTEP_TAKEOFF_S), (run, i)
+    # Not bit-identical (docs/fleet.md): an RC frame reaches its SITL through the SITL's TCP thread, whose timing
+    # against the lock-step packets is not deterministic (an iteration early or late: millimetres), and the
+    # agents' failsafe timers run on the wall clock, so a lock-step pause of more than `sensor_timeout` on a
+    # busy machine makes the agents hold in one run and not in the other (centimetres).
+    assert diff.max() < 0.1
+
+
+def _log(run, i: int) -> str:
+    return (run / "logs" / f"agent-{i}.log").read_text()
+
+
+def _take_off_s(run, i: int) -> float:
+    import re
+
+    got = re.search(r"t = ([0-9.]+) s: taking off", _log(run, i))
+    assert got, (run, i)
+    return float(got.group(1))
+
+
+def _holds(run) -> int:
+    return sum(_log(run, i).count("holding: no sensor data") for i in range(N))

@@ -45,20 +45,25 @@ def test_equidistance_is_the_equilibrium_reached_from_random_starts(kind, n):
     nb = cycle_neighbours(cycle_order(shape, x))
     x = _integrate(shape, x, nb)
     assert shape_error(shape, x) < 1e-3
-    assert balance_error(shape, x, nb) < 1e-3
+    # Balanced along the curve: the law re-sorts a ring that its agents' retraction has put out of order
+    # (two agents crossing at a corner), so the gaps are those of the final order along the curve.
+    assert balance_error(shape, x, cycle_neighbours(cycle_order(shape, x))) < 1e-3
 
 
 def test_a_wrong_initial_cycle_order_is_repaired_at_the_start():
     """With graph neighbours that are not shape neighbours, agents are mis-spaced; ordering the cycle by
-    arc length when the formation starts (erratum 14) fixes it."""
+    arc length (erratum 14) fixes it, and the law does that itself with the ring it is given."""
     shape = Circle((0.0, 0.0, 1.0), 1.5)
     ang = np.deg2rad([0, 170, 20, 200, 300])
     x = np.column_stack([2 * np.cos(ang), 2 * np.sin(ang), np.ones(5)])
     naive = np.stack([(np.arange(5) - 1) % 5, (np.arange(5) + 1) % 5], axis=1)
-    bad = _integrate(shape, x.copy(), naive)
+    bad = _integrate(shape, x.copy(), naive, order_repair=False)
     good_nb = cycle_neighbours(cycle_order(shape, x))
     good = _integrate(shape, x.copy(), good_nb)
+    repaired = _integrate(shape, x.copy(), naive)  # the law's own order repair
     assert balance_error(shape, good, good_nb) < 1e-3
+    assert balance_error(shape, repaired, good_nb) < 1e-3
+    np.testing.assert_allclose(repaired, good, atol=1e-9)
     assert balance_error(shape, bad, good_nb) > 0.05  # the naive ring converges to the wrong configuration
 
 

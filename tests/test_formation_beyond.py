@@ -57,11 +57,13 @@ def on_curve_start(seed: int, n: int = 8) -> tuple[np.ndarray, np.ndarray]:
     return x, rng.permutation(n)
 
 
-def fly_law(x: np.ndarray, order: np.ndarray, repair: bool, steps: int = 2500, dt: float = 0.02) -> np.ndarray:
+def fly_law(
+    x: np.ndarray, order: np.ndarray, repair: bool, steps: int = 2500, dt: float = 0.02, shape: ClosedCurve = ELLIPSE
+) -> np.ndarray:
+    """The law itself, fed the same (scrambled) cycle graph at every step: its own order repair, or none."""
+    nb = cycle_neighbours(order)
     for _ in range(steps):
-        if repair:
-            order = repair_ring(ELLIPSE, x, order)
-        x = x + dt * swarm_velocity(ELLIPSE, x, cycle_neighbours(order), v_max=1.0)
+        x = x + dt * swarm_velocity(shape, x, nb, v_max=1.0, order_repair=repair)
     return x
 
 
@@ -73,6 +75,53 @@ def test_scrambled_orders_on_an_ellipse_reach_equal_spacing_with_the_order_repai
     g = gaps(ELLIPSE, fly_law(x, order, repair=True))
     assert g.min() > 0.5 * g.mean()
     assert (g.max() - g.min()) / g.mean() < 0.03
+
+
+def square_curve(side: float = 3.0, z: float = 1.0, per_side: int = 50) -> ClosedCurve:
+    u = np.linspace(0.0, 1.0, per_side, endpoint=False)
+    h = side / 2
+    corners = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+    pts = np.vstack([corners[k] + np.outer(u, corners[(k + 1) % 4] - corners[k]) for k in range(4)])
+    return ClosedCurve(np.column_stack([pts, np.full(len(pts), z)]))
+
+
+def bean_curve(n_points: int = 240) -> ClosedCurve:
+    """A non-convex closed curve (a bean) that none of the presets is."""
+    a = np.linspace(0, 2 * np.pi, n_points, endpoint=False)
+    r = 1.6 + 0.5 * np.cos(2 * a) + 0.25 * np.sin(3 * a)
+    return ClosedCurve(np.column_stack([r * np.cos(a), 0.8 * r * np.sin(a), np.full(n_points, 1.2)]))
+
+
+@pytest.mark.parametrize(
+    "shape",
+    [Circle((0.0, 0.0, 1.0), 1.5), ELLIPSE, square_curve(), bean_curve()],
+    ids=["circle", "ellipse", "square", "bean"],
+)
+@pytest.mark.parametrize("n", [5, 7, 10])
+def test_the_law_itself_takes_any_order_on_any_closed_curve(shape, n):
+    """#beyond-2 item 2: the law called directly (no stack, no node) with random cycle graphs: no collapse,
+    even gaps — on curves and agent counts none of the other tests use."""
+    for seed in range(3):
+        rng = np.random.default_rng(100 * n + seed)
+        x = np.column_stack([rng.uniform(-2.5, 2.5, n), rng.uniform(-2, 2, n), np.full(n, 1.0)])
+        order = rng.permutation(n)
+        g = gaps(shape, fly_law(x, order, repair=True, steps=3000, shape=shape))
+        assert g.min() > 0.5 * g.mean(), (seed, g)
+        assert (g.max() - g.min()) / g.mean() < 0.03, (seed, g)
+
+
+def test_a_ring_in_order_is_used_as_given_and_other_graphs_are_not_touched():
+    """The law's repair changes nothing for a cycle already in order (the stack's, so its numbers do not
+    move) nor for a graph that is not one cycle."""
+    x, _ = on_curve_start(2)
+    in_order = cycle_neighbours(np.argsort(arc_positions(ELLIPSE, x)[0]))
+    np.testing.assert_array_equal(
+        swarm_velocity(ELLIPSE, x, in_order), swarm_velocity(ELLIPSE, x, in_order, order_repair=False)
+    )
+    two_rings = np.array([[3, 1], [0, 2], [1, 3], [2, 0], [7, 5], [4, 6], [5, 7], [6, 4]])  # 0-3 and 4-7
+    np.testing.assert_array_equal(
+        swarm_velocity(ELLIPSE, x, two_rings), swarm_velocity(ELLIPSE, x, two_rings, order_repair=False)
+    )
 
 
 def test_without_the_repair_scrambled_orders_pile_agents_onto_one_point():

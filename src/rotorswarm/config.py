@@ -237,13 +237,3 @@ def check_vector(
         raise ConfigError(name, f"must be a list of {length} numbers, got {short(value)}", source)
     out = np.array([check_number(f"{name}[{i}]", v, positive=positive, source=source) for i, v in enumerate(value)])
     return out
-
-
-def check_finite_array(name: str, value: Any) -> np.ndarray:
-    """Reject NaN or infinite entries in a numeric array, naming the field and the first bad index."""
-    arr = np.asarray(value, dtype=float)
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise ConfigError(name, f"must be finite, got {arr[idx]} at index {idx}")
-    return arr

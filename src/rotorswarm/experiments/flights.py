@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from rotorswarm.atomic import write_bytes_atomically
 from rotorswarm.control.planner import PlannerLimits, PlannerWeights, TrajectoryPlanner
 from rotorswarm.disturbance.battery import Battery
 from rotorswarm.disturbance.mismatch import ModelMismatch
@@ -302,9 +303,7 @@ def run_flights(
         i = todo[j]
         out[i] = result
         if store is not None:
-            tmp = store / f".{keys[i]}.{os.getpid()}.tmp"
-            tmp.write_bytes(pickle.dumps(result, protocol=5))
-            os.replace(tmp, store / f"{keys[i]}.pkl")
+            write_bytes_atomically(store / f"{keys[i]}.pkl", pickle.dumps(result, protocol=5))
         done += 1
         if progress:
             progress(done, len(flights))

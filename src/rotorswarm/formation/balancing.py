@@ -91,10 +91,15 @@ def ring_order(neighbours: np.ndarray) -> np.ndarray:
     return np.array(order)
 
 
-def complete_weights(n: int) -> np.ndarray:
-    W = np.ones((n, n))
-    np.fill_diagonal(W, 0.0)
-    return W
+def _cycle_order_of(neighbours: np.ndarray) -> np.ndarray | None:
+    """The ring order of ``neighbours (N, 2)`` if they are one cycle through every agent (each agent's next
+    has it as previous), else None."""
+    n = len(neighbours)
+    prev, nxt = neighbours[:, 0], neighbours[:, 1]
+    if n < 3 or nxt.min() < 0 or nxt.max() >= n or not np.array_equal(prev[nxt], np.arange(n)):
+        return None
+    order = ring_order(neighbours)
+    return order if len(np.unique(order)) == n else None
 
 
 def _check(x: np.ndarray) -> np.ndarray:
@@ -191,11 +196,19 @@ def swarm_velocity(
     v_max: float | None = 2.0,
     spacing: str = "thesis",
     spacing_s: float = DEFAULT_SPACING_S,
+    order_repair: bool = True,
 ) -> np.ndarray:
     """(5.4) for every agent. Give ``neighbours (N, K)`` (e.g. the cycle graph) or a weight matrix ``W``.
 
     ``spacing="riesz"`` replaces the spacing term on a sphere by the Riesz potential of
-    :mod:`rotorswarm.formation.spread` (complete graph, exponent ``spacing_s``); ``"thesis"`` is (5.4)."""
+    :mod:`rotorswarm.formation.spread` (complete graph, exponent ``spacing_s``); ``"thesis"`` is (5.4).
+
+    Any initial order: on a closed curve, a cycle graph (``neighbours (N, 2)``, previous and next, one cycle
+    through every agent) that does not visit the agents in their order along the curve is replaced by that
+    order before the law runs (``order_repair``, the test of :func:`repair_ring`; a ring in order is used as
+    given). Without it, ring neighbours that are not neighbours on the curve balance their own gaps and
+    agents that are not linked meet on a few points (``tests/test_formation_beyond.py``). Other graphs are
+    used as given."""
     spacing, spacing_s = check_spacing(spacing, spacing_s)
     x = _check(x)
     n = len(x)
@@ -208,6 +221,9 @@ def swarm_velocity(
         if isinstance(base, ClosedCurve):  # arc lengths once, then the law in O(N·K)
             xl = shape._to_local(x, shape.t) if isinstance(shape, MovingShape) else x
             rl, s, seg = base.project_segment(xl)
+            if order_repair and nb.shape[1] == 2 and (order := _cycle_order_of(nb)) is not None:
+                if not ring_in_order(base.length, s, order):
+                    nb = cycle_neighbours(np.argsort(s, kind="stable"))
             tan = base.tangent_at(s) if seg is None else base._tan[seg]
             push = np.zeros((n, 3))
             for k in range(nb.shape[1]):

@@ -11,13 +11,13 @@ what a crashed run left.
 
 from __future__ import annotations
 
-import os
 import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
+from rotorswarm.atomic import replace_atomically
 from rotorswarm.sim.results import write_parquet
 from rotorswarm.sim.runner import SimResult, Simulation
 
@@ -68,18 +68,14 @@ class ChunkedLog:
         if not log or end == self.row:
             return
         path = self.parts / f"part-{self.written:06d}.parquet"
-        tmp = path.with_suffix(".tmp")
-        write_parquet(SimResult(log, {"part": self.written}, []), tmp, self.metadata)
-        os.replace(tmp, path)
+        replace_atomically(path, lambda p: write_parquet(SimResult(log, {"part": self.written}, []), p, self.metadata))
         self.row = end
         self.written += 1
 
     def complete(self, result: SimResult) -> Path:
         """Write the whole log as ``<name>.parquet`` and remove the parts."""
         path = self.folder / f"{self.name}.parquet"
-        tmp = path.with_suffix(".tmp")
-        write_parquet(result, tmp, self.metadata)
-        os.replace(tmp, path)
+        replace_atomically(path, lambda p: write_parquet(result, p, self.metadata))
         shutil.rmtree(self.parts, ignore_errors=True)
         return path
 

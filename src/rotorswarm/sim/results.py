@@ -153,17 +153,6 @@ def write_csv(result: SimResult, path: Path) -> None:
             np.savetxt(fh, data, fmt="%.9g", delimiter=",")
 
 
-def write_timeseries(result: SimResult, path: Path, metadata: dict[str, Any] | None = None) -> None:
-    """The log as Parquet (``.parquet``) or CSV (``.csv``), by the file's suffix."""
-    path = Path(path)
-    if path.suffix == ".csv":
-        write_csv(result, path)
-    elif path.suffix == ".parquet":
-        write_parquet(result, path, metadata)
-    else:
-        raise ConfigError("path", f"a time series is .parquet or .csv, got {path.name!r}")
-
-
 # -- MCAP with Foxglove schemas -----------------------------------------------------------------------
 
 _TIME = {

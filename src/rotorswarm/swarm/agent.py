@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from rotorswarm.atomic import write_json_atomically
 from rotorswarm.bridges.link import LinkError, VehicleLink
 from rotorswarm.errors import ConfigError
 from rotorswarm.swarm.config import SwarmConfig
@@ -486,6 +487,10 @@ class Agent:
                     self.status.event("refused", self.reason)
                     self.stop.set()
                 return
+            if self.cfg.lockstep and not self.pilot.may_take_off(t):  # armed, on the ground until the gate
+                self.pilot.idle(t, body[6:15].reshape(3, 3))
+                self._send_motor(t, setpoint_body(0.0, np.eye(3), np.zeros(3)))
+                return
             if why := self.pilot.lost(now):  # its vehicle no longer hears it: out of the formation, landing
                 self.status.event("vehicle link lost", why)
                 self.failsafe.land(now, f"vehicle link lost: {why}")
@@ -739,7 +744,7 @@ def run_agent(cfg: SwarmConfig, agent_id: int, run_dir=None, vehicle: str | None
         ignore_interrupts()
         agent.close()
     if run_dir:
-        (Path(run_dir) / f"agent-{agent_id}.json").write_text(json.dumps(summary, indent=2, default=float))
+        write_json_atomically(Path(run_dir) / f"agent-{agent_id}.json", summary)
         if link is not None and link.bench:
             with (Path(run_dir) / f"agent-{agent_id}.bench.jsonl").open("w") as f:
                 f.writelines(json.dumps(m, default=float) + "\n" for m in link.bench_log)

@@ -30,8 +30,6 @@ frame from before the start, index −1, is not published).
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from collections import Counter
 from pathlib import Path
@@ -39,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from rotorswarm.atomic import write_json_atomically
 from rotorswarm.errors import ConfigError
 from rotorswarm.sensing.mocap import VelocityFilter
 from rotorswarm.swarm.config import SwarmConfig
@@ -300,7 +299,5 @@ def run_mocap(cfg: SwarmConfig, run_dir: str | Path | None = None) -> dict[str, 
         ignore_interrupts()
         ground.close()
     if run_dir:
-        tmp = run_dir / "mocap.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2, default=float))
-        os.replace(tmp, run_dir / "mocap.json")
+        write_json_atomically(run_dir / "mocap.json", summary)
     return summary

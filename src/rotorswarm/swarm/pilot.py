@@ -68,6 +68,13 @@ LINK_CHECK_SAMPLES = 5
 # Flight-controller modes in which it flies the companion's setpoints (MAVLink offboard / guided; Betaflight
 # flies the MSP-override sticks in its rate mode).
 SETPOINT_MODES = frozenset({"OFFBOARD", "GUIDED", "MSP OVERRIDE"})
+# In lock-step (the firmware rig), a vehicle takes off at the first control instant at or after this time of
+# the run at which its flight controller reports armed, not at the instant its arming happened to complete:
+# arming is a handshake over the link (the arm frame, then the flight controller's status in its
+# telemetry), whose replies come on the link's own wall-clock schedule, so it ends a different number of
+# instants into the run from one run to the next; a take-off at a fixed instant makes two runs of one seed
+# fly the same inputs from then on. Arming takes 0.1–0.3 s of simulated time on the rig.
+LOCKSTEP_TAKEOFF_S = 1.0
 
 
 class Pilot:
@@ -88,6 +95,7 @@ class Pilot:
     def __init__(self, link: VehicleLink, cfg: SwarmConfig, agent_id: int, log: logging.Logger) -> None:
         self.link, self.cfg, self.i, self.log = link, cfg, agent_id, log
         self.armed_requested = False
+        self._took_off = False  # lock-step: past the take-off gate (may_take_off)
         self.landing_requested = False
         self.killed = False
         self.poses: list[float] = []  # arrival times (monotonic) of the first poses, for the stream check
@@ -155,6 +163,25 @@ class Pilot:
         self.link.arm()
         self.armed_requested = True
         return True
+
+    def may_take_off(self, t: float) -> bool:
+        """In lock-step: whether the vehicle may leave the ground at instant ``t`` (:data:`LOCKSTEP_TAKEOFF_S`
+        reached and the flight controller reporting armed; in bench mode nothing arms, and it may from then
+        on). Once it has, always."""
+        if self._took_off:
+            return True
+        tm = self.link.telemetry()
+        self._took_off = t + 1e-9 >= LOCKSTEP_TAKEOFF_S and (self.link.bench or (tm is not None and tm.armed))
+        if self._took_off:
+            self.log.info("t = %.2f s: taking off (lock-step: armed, and from t = %g s)", t, LOCKSTEP_TAKEOFF_S)
+        return self._took_off
+
+    def idle(self, t: float, current: np.ndarray) -> None:
+        """On the ground and armed (waiting for :meth:`may_take_off`): throttle low, no rate, so that the
+        flight controller's receiver keeps hearing the link."""
+        if self.killed or self.landing_requested or self.link_lost:
+            return
+        self.link.send(t, 0.0, np.asarray(current, float), np.zeros(3), np.asarray(current, float))
 
     # -- in flight --------------------------------------------------------------------------------------
     def fly(self, t: float, setpoint: np.ndarray, current: np.ndarray) -> None:

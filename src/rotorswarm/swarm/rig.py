@@ -45,8 +45,6 @@ vehicle's MSP link (its forwarder).
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from collections import Counter
 from dataclasses import replace
@@ -55,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from rotorswarm.atomic import write_json_atomically
 from rotorswarm.bridges.betaflight import fdm_bytes, motor_to_rotor_order
 from rotorswarm.bridges.frames import ThrustScale
 from rotorswarm.errors import ConfigError
@@ -500,8 +499,6 @@ def run_rig(cfg: SwarmConfig, run_dir: str | Path | None = None) -> dict[str, An
         )
     summary["complete"] = True
     if run_dir:
-        tmp = run_dir / "world.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2, default=float))
-        os.replace(tmp, run_dir / "world.json")
+        write_json_atomically(run_dir / "world.json", summary)
         (run_dir / "COMPLETE").write_text("world.json world.parquet\n")
     return summary

@@ -32,7 +32,6 @@ time. The formation is judged by the one definition of its errors, :mod:`rotorsw
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections import Counter, deque
@@ -41,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from rotorswarm.atomic import write_json_atomically
 from rotorswarm.control.base import Command, Reference, StateEstimate
 from rotorswarm.control.laws import AttitudeSetpoint
 from rotorswarm.errors import ConfigError
@@ -539,12 +539,6 @@ def swarm_metrics(
 RECORD_EVERY_S = 1.0  # wall-clock seconds between the world's log parts and partial summaries
 
 
-def _write_json_atomic(path: Path, obj: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=float))
-    os.replace(tmp, path)
-
-
 def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None) -> dict[str, Any]:
     """Run the world of ``cfg`` (the ``rotorswarm world`` process) and return its summary.
 
@@ -576,7 +570,7 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
         if chunks is not None and chunks.due():
             chunks.flush()
             partial = {"complete": False, "logged_until_s": t, "missing_at_start": missing, "events": world.events}
-            _write_json_atomic(run_dir / "world.json", partial)
+            write_json_atomically(run_dir / "world.json", partial)
         if progress is not None:
             progress(t)
 
@@ -631,7 +625,7 @@ def run_world(cfg: SwarmConfig, run_dir: str | Path | None = None, progress=None
             chunks.complete(res)
     summary["complete"] = True
     if run_dir:
-        _write_json_atomic(run_dir / "world.json", summary)
+        write_json_atomically(run_dir / "world.json", summary)
         (run_dir / "COMPLETE").write_text("world.json world.parquet\n")
     log.info("world done: %s", {k: summary.get(k) for k in ("shape_error_m", "balance_error", "min_separation_m")})
     return summary

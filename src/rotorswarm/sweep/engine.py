@@ -27,6 +27,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+from rotorswarm.atomic import write_json_atomically
 from rotorswarm.errors import ConfigError
 from rotorswarm.sweep import table as tbl
 from rotorswarm.sweep.batch import batch_key, batchable, fly_rows
@@ -144,9 +145,7 @@ def _ray(work: list[list[Trial]], timeseries: bool) -> Iterator[list[dict[str, A
 
 def _write_status(out: Path, spec: SweepSpec, status: str, counts: dict[str, Any]) -> None:
     data = {"name": spec.name, "status": status, **counts, "spec": _spec_json(spec)}
-    tmp = out / f".{STATUS}.tmp"
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, out / STATUS)
+    write_json_atomically(out / STATUS, data)
 
 
 def _spec_json(spec: SweepSpec) -> dict[str, Any]:

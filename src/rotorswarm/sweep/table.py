@@ -10,7 +10,6 @@ schema metadata (``units``, JSON).
 from __future__ import annotations
 
 import json
-import os
 import uuid
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from rotorswarm.atomic import replace_atomically
 from rotorswarm.sweep.batch import METRICS
 from rotorswarm.sweep.spec import PARAMETERS, Trial
 
@@ -71,9 +71,7 @@ def rows_for(trials: list[Trial], results: list[dict[str, Any]]) -> list[dict[st
 
 
 def _atomic_write(table: pa.Table, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    replace_atomically(path, lambda p: pq.write_table(table, p))
 
 
 def write_part(out: Path, rows: list[dict[str, Any]], timeseries: bool = False) -> Path:
