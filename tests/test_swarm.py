@@ -238,3 +238,44 @@ def test_swarm_config_writes_a_multi_host_config(tmp_path):
     assert cfg.command_mode == "attitude" and "rotorswarm agent --id 1" in done.stdout
     bad = subprocess.run(cmd + ["--hosts", "world=10.0.0.1", "0=10.0.0.2"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "hosts" in bad.stderr + bad.stdout and "1, 2" in bad.stderr + bad.stdout
+
+
+def test_swarm_up_exits_with_the_most_serious_outcome_of_its_run():
+    """[beyond-2] 6: a script tells a failed process from a landed vehicle from a formation not reached."""
+    from rotorswarm.swarm.launch import exit_code, run_outcome
+    from rotorswarm.swarm.outcome import (
+        EXIT_CODES,
+        EXIT_INTERRUPTED,
+        EXIT_LANDED,
+        EXIT_LOST,
+        EXIT_NOT_REACHED,
+        EXIT_OK,
+        EXIT_PROCESS,
+    )
+
+    cfg = _cfg()
+    good = {"complete": True, "events": [], "converged_at_s": 4.0, "min_separation_m": 0.9}
+    ended = {"world": 0, "agent-0": 0, "agent-1": 0, "agent-2": 0}
+
+    def code(world, codes=ended, interrupted=False):
+        return exit_code(run_outcome(cfg, world, codes), interrupted)
+
+    assert code(good) == EXIT_OK
+    assert code({**good, "converged_at_s": None, "shape_error_m": 0.2, "balance_error": 0.1}) == EXIT_NOT_REACHED
+    landed = {"t": 9.0, "event": "landed", "vehicle": 1, "reason": "no command for 0.50 s (failsafe)"}
+    assert code({**good, "events": [landed]}) == EXIT_LANDED
+    assert code({**good, "min_separation_m": 0.3}) == EXIT_LANDED
+    flipped = {"t": 3.0, "event": "flipped", "vehicle": 2, "reason": "tilt 95°"}
+    assert code({**good, "events": [landed, flipped], "converged_at_s": None}) == EXIT_LOST  # the most serious
+    assert code({**good, "events": [flipped]}, {**ended, "agent-2": 2}) == EXIT_PROCESS  # refused, exit 2
+    assert code({"complete": False, "logged_until_s": 4.2}) == EXIT_PROCESS  # the world was killed
+    assert code({}) == EXIT_PROCESS  # no summary at all
+    # Processes that swarm up stopped itself (a signal: a negative code, or the interrupt's 130) are no failure,
+    # and a run stopped before its end is judged without its formation.
+    assert code({**good, "interrupted": True, "converged_at_s": None}, {**ended, "world": -15}, True) == 130
+    assert EXIT_INTERRUPTED == 130 and set(EXIT_CODES) == {0, 1, 2, 3, 4, 5, 130}
+    lines = [line for _, line in run_outcome(cfg, {**good, "events": [landed]}, {**ended, "agent-1": 1})]
+    assert lines == [
+        "agent-1 exited with code 1 (see logs/agent-1.out)",
+        "vehicle 1 was landed at t = 9.00 s: no command for 0.50 s (failsafe)",
+    ]

@@ -27,6 +27,7 @@ from rotorswarm.cli.swarm import (
 from rotorswarm.cli.sweep import add_sweep_parser
 from rotorswarm.cli.ui import cmd_ui
 from rotorswarm.errors import ConfigError
+from rotorswarm.swarm.outcome import EXIT_CODES
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -118,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
         "print a summary; Ctrl-C stops every process. swarm down: stop the processes of a run. "
         "swarm keys: make a swarm CA and one certificate per process (docs/swarm-security.md). "
         "swarm config --hosts world=IP 0=IP …: write a config for processes on several machines.",
+        epilog="exit status of swarm up (the most serious outcome; docs/swarm.md): "
+        + "; ".join(f"{code} {what}" for code, what in EXIT_CODES.items()),
     )
     sw.add_argument("action", choices=["up", "down", "keys", "config"])
     sw.add_argument("--hosts", nargs="+", metavar="WHO=HOST", help="config: world=HOST and I=HOST for every agent")

@@ -191,7 +191,7 @@ def _swarm_config(args: argparse.Namespace) -> int:
 def _swarm_up(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, Progress, TextColumn
 
-    from rotorswarm.swarm.launch import SwarmProcesses, free_base_port, run_problems
+    from rotorswarm.swarm.launch import SwarmProcesses, exit_code, free_base_port, run_outcome
 
     # The firmware rig needs, after the world's and the agents' ports, its own and one MSP port per vehicle.
     base = args.base_port or free_base_port(2 * args.agents + 3 if getattr(args, "firmware", None) else args.agents)
@@ -210,6 +210,7 @@ def _swarm_up(args: argparse.Namespace) -> int:
         f"logs in {run / 'logs'}; stop with Ctrl-C or `rotorswarm swarm down --run {run}`"
     )
     t0 = time.monotonic()
+    interrupted = False
     try:
         with Progress(
             TextColumn("[bold]flying"), BarColumn(), TextColumn("{task.fields[procs]}"), console=console, transient=True
@@ -220,6 +221,7 @@ def _swarm_up(args: argparse.Namespace) -> int:
         if not swarm.wait_agents_landed():  # a world that died leaves its agents to land themselves
             console.print("[yellow]agents still running after the world ended: stopping them[/yellow]")
     except KeyboardInterrupt:
+        interrupted = True
         console.print("[yellow]interrupted: stopping every process[/yellow]")
     codes = swarm.stop()
     res = swarm.results()
@@ -252,10 +254,10 @@ def _swarm_up(args: argparse.Namespace) -> int:
         console.print(table("formation at the end", ("quantity", "value"), formation))
     if world.get("interrupted"):
         console.print("[yellow]the run was stopped before its end[/yellow]")
-    problems = run_problems(cfg, world)
-    for line in problems:
-        console.print(f"[red]problem:[/red] {escape(line)}")
-    return 1 if problems else 0
+    outcome = run_outcome(cfg, world, None if interrupted else codes)
+    for code, line in outcome:
+        console.print(f"[red]problem ({code}):[/red] {escape(line)}")
+    return exit_code(outcome, interrupted)  # stopped by `swarm down`: the run is not judged, and that is no error
 
 
 def cmd_operator(args: argparse.Namespace) -> int:

@@ -27,6 +27,14 @@ from rotorswarm.formation.metrics import uses_cycle
 from rotorswarm.formation.specs import shape_from_spec
 from rotorswarm.swarm.config import SwarmConfig
 from rotorswarm.swarm.fleet import flies_real_vehicles
+from rotorswarm.swarm.outcome import (
+    EXIT_INTERRUPTED,
+    EXIT_LANDED,
+    EXIT_LOST,
+    EXIT_NOT_REACHED,
+    EXIT_OK,
+    EXIT_PROCESS,
+)
 
 
 def ephemeral_ports() -> tuple[int, int]:
@@ -226,33 +234,58 @@ SEPARATION_MARGIN_M = 0.05  # how far below min_separation two vehicles may come
 
 
 def run_problems(cfg: SwarmConfig, world: dict[str, Any]) -> list[str]:
-    """What went wrong in a swarm run, one line each, from the world's summary (empty: nothing did).
+    """What went wrong in a swarm run, one line each, from the world's summary (empty: nothing did)."""
+    return [line for _, line in run_outcome(cfg, world)]
 
-    A vehicle that flipped, crashed or left the flight area, a vehicle landed by the world's failsafe, two vehicles closer than ``min_separation`` − 5 cm, a world
-    that wrote no summary, and — unless the run was stopped before its end (``swarm down``, Ctrl-C) — a
-    formation that was not reached."""
+
+def run_outcome(
+    cfg: SwarmConfig, world: dict[str, Any], codes: dict[str, int | None] | None = None
+) -> list[tuple[int, str]]:
+    """What went wrong in a swarm run, one ``(exit code, line)`` each (empty: nothing did), from the world's
+    summary and the processes' exit codes ``codes`` (name → code; None or a signal's negative code for a process
+    that ``swarm up`` stopped itself).
+
+    A process that exited non-zero by itself, a world that wrote no summary or an unfinished one
+    (:data:`EXIT_PROCESS`); a vehicle that flipped, crashed or left the flight area (:data:`EXIT_LOST`); a
+    vehicle landed by the world's failsafe or two vehicles closer than ``min_separation`` − 5 cm
+    (:data:`EXIT_LANDED`); agents missing at the start (:data:`EXIT_PROCESS`); and — unless the run was stopped
+    before its end — a formation that was not reached (:data:`EXIT_NOT_REACHED`). ``swarm up`` exits with the
+    smallest non-zero code of them (:func:`exit_code`)."""
     if not world:
-        return ["the world wrote no summary (it was killed, or failed to start: see logs/world.out)"]
-    out = []
+        return [(EXIT_PROCESS, "the world wrote no summary (it was killed, or failed to start: see logs/world.out)")]
+    out: list[tuple[int, str]] = []
+    for name, code in sorted((codes or {}).items()):
+        if code is not None and code > 0 and code != EXIT_INTERRUPTED:
+            out.append((EXIT_PROCESS, f"{name} exited with code {code} (see logs/{name}.out)"))
     if world.get("complete") is False:  # only the partial summary of a world that was killed
         out.append(
-            f"the world did not finish its record (killed after t = {world.get('logged_until_s', 0.0):.1f} s); "
-            "the log up to then is in world.parts/ (rotorswarm.sim.chunks.read_log)"
+            (
+                EXIT_PROCESS,
+                f"the world did not finish its record (killed after t = {world.get('logged_until_s', 0.0):.1f} s); "
+                "the log up to then is in world.parts/ (rotorswarm.sim.chunks.read_log)",
+            )
         )
     for e in world.get("events", []):
         if e.get("event") in ("flipped", "crashed", "left the flight area"):
             out.append(
-                f"vehicle {e.get('vehicle')} {e.get('event')} at t = {e.get('t', float('nan')):.2f} s: {e.get('reason')}"
+                (
+                    EXIT_LOST,
+                    f"vehicle {e.get('vehicle')} {e.get('event')} at t = {e.get('t', float('nan')):.2f} s: "
+                    f"{e.get('reason')}",
+                )
             )
         if e.get("event") == "landed":
             out.append(
-                f"vehicle {e.get('vehicle')} was landed at t = {e.get('t', float('nan')):.2f} s: {e.get('reason')}"
+                (
+                    EXIT_LANDED,
+                    f"vehicle {e.get('vehicle')} was landed at t = {e.get('t', float('nan')):.2f} s: {e.get('reason')}",
+                )
             )
     sep = world.get("min_separation_m")
     if isinstance(sep, (int, float)) and sep < cfg.min_separation - SEPARATION_MARGIN_M:
-        out.append(f"two vehicles came {sep:.3f} m apart (min_separation {cfg.min_separation:g} m)")
+        out.append((EXIT_LANDED, f"two vehicles came {sep:.3f} m apart (min_separation {cfg.min_separation:g} m)"))
     if world.get("missing_at_start"):
-        out.append(f"agents {world['missing_at_start']} were missing at the start")
+        out.append((EXIT_PROCESS, f"agents {world['missing_at_start']} were missing at the start"))
     if not world.get("interrupted") and world.get("converged_at_s") is None:
         err, bal = world.get("shape_error_m"), world.get("balance_error")
         detail = (
@@ -260,5 +293,14 @@ def run_problems(cfg: SwarmConfig, world: dict[str, Any]) -> list[str]:
             if isinstance(err, float) and isinstance(bal, float)
             else ""
         )
-        out.append(f"the formation was not reached{detail}")
+        out.append((EXIT_NOT_REACHED, f"the formation was not reached{detail}"))
     return out
+
+
+def exit_code(outcome: list[tuple[int, str]], interrupted: bool = False) -> int:
+    """``swarm up``'s exit status: the most serious of ``outcome`` (the smallest non-zero code), else
+    :data:`EXIT_INTERRUPTED` for a run stopped before its end, else :data:`EXIT_OK`."""
+    codes = [c for c, _ in outcome if c]
+    if codes:
+        return min(codes)
+    return EXIT_INTERRUPTED if interrupted else EXIT_OK
