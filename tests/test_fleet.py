@@ -233,6 +233,31 @@ def test_the_pilot_lands_once_kills_at_once_and_sends_nothing_after():
     assert pilot.summary()["killed"] and pilot.summary()["landing_requested"]
 
 
+def test_in_lockstep_the_pilot_takes_off_at_the_fixed_instant_once_armed_and_idles_until_then():
+    """swarm/pilot.py LOCKSTEP_TAKEOFF_S: not before the instant, not before the flight controller reports armed
+    (a bench link: from the instant on), then for good; idle is throttle low, level, and nothing it sends counts
+    as a command flown (the observer learns nothing from the ground)."""
+    import logging
+
+    from rotorswarm.swarm.pilot import LOCKSTEP_TAKEOFF_S
+
+    link = RecordingLink(VehicleAddress("mavlink", "x"))
+    pilot = Pilot(link, _cfg(), 0, logging.getLogger("t"))
+    link.tm = Telemetry(received=1.0, armed=True, mode="OFFBOARD")
+    assert not pilot.may_take_off(LOCKSTEP_TAKEOFF_S - 0.01)
+    link.tm = Telemetry(received=1.0, armed=False, mode="OFFBOARD")
+    assert not pilot.may_take_off(LOCKSTEP_TAKEOFF_S)  # the instant, but not armed yet
+    pilot.idle(LOCKSTEP_TAKEOFF_S, rot_x(0.05))
+    assert link.sent[-1][1] == 0.0 and np.allclose(link.sent[-1][2], rot_x(0.05)) and not link.sent[-1][3].any()
+    link.tm = Telemetry(received=1.0, armed=True, mode="OFFBOARD")
+    assert pilot.fuse(_sample(), now=1.0)[21] == -1.0  # armed, idling: no command of the node's flown
+    assert pilot.may_take_off(LOCKSTEP_TAKEOFF_S + 0.01)
+    link.tm = Telemetry(received=1.0, armed=False, mode="OFFBOARD")
+    assert pilot.may_take_off(LOCKSTEP_TAKEOFF_S + 0.02)  # once taken off, always
+    bench = RecordingLink(VehicleAddress("betaflight", "tcp:127.0.0.1:1"), bench=True)
+    assert Pilot(bench, _cfg(), 0, logging.getLogger("t")).may_take_off(LOCKSTEP_TAKEOFF_S)
+
+
 # -- the operator's kill and the mission's landing ----------------------------------------------------------------
 def test_the_operators_kill_is_parsed_and_makes_the_node_stop_commanding():
     import time as _time

@@ -487,10 +487,6 @@ class Agent:
                     self.status.event("refused", self.reason)
                     self.stop.set()
                 return
-            if self.cfg.lockstep and not self.pilot.may_take_off(t):  # armed, on the ground until the gate
-                self.pilot.idle(t, body[6:15].reshape(3, 3))
-                self._send_motor(t, setpoint_body(0.0, np.eye(3), np.zeros(3)))
-                return
             if why := self.pilot.lost(now):  # its vehicle no longer hears it: out of the formation, landing
                 self.status.event("vehicle link lost", why)
                 self.failsafe.land(now, f"vehicle link lost: {why}")
@@ -508,8 +504,14 @@ class Agent:
         if self.failsafe.follow(now, mode, node.reason) and mode != Mode.LANDING:
             self.log.info("mode %s %s", mode.name, node.reason)
         if speeds is not None:
-            self._send_motor(t, speeds)  # with a real vehicle: the setpoint flown, for the record (and lock-step)
-            if self.pilot is not None:
+            # In lock-step an armed vehicle stays on the ground at idle until the take-off instant (the node runs
+            # meanwhile, so that an operator's land or kill is taken at once: swarm/pilot.py LOCKSTEP_TAKEOFF_S).
+            grounded = self.pilot is not None and self.cfg.lockstep and not self.pilot.may_take_off(t)
+            # With a real vehicle: the setpoint flown, for the record (and lock-step).
+            self._send_motor(t, setpoint_body(0.0, np.eye(3), np.zeros(3)) if grounded else speeds)
+            if grounded:
+                self.pilot.idle(t, body[6:15].reshape(3, 3))
+            elif self.pilot is not None:
                 self.pilot.fly(t, speeds, body[6:15].reshape(3, 3))
         elif self.pilot is not None:
             if node.killed:
