@@ -69,6 +69,33 @@ def no_flip_no_crash(world: dict) -> None:
     assert max(world["impact_speed_m_s"]) < CRASH_SPEED_M_S, world["impact_speed_m_s"]
 
 
+def fly_killing(cfg, run: Path, name: str):
+    """Fly the rig and SIGKILL process ``name`` once the world has logged ``FAULT_AT`` − 0.3 s (the parts trail the
+    flight by ~0.3 s): (results, log, wall seconds, the time logged at the kill)."""
+    killed_at: list[float] = []
+
+    def kill(procs: RigProcesses) -> None:
+        killed_at.append(wait_rig_time(run, FAULT_AT - 0.3))
+        procs.kill(name)
+
+    res, log, wall = fly_rig(cfg, run, during=kill)
+    return res, log, wall, killed_at[0]
+
+
+def one_landed_the_others_re_formed(world: dict, log: dict[str, np.ndarray], since: float) -> tuple[float, float]:
+    """Vehicle 1 landed softly by its flight controller within 5 s of ``since``, the others never came down and
+    re-formed the circle (5 cm, 6 % with 4–5 s left) within 6 s: (its touchdown time, the re-formed time)."""
+    down = landed_at(log, 1, since)
+    impact = world["impact_speed_m_s"]
+    assert 0.0 < impact[1] < CRASH_SPEED_M_S and down < since + 5.0, (impact, down)
+    assert [impact[i] for i in (0, 2, 3)] == [0.0] * 3
+    assert (log["position"][-1, [0, 2, 3], 2] > 0.9).all()
+    assert world["flying"] == [0, 2, 3] and world["shape_error_m"] < 0.05 and world["balance_error"] < 0.06, world
+    again = re_formed_at(log, [0, 2, 3], since)
+    assert again < since + 6.0, again
+    return down, again
+
+
 def landed_at(log: dict[str, np.ndarray], i: int, after: float) -> float:
     """When vehicle ``i`` came down below ON_GROUND_M after ``after`` (s); it must stay down to the end."""
     z, t = log["position"][:, i, 2], log["t"]
@@ -158,28 +185,21 @@ def test_an_msp_link_cut_mid_flight_betaflight_lands_that_vehicle_and_the_others
     world, agent = res["world"], res["agent-1"]
     assert [(e["event"], e["vehicle"]) for e in world["events"]] == [("MSP link cut", 1)], world["events"]
     no_flip_no_crash(world)
-    # Betaflight's own failsafe (RXLOSS → AUTO-LAND) brought vehicle 1 down, softly; the others never came down.
-    down = landed_at(log, 1, FAULT_AT)
-    impact = world["impact_speed_m_s"]
-    assert 0.0 < impact[1] < CRASH_SPEED_M_S and down < FAULT_AT + 5.0, (impact, down)
-    assert [impact[i] for i in (0, 2, 3)] == [0.0] * 3
+    # Betaflight's own failsafe (RXLOSS → AUTO-LAND) brought vehicle 1 down, softly; the other three flew on and
+    # re-formed on the circle.
+    down, again = one_landed_the_others_re_formed(world, log, FAULT_AT)
     # Its agent knew: its link lost (the connection closed), it left the formation and ended.
     v = agent["vehicle"]
     assert "connection lost" in v["link_lost"], v
     assert any("connection lost" in line for line in v["check"]), v["check"]
     assert agent["reason"].startswith("vehicle link lost"), agent["reason"]
     lost_wall = first(tmp_path, "agent-1", "vehicle link lost") - first(tmp_path, "world", "MSP link cut")
-    # The other three flew on and re-formed on the circle.
-    assert (log["position"][-1, [0, 2, 3], 2] > 0.9).all()
-    assert world["flying"] == [0, 2, 3] and world["shape_error_m"] < 0.05 and world["balance_error"] < 0.06, world
-    again = re_formed_at(log, [0, 2, 3], FAULT_AT)
-    assert again < FAULT_AT + 6.0, again
     _report(
         "MSP cut",
         gaps_even_within_10pct_from_s=again,
         wall_s=wall,
         landed_at_s=down,
-        touchdown_m_s=impact[1],
+        touchdown_m_s=world["impact_speed_m_s"][1],
         link_lost_after_wall_s=lost_wall,
         shape_error_m=world["shape_error_m"],
         balance_error=world["balance_error"],
@@ -191,13 +211,7 @@ def test_an_msp_link_cut_mid_flight_betaflight_lands_that_vehicle_and_the_others
 @needs_rig
 def test_a_killed_agent_s_vehicle_is_landed_by_its_flight_controller_and_the_others_re_form(tmp_path):
     cfg = rig_config(n=4, duration=12.0, seed=3)
-    killed_at: list[float] = []
-
-    def kill(procs: RigProcesses) -> None:
-        killed_at.append(wait_rig_time(tmp_path, FAULT_AT - 0.3))  # the parts trail the flight by ~0.3 s
-        procs.kill("agent-1")
-
-    res, log, wall = fly_rig(cfg, tmp_path, during=kill)
+    res, log, wall, killed_at = fly_killing(cfg, tmp_path, "agent-1")
     world = res["world"]
     assert "agent-1" not in res  # killed: no summary
     no_flip_no_crash(world)
@@ -205,22 +219,15 @@ def test_a_killed_agent_s_vehicle_is_landed_by_its_flight_controller_and_the_oth
     assert heard, res["agent-0"]["ring_changes"]
     silent_t = heard[0]["last_heard"]
     assert FAULT_AT - 1.0 < silent_t < FAULT_AT + 1.5, silent_t
-    down = landed_at(log, 1, silent_t)
-    impact = world["impact_speed_m_s"]
-    assert 0.0 < impact[1] < CRASH_SPEED_M_S and down < silent_t + 5.0, (impact, down)
-    assert [impact[i] for i in (0, 2, 3)] == [0.0] * 3
-    assert (log["position"][-1, [0, 2, 3], 2] > 0.9).all()
-    assert world["flying"] == [0, 2, 3] and world["shape_error_m"] < 0.05 and world["balance_error"] < 0.06, world
-    again = re_formed_at(log, [0, 2, 3], silent_t)
-    assert again < silent_t + 6.0, again
+    down, again = one_landed_the_others_re_formed(world, log, silent_t)
     _report(
         "agent killed",
         gaps_even_within_10pct_from_s=again,
         wall_s=wall,
-        killed_at_logged_s=killed_at[0],
+        killed_at_logged_s=killed_at,
         last_heard_s=silent_t,
         landed_at_s=down,
-        touchdown_m_s=impact[1],
+        touchdown_m_s=world["impact_speed_m_s"][1],
         shape_error_m=world["shape_error_m"],
         balance_error=world["balance_error"],
     )
@@ -230,13 +237,7 @@ def test_a_killed_agent_s_vehicle_is_landed_by_its_flight_controller_and_the_oth
 @needs_rig
 def test_without_the_mocap_every_agent_holds_then_betaflight_lands_every_vehicle(tmp_path):
     cfg = rig_config(n=4, duration=12.0, seed=3)
-    killed_at: list[float] = []
-
-    def kill(procs: RigProcesses) -> None:
-        killed_at.append(wait_rig_time(tmp_path, FAULT_AT - 0.3))
-        procs.kill("mocap")
-
-    res, log, wall = fly_rig(cfg, tmp_path, during=kill)
+    res, log, wall, killed_at = fly_killing(cfg, tmp_path, "mocap")
     world = res["world"]
     assert "mocap" not in res
     silent = [e for e in world["events"] if e["event"] == "mocap silent"]
@@ -257,7 +258,7 @@ def test_without_the_mocap_every_agent_holds_then_betaflight_lands_every_vehicle
     _report(
         "mocap killed",
         wall_s=wall,
-        killed_at_logged_s=killed_at[0],
+        killed_at_logged_s=killed_at,
         world_paced_from_s=silent[0]["t"],
         landed_at_s=landed,
         touchdown_m_s=impact,
