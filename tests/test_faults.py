@@ -129,8 +129,12 @@ def _hog(seconds: float) -> None:  # a bounded busy loop: a CPU hog that cannot 
 @pytest.mark.hog
 def test_sixteen_agents_fly_a_minute_beside_a_cpu_hog(swarm_factory):  # noqa: F811
     """16 agent processes and a world at 50 Hz on this 2-core machine, with a busy-loop process beside them for
-    the whole flight (issue #20): no vehicle is lost (flipped, crashed, landed or left the fence), and the
-    deadlines missed are reported (printed: the worst agent's fraction, late commands per agent)."""
+    the whole flight (issue #20): no vehicle is lost (flipped, crashed, landed or left the fence), the deadlines
+    missed are reported (printed: the worst agent's fraction, late commands per agent), and the vehicles hold
+    their altitude and the circle although most commands are flown one or two periods late (40–60 ms from sample
+    to command flown). Before the agents predicted through their commands in flight (control/prediction.py)
+    and knew their motors' lag, the altitude wandered by 0.4–1 m (shape error 1.15–1.17 m) and a vehicle climbed
+    out of the fence in about 2 of 3 runs; with them, measured 2026-12-25: within 8 cm, shape error 5.7 cm."""
     import multiprocessing as mp
 
     n, flight_s = 16, 60.0
@@ -160,3 +164,6 @@ def test_sixteen_agents_fly_a_minute_beside_a_cpu_hog(swarm_factory):  # noqa: F
     assert not [e for e in world["events"] if e["event"] in ("flipped", "crashed", "landed")], world["events"]
     log = _record(sw)
     assert log["tilt"].max() < 90.0 and log["position"][:, :, 2].min() > 0.2
+    flying = log["t"] > 5.0
+    assert np.abs(log["position"][flying, :, 2] - cfg.altitude).max() < 0.3, "a vehicle lost its altitude"
+    assert world["shape_error_m"] < 0.2, world["shape_error_m"]

@@ -264,29 +264,38 @@ def test_the_node_measures_its_loop_delay_on_the_world_s_clock(cfg):
     assert node.loop_delays == pytest.approx([0.04, 0.06, 0.04, 0.04])
 
 
-@pytest.mark.parametrize(("lag", "slowed"), [(0.02, False), (0.1, True)])
-def test_the_node_slows_its_observer_for_the_loop_delay_it_measures(cfg, lag, slowed):
+@pytest.mark.parametrize(
+    ("mode", "lag", "schedules_for"),
+    [("attitude", 0.02, None), ("attitude", 0.1, 0.1), ("rotor_speeds", 0.1, None), ("rotor_speeds", 0.2, 0.1)],
+)
+def test_the_node_slows_its_observer_for_the_loop_delay_it_measures(cfg, mode, lag, schedules_for):
     """A long loop delay (sample → command flown, on the world's clock) would take the position loop's phase
     margin below 60° with the nominal observer gain (control/delay_margin.py): the node schedules the gain
-    down to the one that keeps it, bumplessly; a short one leaves it nominal."""
+    down to the one that keeps it, bumplessly; a short one leaves it nominal. In rotor-speed mode the part of
+    the delay the prediction flies through (up to MAX_PREDICTION_S = 0.1 s) is not counted: 0.1 s leaves the
+    gain nominal, 0.2 s schedules it for the 0.1 s left."""
     from rotorswarm.control.delay_margin import observer_gain_for_delay, phase_margin
     from rotorswarm.swarm.node import DELAY_MARGIN_DEG, GAIN_EVERY
 
+    cfg = SwarmConfig(**{**{k: getattr(cfg, k) for k in ("n", "shape", "altitude", "start")}, "command_mode": mode})
     node = OnboardNode(cfg, 0)
-    period = 0.02
+    period = 1.0 / cfg.control_hz
     nominal = node.observer_gain
-    for k in range(GAIN_EVERY + 10):
+    for k in range(GAIN_EVERY + 25):
         t = k * period
         body = sensor_body(cfg.start[0], np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), t - lag)
         node.step(t, body, {})
+    assert node.loop_delays[-1] == pytest.approx(lag)
     k_v = node.stack.velocity_gain
-    if slowed:
+    if schedules_for is not None:
         assert node.observer_gain < nominal
-        assert node.observer_gain == pytest.approx(observer_gain_for_delay(nominal, k_v, lag))
-        assert phase_margin(node.observer_gain, k_v, lag) == pytest.approx(DELAY_MARGIN_DEG, abs=1e-6)
+        assert node.observer_gain == pytest.approx(observer_gain_for_delay(nominal, k_v, schedules_for))
+        assert phase_margin(node.observer_gain, k_v, schedules_for) == pytest.approx(DELAY_MARGIN_DEG, abs=1e-6)
         assert node.stack.obs._kf == pytest.approx(node.observer_gain)
     else:
-        assert node.observer_gain == nominal and phase_margin(nominal, k_v, lag) > DELAY_MARGIN_DEG
+        left = lag if mode == "attitude" else period  # the prediction flies through all but one period
+        assert node.uncompensated[-1] == pytest.approx(left)
+        assert node.observer_gain == nominal and phase_margin(nominal, k_v, left) > DELAY_MARGIN_DEG
 
 
 def test_after_its_autopilot_flew_the_vehicle_the_node_s_observer_reports_no_disturbance(cfg):

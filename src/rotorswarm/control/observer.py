@@ -92,6 +92,16 @@ class WrenchObserver:
         self._last = None
         self.produced = None
 
+    def flown(self, wrench: np.ndarray) -> None:
+        """The ``(N, 4)`` wrench that acted since the last :meth:`applied` was ``wrench``, not the one recorded
+        there: a command that reaches its vehicle late (a swarm agent learns from each sample which of its
+        commands the vehicle flew, :class:`~rotorswarm.swarm.node.OnboardNode`) has the vehicle fly an older
+        one meanwhile, and the momentum balance (3.37) must integrate the wrench that acted. No-op before the
+        first :meth:`applied`."""
+        if self._last is not None:
+            t0, R0, _, w0 = self._last
+            self._last = (t0, R0, np.asarray(wrench, float).copy(), w0)
+
     def set_force_gain(self, k: np.ndarray | float) -> None:
         """Change the force gain K_I in flight, bumplessly: the residual's integral is shifted so that the
         estimate b̂_F is the same just after as just before (r = K_I (p − p0 − ∫…) with the new K_I).

@@ -80,10 +80,11 @@ NOMINAL_INERTIA_SCALE = 0.9  # the formation vehicles' software believes an iner
 
 
 def onboard_model(case: FormationCase, af: Airframe | None = None) -> tuple[VehicleModel, Allocator]:
-    """What each UAV's software believes about its vehicle: the nominal (wrong) mass and inertia, and the
-    allocator built on them."""
+    """What each UAV's software believes about its vehicle: the nominal (wrong) mass and inertia, its motors'
+    time constant (their data sheet's, as the single-process simulation's controllers have it through
+    :func:`~rotorswarm.sim.assembly.nominal_model`), and the allocator built on them."""
     af = case_airframe(case.airframe) if af is None else af
-    model = VehicleModel(af.mass * case.nominal_mass_scale, af.inertia * NOMINAL_INERTIA_SCALE)
+    model = VehicleModel.of(af, af.mass * case.nominal_mass_scale, af.inertia * NOMINAL_INERTIA_SCALE)
     return model, Allocator(af.with_mass(model.mass).with_inertia(model.inertia))
 
 

@@ -24,6 +24,7 @@ from rotorswarm.control.base import Command, Controller, Reference, StateEstimat
 from rotorswarm.control.laws import AttitudeSetpoint
 from rotorswarm.control.mpc import acceleration_to_command
 from rotorswarm.control.observer import WrenchObserver
+from rotorswarm.control.prediction import predict
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.avoidance import Separation, safe_velocity
 from rotorswarm.formation.balancing import (
@@ -142,6 +143,8 @@ class FormationController(Controller):
         self.v_des = np.zeros((self.n, 3))
         self.setpoint: AttitudeSetpoint | None = None  # the last step's thrust, R_ref and ω_ref
         self._est: StateEstimate | None = None
+        self.in_flight: list[np.ndarray] = []  # the commands sent and not yet flown (see :meth:`update`)
+        self.predicted: StateEstimate | None = None  # the state the last command was computed for
         if self.obs is not None:
             self.obs.reset()
 
@@ -192,6 +195,11 @@ class FormationController(Controller):
         return v
 
     def update(self, t: float, est: StateEstimate, ref: Reference) -> Command:
+        """The command at ``t``. With :attr:`in_flight` set (the ``(N, 4)`` wrenches already sent that the
+        vehicles will fly before this command, oldest first; a swarm agent whose commands arrive late sets it,
+        :class:`~rotorswarm.swarm.node.OnboardNode`), the MPC and the attitude law work on the state those
+        commands will have brought (:func:`~rotorswarm.control.prediction.predict`); the observer and the
+        formation law on the state measured. :attr:`in_flight` is consumed."""
         self._est = est
         while self._next_switch < len(self.schedule) and t >= self.schedule[self._next_switch][0]:
             _, shape, alt = self.schedule[self._next_switch]
@@ -201,6 +209,12 @@ class FormationController(Controller):
         bT = np.zeros((self.n, 3))
         if self.obs is not None:
             bF, bT = self.obs.update(t, est)
+        ctl = est
+        if self.in_flight:
+            produced = self.obs.produced if self.obs is not None else None
+            ctl = predict(self.model, est, self.in_flight, 1.0 / self.rate_hz, bF, bT, produced)
+            self.in_flight = []
+        self.predicted = ctl
         if self._tick % self._every == 0:
             x = est.position
             self.v_des = self._safe(x, self._law(t, x))
@@ -209,14 +223,14 @@ class FormationController(Controller):
                 target[:, 2, 0] = self.altitude
             # A vehicle outside the position box (e.g. still on the ground, z = 0 < z_min) is planned for
             # from the box's edge: the QP stays feasible and the plan leads it back inside.
-            xi0 = np.stack([np.clip(x, self._box[0], self._box[1]), est.velocity], axis=2)
+            xi0 = np.stack([np.clip(ctl.position, self._box[0], self._box[1]), ctl.velocity], axis=2)
             self._acc, ok = self._blocks[self.planar].first_inputs(xi0, target)  # solve_batch's plan[0], ok
             if not ok.all():
                 self.failures += int((~ok).sum())
-                self._acc[~ok] = np.clip(-2.0 * est.velocity[~ok], -3.0, 3.0)  # hold: brake to a stop
+                self._acc[~ok] = np.clip(-2.0 * ctl.velocity[~ok], -3.0, 3.0)  # hold: brake to a stop
         self._tick += 1
         cmd, self.setpoint = acceleration_to_command(
-            self.model, self._acc, est, ref.yaw, self.k_rot, self._kw, bF, bT
+            self.model, self._acc, ctl, ref.yaw, self.k_rot, self._kw, bF, bT
         )  # (5.19)–(5.24); the setpoint is what an agent in attitude mode sends its vehicle's autopilot
         self.telemetry = {"v_des": self.v_des.copy()}
         return cmd

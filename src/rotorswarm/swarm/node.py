@@ -48,6 +48,9 @@ COMMAND_MAX_AGE_S = 10.0  # s: a command older than this (or stamped this far ah
 LISTEN_WIDE_S = 2.0  # s: the order repair listens to every agent this long after anything changes
 GAIN_EVERY = 50  # loop delays measured between two schedulings of the observer's gain
 GAIN_WINDOW = 250  # the loop delays (5 s at 50 Hz) whose median schedules it
+# The commands in flight the node predicts through (rotor-speed mode, control/prediction.py): at most this much
+# of the loop's delay is compensated; a longer one is the late-command failsafe's (the vehicle's autopilot holds).
+MAX_PREDICTION_S = 0.1
 DELAY_MARGIN_DEG = 60.0  # the position loop's phase margin kept under the loop delay (control/delay_margin.py)
 
 
@@ -233,7 +236,17 @@ class OnboardNode:
         self._pending: deque[OperatorCommand] = deque(maxlen=1)  # written by the agent's network thread
         self._schedule = deque(cfg.scheduled_shapes())  # the mission's shape changes, by world time
         self.loop_delays: list[float] = []  # s, world time: a sample's stamp minus that of the command flown
+        self.uncompensated: list[float] = []  # s: the same, less the part the prediction flies through
         self.k_force = float(np.max(self.stack.k_force))  # the observer's nominal force gain (1/s)
+        # The wrench of each command sent, by the stamp of the sample it answered: the samples say which one
+        # the vehicle flew, for the observer, and which are still in flight, for the prediction. Rotor-speed
+        # mode only: the vehicle flies the node's rotor speeds as sent. In attitude mode its own loop makes the
+        # torque and the thrust lags R_ref; there the observer told the thrust flown doubled the altitude
+        # jitter, and a predictor through the setpoints made the hover worse (docs/swarm.md, "Command modes").
+        self.sent: dict[float, np.ndarray] = {}
+        self.exact_wrench = cfg.command_mode == "rotor_speeds"
+        self.predicts = self.exact_wrench
+        self.max_in_flight = max(1, round(MAX_PREDICTION_S * cfg.control_hz))
         self.observer_gain = self.k_force  # ... and the one it runs with (scheduled on the loop delay)
 
     # -- operator commands ------------------------------------------------------------------------------
@@ -299,27 +312,53 @@ class OnboardNode:
             # observer learns nothing from the interval and keeps its estimate for when they are flown again.
             self.stack.obs.rebase()
         if flown is not None and t >= flown:  # the loop's delay on the world's clock: sample out → its command flown
+            compensated = self._late_commands(t, flown)
             self.loop_delays.append(t - flown)
+            self.uncompensated.append(t - flown - compensated)
             if len(self.loop_delays) > 100_000:
-                del self.loop_delays[:50_000]
+                del self.loop_delays[:50_000], self.uncompensated[:50_000]
             if len(self.loop_delays) % GAIN_EVERY == 0:
                 self._schedule_observer()
         out = self.stack.safe_update(t, est, Reference.hold(p[None], 0.0))
+        self.stack.in_flight = []
         speeds = self.allocator(out.thrust, out.torque)
-        self.stack.applied(t, self.allocator.speeds_to_wrench(speeds))
+        wrench = self.allocator.speeds_to_wrench(speeds)
+        self.stack.applied(t, wrench)
+        self.sent[t] = wrench
+        while len(self.sent) > 2 * self.max_in_flight + 2:
+            del self.sent[next(iter(self.sent))]
         if self.cfg.command_mode == "attitude":
             sp = self.stack.setpoint
             return setpoint_body(sp.thrust[0], sp.attitude[0], sp.rate[0]), self.mode
         return speeds[0], self.mode
 
+    def _late_commands(self, t: float, flown: float) -> float:
+        """What a late command means for this step, in rotor-speed mode: the observer integrates the wrench the vehicle flew over
+        the interval that just ended (the command answering ``flown``, not necessarily the last one sent:
+        :meth:`WrenchObserver.flown <rotorswarm.control.observer.WrenchObserver.flown>`), and the stack
+        computes this command for the state the commands sent since will have brought
+        (:func:`~rotorswarm.control.prediction.predict`; at most ``MAX_PREDICTION_S`` of them, the newest).
+        Returns the time predicted through (s)."""
+        if not self.exact_wrench:
+            return 0.0
+        stamps = [s for s in self.sent if abs(s - flown) <= 1e-9]
+        if stamps and self.stack.obs is not None:
+            self.stack.obs.flown(self.sent[stamps[0]])
+        if not self.predicts:
+            return 0.0
+        pending = [w for s, w in self.sent.items() if flown + 1e-9 < s < t - 1e-9]
+        self.stack.in_flight = pending[-self.max_in_flight :]
+        return len(self.stack.in_flight) / self.cfg.control_hz
+
     def _schedule_observer(self) -> None:
         """The observer's force gain for the loop delay measured (:mod:`rotorswarm.control.delay_margin`): the
         nominal gain while the position loop keeps ``DELAY_MARGIN_DEG`` of phase margin, less when the delay
-        (the median of the last ``GAIN_WINDOW`` samples, sample to command flown) would take it below."""
+        (the median of the last ``GAIN_WINDOW`` samples, sample to command flown, less the part the prediction
+        flies through) would take it below."""
         obs = self.stack.obs
-        if obs is None or len(self.loop_delays) < GAIN_EVERY:
+        if obs is None or len(self.uncompensated) < GAIN_EVERY:
             return
-        delay = float(np.median(self.loop_delays[-GAIN_WINDOW:]))
+        delay = float(np.median(self.uncompensated[-GAIN_WINDOW:]))
         k = observer_gain_for_delay(self.k_force, self.stack.velocity_gain, delay, DELAY_MARGIN_DEG)
         if abs(k - self.observer_gain) > 0.01 * self.k_force:
             obs.set_force_gain(k)
@@ -392,4 +431,5 @@ class OnboardNode:
             self.stack.applied(0.01 * k, self.allocator.speeds_to_wrench(speeds))
         self.stack.reset()
         self.steps = 0
+        self.sent.clear()
         self.allocator.command_count = self.allocator.saturated_count = self.allocator.yaw_limited_count = 0
