@@ -27,6 +27,7 @@ from rotorswarm.errors import ConfigError
 _LAZY: dict[str, str] = {
     # vehicles
     "Airframe": "rotorswarm.vehicle.airframe",
+    "Motor": "rotorswarm.vehicle.airframe",
     "load_airframe": "rotorswarm.vehicle.airframe",
     "list_airframes": "rotorswarm.vehicle.airframe",
     "Allocator": "rotorswarm.vehicle.allocation",
@@ -100,6 +101,7 @@ __all__ = [  # the lazy names are those of _LAZY (tests/test_api.py checks that 
     "FormationCase",
     "Hover",
     "Lemniscate",
+    "Motor",
     "MovingShape",
     "Multirotors",
     "Planner",

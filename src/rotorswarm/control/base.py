@@ -459,13 +459,22 @@ class Controller(ABC):
         ``measured``, if the vehicles report their rotor speeds (ESC telemetry), is the ``(N, 4)`` wrench
         of the speeds measured at ``t``: an observer with a motor model then starts the interval's motor
         response from it instead of from its own prediction (``control/observer.py``). A subclass records
-        the wrenches in :meth:`_record_applied`.
+        the wrenches in :meth:`_record_applied`. With ``measured`` and a model without a motor time constant,
+        the speeds' lag behind the commands is estimated, and a lag past 15 ms is warned of once
+        (:class:`~rotorswarm.control.motor_lag.SlowMotorsWarning`): the default gains and the observer's
+        motor model need it.
         """
         self._pending_step = None
+        m = None if measured is None else _wrench("applied.measured", measured, self.n)
+        if m is not None and not float(self.model.motor_time_constant) > 0.0:
+            check = getattr(self, "_lag_check", None)
+            if check is None:
+                from rotorswarm.control.motor_lag import MotorLagCheck
+
+                check = self._lag_check = MotorLagCheck(type(self).__name__)
+            check.add(t, _wrench("applied.wrench", wrench, self.n), m)
         if self.observes_wrench:
-            w = _wrench("applied.wrench", wrench, self.n)
-            m = None if measured is None else _wrench("applied.measured", measured, self.n)
-            self._record_applied(t, w, m)
+            self._record_applied(t, _wrench("applied.wrench", wrench, self.n), m)
 
     def _record_applied(self, t: float, wrench: np.ndarray, measured: np.ndarray | None) -> None:  # noqa: B027
         """Hook (optional): keep the applied ``(N, 4)`` wrench of the step at ``t``, and the measured one if

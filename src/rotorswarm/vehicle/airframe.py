@@ -47,9 +47,21 @@ class Rotor:
 
 @dataclass(frozen=True)
 class Motor:
-    """Motor speed limits (rad/s) and first-order lag time constant (s).
+    """A rotor's motor: its speed limits and its first-order lag.
 
-    :data:`UNLIMITED_MOTOR` (no limits, no lag) is the default of an airframe built for allocation only.
+    :data:`UNLIMITED_MOTOR` (no limits, no lag) is the default of an airframe built for allocation only. The
+    time constant matters to a controller: it sets the default gains and the wrench observer's motor model
+    (``VehicleModel.of(airframe)`` takes it), and a vehicle with slow motors flown with none diverges
+    (docs/api.md, "Bringing your own plant").
+
+    Parameters
+    ----------
+    omega_min : float
+        The lowest rotor speed commanded (rad/s).
+    omega_max : float
+        The highest rotor speed commanded (rad/s).
+    time_constant : float
+        The first-order lag between a speed command and the speed (s): ω̇ = (ω_cmd − ω)/τ.
     """
 
     omega_min: float
