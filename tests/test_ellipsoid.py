@@ -80,7 +80,7 @@ def _flow(shape, n: int, seed: int, spacing: str, steps: int = 3000) -> np.ndarr
     rng = np.random.default_rng(seed)
     x = shape.retract(shape.center + rng.normal(size=(n, 3))) * rng.uniform(0.9, 1.1, (n, 1))
     for _ in range(steps):
-        x = x + 0.02 * swarm_velocity(shape, x, None, spacing=spacing, spacing_s=TAMMES_SPACING_S)
+        x = x + 0.02 * swarm_velocity(shape, x, None, spacing=spacing, spacing_s=TAMMES_SPACING_S, spread_rate=None)
     return x
 
 
@@ -146,10 +146,9 @@ def test_vehicles_spread_over_an_ellipsoid():
         "ellipsoid-6",
         shape,
         grid_start(6, 1.0, seed=2),
-        duration=40.0,
+        duration=60.0,  # converged at 53 s (at 36 s before the Riesz term's rate bound, SPREAD_MAX_RATE)
         altitude=None,
-        realistic=False,
-        extra={"spacing": "riesz"},  # the default s = 10 (s = 80 is too stiff for the vehicles: spread.py)
+        realistic=False,  # every spacing setting at its default: "best", s = 10 (s = 80 is too stiff, spread.py)
     )
     res = build_formation(case).run(case.duration)
     m = formation_metrics(case, res)

@@ -27,7 +27,7 @@ def _flow(n: int, seed: int, spacing: str, steps: int = STEPS) -> np.ndarray:
     x = rng.normal(size=(n, 3))
     x *= rng.uniform(0.7, 1.3, (n, 1)) / np.linalg.norm(x, axis=1, keepdims=True)
     for _ in range(steps):
-        x = x + DT * swarm_velocity(SPHERE, x, None, spacing=spacing, spacing_s=TAMMES_SPACING_S)
+        x = x + DT * swarm_velocity(SPHERE, x, None, spacing=spacing, spacing_s=TAMMES_SPACING_S, spread_rate=None)
     return x
 
 
@@ -84,9 +84,38 @@ def test_agent_velocity_is_its_row_of_the_swarm_law():
             np.testing.assert_allclose(vi, v[i], atol=1e-12)
 
 
-def test_thesis_spacing_is_unchanged():
+def test_the_default_is_the_best_known_spread_on_a_sphere_and_the_cycle_law_on_a_curve():
+    """Issue #33: ``spacing="best"`` (the default) is the Riesz term on a sphere (the law, the stack and the swarm
+    configuration all default to it); on a closed curve the law is the thesis's cycle law, unchanged."""
+    from rotorswarm.formation.shapes import Circle
+    from rotorswarm.formation.stack import FormationController
+    from rotorswarm.swarm.config import SwarmConfig
+
     x = np.random.default_rng(1).normal(size=(5, 3))
-    np.testing.assert_array_equal(swarm_velocity(SPHERE, x, None), swarm_velocity(SPHERE, x, None, spacing="thesis"))
+    np.testing.assert_array_equal(swarm_velocity(SPHERE, x, None), swarm_velocity(SPHERE, x, None, spacing="riesz"))
+    assert not np.allclose(swarm_velocity(SPHERE, x, None), swarm_velocity(SPHERE, x, None, spacing="thesis"))
+    ring = Circle((0.0, 0.0, 1.0), 1.0)
+    nb = np.array([[(i - 1) % 5, (i + 1) % 5] for i in range(5)])
+    np.testing.assert_array_equal(swarm_velocity(ring, x, nb), swarm_velocity(ring, x, nb, spacing="thesis"))
+    assert FormationController.spacing == "best"
+    assert SwarmConfig.__dataclass_fields__["spacing"].default == "best"
+
+
+@pytest.mark.parametrize("n", range(4, 13))
+def test_default_settings_reach_the_best_known_spread(n):
+    """The law with every setting at its default (no spacing, no exponent, no rate named): within 5 % of the
+    best-known smallest angle for N = 4 … 12 from random starts (s = 10, spread.py: the vehicles' exponent), after
+    120 s of the law (its rate bound, SPREAD_MAX_RATE, makes it slower than the unbounded flow: N = 11 at
+    0.947–0.952 after 60 s, 0.951–0.952 after 120 s)."""
+    ratios = []
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        x = rng.normal(size=(n, 3))
+        x *= rng.uniform(0.7, 1.3, (n, 1)) / np.linalg.norm(x, axis=1, keepdims=True)
+        for _ in range(2 * STEPS):
+            x = x + DT * swarm_velocity(SPHERE, x)
+        ratios.append(spread_ratio(SPHERE, x))
+    assert min(ratios) > 0.95, (n, np.round(ratios, 4).tolist())
 
 
 @pytest.mark.parametrize(
@@ -133,8 +162,7 @@ def test_vehicles_on_a_sphere_of_four_form_a_tetrahedron():
         grid_start(4, 1.0, seed=1),
         duration=20.0,
         altitude=None,
-        realistic=False,
-        extra={"spacing": "riesz"},
+        realistic=False,  # spacing at its default ("best": the Riesz term on a sphere)
     )
     res = build_formation(case).run(case.duration)
     P = res.log["position"][-1]
@@ -145,3 +173,23 @@ def test_vehicles_on_a_sphere_of_four_form_a_tetrahedron():
     assert np.abs(rel).max() < 0.05, f"edges {np.round(edges, 3).tolist()} m vs {ideal:.3f} m"
     m = formation_metrics(case, res)
     assert m["spread_ratio"] > 0.95 and m["shape_error_m"] < 0.05, m
+
+
+@pytest.mark.parametrize("n", range(5, 13))
+def test_vehicles_reach_the_best_known_spread_with_default_settings(n):
+    """The full vehicle simulation (ideal sensing), every formation setting at its default: N hexarotors from a
+    ground grid onto a sphere settle within 6 % of the best-known smallest angle (the default s = 10's own
+    minimisers are within 5 %, N = 11 the worst at 0.952: spread.py). Measured 2026-12-25: 4, 5, 6 and 12 at
+    1.000, 7 to 10 at 0.963–0.984, 11 at 0.950. Before the Riesz term's rate bound (SPREAD_MAX_RATE), N ≥ 7
+    never settled: the term restored at up to 9.9 1/s, faster than the vehicles' 2.35 1/s velocity loop
+    follows, and they circled at 0.2–0.9 m/s (spread 0.83–0.94 after 120 s)."""
+    from rotorswarm.sim.formation import build_formation, formation_metrics
+
+    radius = 1.0 if n <= 6 else 1.2
+    case = FormationCase(
+        f"sphere-{n}", Sphere(np.array([0.0, 0.0, 2.0]), radius), grid_start(n, 1.0, seed=1), duration=60.0,
+        altitude=None, realistic=False,
+    )  # fmt: skip
+    m = formation_metrics(case, build_formation(case).run(case.duration))
+    assert m["converged"] and m["shape_error_m"] < 0.01, m
+    assert m["spread_ratio"] > 0.94, m

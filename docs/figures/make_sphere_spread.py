@@ -19,7 +19,7 @@ from scipy.spatial import ConvexHull
 
 from rotorswarm.formation.balancing import swarm_velocity
 from rotorswarm.formation.shapes import Sphere
-from rotorswarm.formation.spread import TAMMES_DEG, spread_ratio
+from rotorswarm.formation.spread import TAMMES_DEG, TAMMES_SPACING_S, spread_ratio
 
 SPHERE = Sphere(np.zeros(3), 1.0)
 SHOWN = 3
@@ -30,7 +30,7 @@ def flow(n: int, seed: int, spacing: str, steps: int = 3000, dt: float = 0.02) -
     x = rng.normal(size=(n, 3))
     x *= rng.uniform(0.7, 1.3, (n, 1)) / np.linalg.norm(x, axis=1, keepdims=True)
     for _ in range(steps):
-        x = x + dt * swarm_velocity(SPHERE, x, None, spacing=spacing)
+        x = x + dt * swarm_velocity(SPHERE, x, None, spacing=spacing, spacing_s=TAMMES_SPACING_S, spread_rate=None)
     return x
 
 

@@ -65,7 +65,10 @@ def thesis_cases() -> dict[str, FormationCase]:
         "circle-3": FormationCase("circle-3", Circle((0.0, 0.0, 1.0), 1.0), circle3),
         "circle-5": FormationCase("circle-5", Circle((0.0, 0.0, 1.0), 1.2), circle5),
         "circle-6": FormationCase("circle-6", Circle((0.0, 0.0, 1.0), 1.2), circle6),
-        "sphere-5": FormationCase("sphere-5", sphere, sphere_start, duration=50.0, altitude=None),
+        # The thesis's spacing (5.4) by name: the reproduction keeps the thesis's numbers (the default is "best").
+        "sphere-5": FormationCase(
+            "sphere-5", sphere, sphere_start, duration=50.0, altitude=None, extra={"spacing": "thesis"}
+        ),
     }
 
 

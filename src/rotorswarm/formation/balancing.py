@@ -18,7 +18,15 @@ import numpy as np
 
 from rotorswarm.errors import ConfigError
 from rotorswarm.formation.shapes import SMOOTH_SIN, ClosedCurve, MovingShape, Shape, Sphere
-from rotorswarm.formation.spread import DEFAULT_SPACING_S, agent_push, check_spacing, swarm_push
+from rotorswarm.formation.spread import (
+    DEFAULT_SPACING,
+    DEFAULT_SPACING_S,
+    SPREAD_MAX_RATE,
+    agent_push,
+    check_spacing,
+    spacing_for,
+    swarm_push,
+)
 from rotorswarm.geometry import saturate
 
 
@@ -125,17 +133,20 @@ def agent_velocity(
     v_max: float | None = 2.0,
     ages: np.ndarray | None = None,
     max_age: float = 0.5,
-    spacing: str = "thesis",
+    spacing: str = DEFAULT_SPACING,
     spacing_s: float = DEFAULT_SPACING_S,
+    spread_rate: float | None = SPREAD_MAX_RATE,
 ) -> np.ndarray:
     """(5.4) for one agent from its own position ``xi (3,)`` and its neighbours' ``(K, 3)``.
 
     If a neighbour's data are missing (None or NaN) or older than ``max_age`` seconds (``ages``), the
     agent holds its position (zero velocity) instead of steering on old numbers. ``spacing`` chooses the
-    spacing term on a sphere (:mod:`rotorswarm.formation.spread`): ``"thesis"`` (5.4) or ``"riesz"``
-    (exponent ``spacing_s``), computed from the same positions.
+    spacing term on a sphere (:mod:`rotorswarm.formation.spread`): ``"best"`` (the default: ``"riesz"`` on a
+    sphere or an ellipsoid), ``"thesis"`` (5.4) or ``"riesz"`` (exponent ``spacing_s``), computed from the same
+    positions; ``spread_rate`` bounds the Riesz term's restoring rate per agent (1/s; :func:`swarm_velocity`).
     """
     spacing, spacing_s = check_spacing(spacing, spacing_s)
+    spacing = spacing_for(spacing, shape)
     if neighbours is None:
         return np.zeros(3)
     nb = np.asarray(neighbours, float)
@@ -147,7 +158,8 @@ def agent_velocity(
     xn = _check(np.atleast_2d(neighbours))
     if spacing != "thesis":  # a sphere's spacing potential on the complete graph (formation/spread.py)
         ri = shape.retract(xi)
-        push = _tangential(agent_push(shape, ri[0], shape.retract(xn), spacing_s), ri[0] - xi[0])
+        rate = None if spread_rate is None else spread_rate / k_b
+        push = _tangential(agent_push(shape, ri[0], shape.retract(xn), spacing_s, rate), ri[0] - xi[0])
         v = _saturate(k_r * (ri[0] - xi[0]), v_max) + _saturate(k_b * push, v_max)
         if isinstance(shape, MovingShape):
             v = v + shape.feedforward(xi)[0]
@@ -194,14 +206,20 @@ def swarm_velocity(
     k_b: float = 1.0,
     d_min: float = 0.05,
     v_max: float | None = 2.0,
-    spacing: str = "thesis",
+    spacing: str = DEFAULT_SPACING,
     spacing_s: float = DEFAULT_SPACING_S,
     order_repair: bool = True,
+    spread_rate: float | None = SPREAD_MAX_RATE,
 ) -> np.ndarray:
     """(5.4) for every agent. Give ``neighbours (N, K)`` (e.g. the cycle graph) or a weight matrix ``W``.
 
     ``spacing="riesz"`` replaces the spacing term on a sphere by the Riesz potential of
-    :mod:`rotorswarm.formation.spread` (complete graph, exponent ``spacing_s``); ``"thesis"`` is (5.4).
+    :mod:`rotorswarm.formation.spread` (complete graph, exponent ``spacing_s``); ``"thesis"`` is (5.4);
+    ``"best"``, the default, is ``"riesz"`` on a sphere or an ellipsoid and (5.4) on a curve. ``spread_rate``
+    (1/s, default :data:`~rotorswarm.formation.spread.SPREAD_MAX_RATE`): no agent's Riesz term restores faster
+    (each agent's term scaled by a positive factor of its own, :func:`~rotorswarm.formation.spread.riesz_push`:
+    the same stationary spreads, slower but followable by vehicles); None leaves it unscaled (the potential's
+    own flow, for single integrators).
 
     Any initial order: on a closed curve, a cycle graph (``neighbours (N, 2)``, previous and next, one cycle
     through every agent) that does not visit the agents in their order along the curve is replaced by that
@@ -210,12 +228,13 @@ def swarm_velocity(
     agents that are not linked meet on a few points (``tests/test_formation_beyond.py``). Other graphs are
     used as given."""
     spacing, spacing_s = check_spacing(spacing, spacing_s)
+    spacing = spacing_for(spacing, shape)
     x = _check(x)
     n = len(x)
     base = shape.shape if isinstance(shape, MovingShape) else shape
     if spacing != "thesis":
         r = shape.retract(x)
-        push = swarm_push(shape, r, spacing_s)
+        push = swarm_push(shape, r, spacing_s, None if spread_rate is None else spread_rate / k_b)
     elif neighbours is not None:
         nb = np.asarray(neighbours, int)
         if isinstance(base, ClosedCurve):  # arc lengths once, then the law in O(N·K)

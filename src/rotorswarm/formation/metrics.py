@@ -28,7 +28,13 @@ import numpy as np
 
 from rotorswarm.formation.balancing import balance_error, cycle_neighbours, cycle_order, sphere_balance_error
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape
-from rotorswarm.formation.spread import DEFAULT_SPACING_S, riesz_balance_error, spread_ratio
+from rotorswarm.formation.spread import (
+    DEFAULT_SPACING,
+    DEFAULT_SPACING_S,
+    riesz_balance_error,
+    spacing_for,
+    spread_ratio,
+)
 
 SHAPE_TOLERANCE_M = 0.05  # converged: shape error below 5 cm …
 BALANCE_TOLERANCE = 0.03  # … and balance error below 3 %
@@ -72,7 +78,7 @@ def balance(
     t: float,
     x: np.ndarray,
     neighbours: np.ndarray | None = None,
-    spacing: str = "thesis",
+    spacing: str = DEFAULT_SPACING,
     spacing_s: float = DEFAULT_SPACING_S,
 ) -> float:
     """The balance error of ``x`` at ``t``; a closed curve's cycle is ``neighbours`` or the order of ``x``; a 3D
@@ -81,7 +87,7 @@ def balance(
     if uses_cycle(shape):
         nb = cycle_of(shape, t, x) if neighbours is None else neighbours
         return balance_error(s, x, nb)
-    if spacing == "riesz":
+    if spacing_for(spacing, s) == "riesz":
         return riesz_balance_error(s, x, spacing_s)
     return sphere_balance_error(s, x)
 
@@ -92,7 +98,7 @@ def formation_errors(
     x: np.ndarray,
     altitude: float | None,
     neighbours: np.ndarray | None = None,
-    spacing: str = "thesis",
+    spacing: str = DEFAULT_SPACING,
     spacing_s: float = DEFAULT_SPACING_S,
 ) -> tuple[float, float]:
     """(shape error in m, balance error) of positions ``x`` ``(N, 3)`` against ``shape`` at ``t``.
@@ -110,7 +116,7 @@ def formation_errors(
     neighbours : ndarray, shape (N, 2), optional
         A closed curve's cycle graph; by default the agents' order along the curve.
     spacing, spacing_s : str, float
-        The spacing potential a 3D shape's agents descend (``"thesis"`` or ``"riesz"``) and its exponent.
+        The spacing potential a 3D shape's agents descend (``"best"``, the default, ``"thesis"`` or ``"riesz"``) and its exponent.
 
     Returns
     -------
@@ -163,7 +169,7 @@ def formation_metrics(
     balance_tol: float = BALANCE_TOLERANCE,
     window_s: float = BALANCE_WINDOW_S,
     final_s: float = 2.0,
-    spacing: str = "thesis",
+    spacing: str = DEFAULT_SPACING,
     spacing_s: float = DEFAULT_SPACING_S,
 ) -> dict[str, Any]:
     """The formation over a run: positions ``P`` ``(T, N, 3)`` at times ``t`` against ``shape``.
@@ -196,7 +202,7 @@ def formation_metrics(
     final_s : float
         The final stretch (s) over which the errors are reported.
     spacing, spacing_s : str, float
-        The spacing potential a 3D shape's agents descend (``"thesis"`` or ``"riesz"``) and its exponent:
+        The spacing potential a 3D shape's agents descend (``"best"``, the default, ``"thesis"`` or ``"riesz"``) and its exponent:
         the balance is judged by it.
 
     Returns

@@ -6,7 +6,8 @@ square on a great circle and 8 as a cube. What users mean by "evenly spread" is 
 (the largest smallest distance between two agents: the regular tetrahedron for 4, the octahedron for 6,
 the icosahedron for 12), or the Thomson kind (the least electrostatic energy).
 
-``spacing="riesz"`` descends the Riesz s-energy on *chordal* distance, E_s = Σ_{i<j} |u_i − u_j|^(−s)
+``spacing="riesz"`` — and the default, ``"best"``, on any sphere or ellipsoid (issue #33; ``"thesis"`` asks for
+(5.4) by name, and the thesis's reproductions do) — descends the Riesz s-energy on *chordal* distance, E_s = Σ_{i<j} |u_i − u_j|^(−s)
 (u the agents' unit vectors from the centre). Each agent follows its own part of the gradient, divided by
 its own Σ_j |u_i − u_j|^(−s) — a positive number per agent, so E_s still falls along every trajectory —
 which makes the term a soft-min of the agent's log-distances:
@@ -53,10 +54,19 @@ from rotorswarm.errors import ConfigError
 from rotorswarm.formation.shapes import Ellipsoid, MovingShape, Shape, Sphere
 
 SPACINGS = {
+    "best": "the default: the best-known spread the shape has ('riesz' on a sphere or an ellipsoid; on a closed "
+    "curve its cycle law, which spaces the agents evenly along it)",
     "thesis": "(5.4) as printed: the gradient of Σ ln d_geo on the complete graph (rewards antipodal pairs)",
     "riesz": "Riesz s-energy on chordal distance, per-agent soft-min (Thomson at s = 1, Tammes as s grows)",
 }
+DEFAULT_SPACING = "best"  # issue #33: a sphere of N is flown at the best-known spread unless the thesis's is asked for
 DEFAULT_SPACING_S = 10.0  # flies cleanly on vehicles (module docstring)
+# 1/s: no agent's own Riesz term restores faster than this (riesz_push's max_rate, with k_b = 1). Half the vehicles'
+# velocity loop, K_v = 2.35 1/s (the formation MPC as a velocity loop, formation/stack.py): the coupling with the
+# other agents' motion at most doubles an agent's own rate (Gershgorin), and a law of rate λ behind a first-order
+# velocity loop of K_v is damped by ζ = √(K_v / 4λ), ≥ 0.5 for λ ≤ K_v. Measured: the whole law's fastest rate
+# 2.2–3.0 1/s for N = 4 … 12 at s = 10, against 1.5–9.9 1/s unbounded (tests/test_spread.py).
+SPREAD_MAX_RATE = 1.0
 TAMMES_SPACING_S = 80.0  # every random start within 1 % of the best-known spread, N = 4 … 12 (the law alone)
 SPACING_S_RANGE = (0.0, 500.0)
 
@@ -103,6 +113,15 @@ def check_spacing(spacing: str, s: float = DEFAULT_SPACING_S) -> tuple[str, floa
     return spacing, s
 
 
+def spacing_for(spacing: str, shape: Shape) -> str:
+    """The spacing term flown on ``shape``: ``"best"`` is ``"riesz"`` on a sphere or an ellipsoid and ``"thesis"``
+    elsewhere (a closed curve, whose cycle law the spacing does not change); a named one is itself (``"riesz"``
+    where it cannot act is refused by the law, naming ``formation.spacing``)."""
+    if spacing == "best":
+        return "riesz" if has_spread(shape) else "thesis"
+    return spacing
+
+
 def best_known_angle(n: int) -> float:
     """The best-known smallest angular separation (rad) of ``n`` points on a sphere (:data:`TAMMES_DEG`)."""
     if n not in TAMMES_DEG:
@@ -147,10 +166,22 @@ def spread_ratio(shape: Shape, x: np.ndarray) -> float | None:
     return min_angle(shape, x) / best_known_angle(len(x))
 
 
-def riesz_push(ui: np.ndarray, uj: np.ndarray, s: float, normals: np.ndarray | None = None) -> np.ndarray:
+def riesz_push(
+    ui: np.ndarray,
+    uj: np.ndarray,
+    s: float,
+    normals: np.ndarray | None = None,
+    max_rate: float | None = None,
+    gain: float = 1.0,
+) -> np.ndarray:
     """The spacing push at points ``ui`` ``(M, 3)`` from others ``uj`` ``(M, K, 3)`` (each row its own others):
     P_i Σ_j w_ij (u_i − u_j)/c_ij², w the soft-min weights of the module docstring and P_i the projection on
-    the tangent plane with unit normal ``normals`` ``(M, 3)`` (default ``ui``: unit vectors on a unit sphere)."""
+    the tangent plane with unit normal ``normals`` ``(M, 3)`` (default ``ui``: unit vectors on a unit sphere).
+
+    ``max_rate`` (1/s per unit k_b, with the push applied times ``gain``): each agent's push is scaled down by
+    ``min(1, max_rate / (gain σ_i))``, σ_i its stiffness (:func:`riesz_stiffness`), so that no agent's term
+    restores faster than the vehicles can follow. A positive factor per agent: the stationary spreads and the
+    descent of E_s are those of the unscaled term."""
     D = ui[:, None, :] - uj
     c2 = np.maximum(np.einsum("mkd,mkd->mk", D, D), 1e-12)
     rho2 = c2.min(axis=1, keepdims=True)
@@ -158,7 +189,51 @@ def riesz_push(ui: np.ndarray, uj: np.ndarray, s: float, normals: np.ndarray | N
     w /= w.sum(axis=1, keepdims=True)
     f = np.einsum("mk,mkd->md", w / c2, D)
     n = ui if normals is None else normals
-    return f - np.sum(f * n, axis=1, keepdims=True) * n
+    push = f - np.sum(f * n, axis=1, keepdims=True) * n
+    if max_rate is not None:
+        sigma = gain * _stiffness(D, c2, w, f, n, s)
+        push = push * np.minimum(1.0, max_rate / np.maximum(sigma, 1e-12))[:, None]
+    return push
+
+
+def _stiffness(D: np.ndarray, c2: np.ndarray, w: np.ndarray, f: np.ndarray, n: np.ndarray, s: float) -> np.ndarray:
+    """σ_i: the largest |eigenvalue| of the Hessian of agent i's soft-min log-distance on its tangent plane.
+
+    With L_i = −(1/s) ln Σ_j c_ij^(−s) (its gradient is the push, Σ_j w_ij ∇ln c_ij) and ∇ln c_ij = D_ij/c_ij²,
+    ∇² ln c_ij = (I − 2 D_ij D_ijᵀ/c_ij²)/c_ij², the Hessian is
+
+        H_i = (Σ_j w_ij/c_ij²) I − (2 + s) Σ_j w_ij D_ij D_ijᵀ/c_ij⁴ + s f_i f_iᵀ,
+
+    and σ_i the spectral radius of P_i H_i P_i: the rate (1/s per unit k_b) at which agent i's own term pulls it
+    back, near a spread, along its fastest tangential direction."""
+    a = np.sum(w / c2, axis=1)
+    outer = np.einsum("mk,mki,mkj->mij", w / (c2 * c2), D, D)
+    H = a[:, None, None] * np.eye(3) - (2.0 + s) * outer + s * np.einsum("mi,mj->mij", f, f)
+    P = np.eye(3) - np.einsum("mi,mj->mij", n, n)
+    return np.abs(np.linalg.eigvalsh(P @ H @ P)).max(axis=1)
+
+
+def riesz_stiffness(shape: Shape, x: np.ndarray, s: float = DEFAULT_SPACING_S) -> np.ndarray:
+    """σ_i of every agent at ``x`` ``(N, 3)`` on a sphere or an ellipsoid (1/s per unit k_b; :func:`riesz_push`)."""
+    r = shape.retract(np.asarray(x, float))
+    k = np.arange(len(r) - 1)[None, :]
+    others = k + (k >= np.arange(len(r))[:, None])
+    sph = sphere_of(shape)
+    if sph is None:
+        base, moving = _surface(shape)  # type: ignore[misc]
+        normals = base.normal(r if moving is None else moving._to_local(r, moving.t))
+        if moving is not None:
+            normals = normals @ moving.rotation(moving.t).T
+        pts, gain = r, _ellipsoid_scale(shape) ** 2
+    else:
+        pts = normals = _units(r, sph[0])
+        gain = 1.0
+    D = pts[:, None, :] - pts[others]
+    c2 = np.maximum(np.einsum("mkd,mkd->mk", D, D), 1e-12)
+    w = (c2.min(axis=1, keepdims=True) / c2) ** (0.5 * s)
+    w /= w.sum(axis=1, keepdims=True)
+    f = np.einsum("mk,mkd->md", w / c2, D)
+    return gain * _stiffness(D, c2, w, f, normals, s)
 
 
 def _surface(shape: Shape) -> tuple[Ellipsoid, MovingShape | None] | None:
@@ -175,7 +250,9 @@ def has_spread(shape: Shape) -> bool:
     return sphere_of(shape) is not None or _surface(shape) is not None
 
 
-def _ellipsoid_push(shape: Shape, ri: np.ndarray, rj: np.ndarray, s: float) -> np.ndarray:
+def _ellipsoid_push(
+    shape: Shape, ri: np.ndarray, rj: np.ndarray, s: float, max_rate: float | None = None
+) -> np.ndarray:
     """The Riesz term on an ellipsoid at points ``ri`` ``(M, 3)`` from ``rj`` ``(M, K, 3)`` (world frame)."""
     base, moving = _surface(shape)  # type: ignore[misc]
     if moving is None:
@@ -183,16 +260,16 @@ def _ellipsoid_push(shape: Shape, ri: np.ndarray, rj: np.ndarray, s: float) -> n
     else:
         normals = base.normal(moving._to_local(ri, moving.t)) @ moving.rotation(moving.t).T
     size = _ellipsoid_scale(shape)
-    return size * size * riesz_push(ri, rj, s, normals)
+    return size * size * riesz_push(ri, rj, s, normals, max_rate, size * size)
 
 
 def _needs_surface() -> ConfigError:
     return ConfigError("formation.spacing", "the riesz spacing potential needs a sphere or an ellipsoid")
 
 
-def swarm_push(shape: Shape, r: np.ndarray, s: float) -> np.ndarray:
+def swarm_push(shape: Shape, r: np.ndarray, s: float, max_rate: float | None = None) -> np.ndarray:
     """The Riesz spacing term (m/s per unit k_b) of every agent retracted to ``r`` ``(N, 3)`` on the
-    complete graph."""
+    complete graph; ``max_rate`` bounds each agent's restoring rate (:func:`riesz_push`)."""
     sph = sphere_of(shape)
     if sph is None and _surface(shape) is None:
         raise _needs_surface()
@@ -202,22 +279,22 @@ def swarm_push(shape: Shape, r: np.ndarray, s: float) -> np.ndarray:
     k = np.arange(n - 1)[None, :]
     others = k + (k >= np.arange(n)[:, None])  # row i: every agent but i
     if sph is None:
-        return _ellipsoid_push(shape, r, r[others], s)
+        return _ellipsoid_push(shape, r, r[others], s, max_rate)
     U = _units(r, sph[0])
-    return sph[1] * riesz_push(U, U[others], s)
+    return sph[1] * riesz_push(U, U[others], s, max_rate=max_rate)
 
 
-def agent_push(shape: Shape, ri: np.ndarray, rj: np.ndarray, s: float) -> np.ndarray:
+def agent_push(shape: Shape, ri: np.ndarray, rj: np.ndarray, s: float, max_rate: float | None = None) -> np.ndarray:
     """Agent i's Riesz spacing term from its own retraction ``ri`` ``(3,)`` and the others' ``rj`` ``(K, 3)``:
     exactly its row of :func:`swarm_push`."""
     sph = sphere_of(shape)
     if sph is None and _surface(shape) is None:
         raise _needs_surface()
     if sph is None:
-        return _ellipsoid_push(shape, np.atleast_2d(ri), np.atleast_2d(rj)[None], s)[0]
+        return _ellipsoid_push(shape, np.atleast_2d(ri), np.atleast_2d(rj)[None], s, max_rate)[0]
     ui = _units(np.atleast_2d(ri), sph[0])
     uj = _units(np.atleast_2d(rj), sph[0])
-    return sph[1] * riesz_push(ui, uj[None], s)[0]
+    return sph[1] * riesz_push(ui, uj[None], s, max_rate=max_rate)[0]
 
 
 def riesz_balance_error(shape: Shape, x: np.ndarray, s: float = DEFAULT_SPACING_S) -> float:

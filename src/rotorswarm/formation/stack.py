@@ -35,7 +35,7 @@ from rotorswarm.formation.balancing import (
     swarm_velocity,
 )
 from rotorswarm.formation.shapes import ClosedCurve, MovingShape, Shape, compile_kernels
-from rotorswarm.formation.spread import DEFAULT_SPACING_S, check_spacing, has_spread
+from rotorswarm.formation.spread import DEFAULT_SPACING, DEFAULT_SPACING_S, check_spacing, has_spread
 from rotorswarm.mpc.limits import MPCLimits
 from rotorswarm.mpc.linear import AxisMPC, BlockMPC
 
@@ -73,7 +73,7 @@ class FormationController(Controller):
     obstacle_clearance: float = 0.3  # m, from the obstacles' surfaces
     separation_rate: float = 1.5  # 1/s, γ of the barrier functions (formation/avoidance.py)
     schedule: tuple = ()  # ((t_s, shape, altitude), ...): switch the target shape in flight
-    spacing: str = "thesis"  # a sphere's spacing term: "thesis" (5.4) or "riesz" (formation/spread.py)
+    spacing: str = DEFAULT_SPACING  # a sphere's spacing term: "best" ("riesz" on spheres), "thesis" (5.4), "riesz"
     spacing_s: float = DEFAULT_SPACING_S  # the Riesz exponent of spacing="riesz"
     order_repair: bool = True  # a ring out of the agents' order along a closed curve is re-taken from it
     name: ClassVar[str] = "formation"
@@ -84,7 +84,7 @@ class FormationController(Controller):
         positive_gain("formation.k_r", self.k_r, 1)
         positive_gain("formation.k_b", self.k_b, 1)
         self.spacing, self.spacing_s = check_spacing(self.spacing, self.spacing_s)
-        if self.spacing != "thesis":
+        if self.spacing == "riesz":  # asked for by name: only where it acts ("best" is it wherever it can be)
             for sh in (self.shape, *(entry[1] for entry in self.schedule)):
                 b = sh.shape if isinstance(sh, MovingShape) else sh
                 if not isinstance(b, ClosedCurve) and not has_spread(sh):

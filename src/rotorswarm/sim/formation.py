@@ -16,7 +16,7 @@ from rotorswarm.disturbance.wind import ConstantWind, WindField
 from rotorswarm.formation import metrics
 from rotorswarm.formation.case import FormationCase, case_airframe, onboard_model
 from rotorswarm.formation.metrics import BALANCE_TOLERANCE, SHAPE_TOLERANCE_M
-from rotorswarm.formation.spread import DEFAULT_SPACING_S
+from rotorswarm.formation.spread import DEFAULT_SPACING, DEFAULT_SPACING_S
 from rotorswarm.formation.stack import FormationController
 from rotorswarm.sensing.estimator import Estimator
 from rotorswarm.sim.assembly import FlightSpec, PlantVariation, SensingSpec, assemble
@@ -101,6 +101,6 @@ def formation_metrics(
         obstacles=case.extra.get("obstacles"),
         shape_tol=shape_tol,
         balance_tol=balance_tol,
-        spacing=case.extra.get("spacing", "thesis"),
+        spacing=case.extra.get("spacing", DEFAULT_SPACING),
         spacing_s=case.extra.get("spacing_s", DEFAULT_SPACING_S),
     )

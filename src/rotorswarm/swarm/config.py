@@ -18,7 +18,7 @@ from rotorswarm.errors import ConfigError
 from rotorswarm.formation.metrics import holds_altitude, uses_cycle
 from rotorswarm.formation.shapes import Shape
 from rotorswarm.formation.specs import shape_from_spec
-from rotorswarm.formation.spread import DEFAULT_SPACING_S, check_spacing
+from rotorswarm.formation.spread import DEFAULT_SPACING, DEFAULT_SPACING_S, check_spacing
 from rotorswarm.swarm.ring import FULL_LINKS_MAX
 from rotorswarm.vehicle.airframe import DEFAULT_SWARM_AIRFRAME
 
@@ -139,7 +139,7 @@ class SwarmConfig:
     realistic: bool = True
     geofence: Geofence = field(default_factory=Geofence)
     min_separation: float = 0.6
-    spacing: str = "thesis"  # a sphere's spacing term: "thesis" (5.4) or "riesz" (formation/spread.py)
+    spacing: str = DEFAULT_SPACING  # a sphere's spacing term: "best" ("riesz" on spheres), "thesis" (5.4), "riesz"
     spacing_s: float = DEFAULT_SPACING_S  # the Riesz exponent of spacing="riesz"
     # Authenticated links (swarm/security.py): mutual-TLS ``tls/`` endpoints and Zenoh access control by
     # certificate name. ``keys``: the folder of ca.pem and <role>.pem/.key (``rotorswarm swarm keys``);
