@@ -255,3 +255,69 @@ def test_collinear_retraces_never_raise_anything_but_a_config_error():
             fit_stroke(stroke)
         except ConfigError:
             pass
+
+
+def _overshot(V: np.ndarray, style: str, rng: np.random.Generator) -> np.ndarray:
+    """The pen's path through the corners ``V``, running past each corner by 5–10 % of a side (issue #33: "up to
+    a tenth of the side") and coming back: straight back along itself (``spike``), straight back onto the next
+    side (``ear``), or in a rounded turn onto it (``round``)."""
+    m = len(V)
+    side = np.linalg.norm(np.roll(V, -1, axis=0) - V, axis=1).mean()
+    pts = [V[0]]
+    for i in range(1, m + 1):
+        v, prev, nxt = V[i % m], V[i - 1], V[(i + 1) % m]
+        u_in, u_out = (v - prev) / np.linalg.norm(v - prev), (nxt - v) / np.linalg.norm(nxt - v)
+        o = rng.uniform(0.05, 0.10) * side
+        tip = v + o * u_in
+        back = v + rng.uniform(0.5, 1.5) * o * u_out
+        if style == "spike":
+            pts += [v, tip, v + rng.uniform(-0.02, 0.04) * side * u_out]
+        elif style == "ear":
+            pts += [v, tip, back]
+        else:  # a quadratic Bézier turn from the tip onto the next side
+            a = np.linspace(0, 1, 8)[1:-1, None]
+            pts += [v, tip, *((1 - a) ** 2 * tip + 2 * a * (1 - a) * (tip + o * u_out) + a**2 * back), back]
+    if not np.allclose(pts[-1], V[0]):
+        pts.append(V[0])
+    return np.array(pts)
+
+
+@pytest.mark.parametrize("style", ["spike", "ear", "round"])
+def test_polygons_drawn_past_their_corners_are_polygons(style):
+    """Triangles, squares, pentagons and hexagons whose every corner the pen runs past by up to a tenth of the
+    side and comes back, 1 % jitter, 0.3–4 m: at least 95 % classified as drawn (issue #33; measured 100 % for
+    each style; before, the rounded turn back made 5–6 of 25 triangles and squares a free curve). The excursion
+    outside a corner is not counted against the polygon (drawn.py, ``_polyline_rms``'s ``overshoot``)."""
+    rng = np.random.default_rng(33)
+    got, missed = 0, []
+    for kind in CORNERED:
+        for _ in range(15):
+            V, _ = _outline(kind, rng)
+            p = _sample(_overshot(V, style, rng), int(rng.integers(120, 320)), False, rng)
+            size = float(np.max(np.ptp(V, axis=0)))
+            p = (p + rng.normal(0, 0.01 * size, p.shape)) * rng.uniform(0.3, 4.0) / size + rng.uniform(-10, 10, 2)
+            kind_got = fit_stroke(p).kind
+            got += kind_got == KINDS[kind]
+            if kind_got != KINDS[kind]:
+                missed.append(f"{kind}: {kind_got}")
+    assert got >= 0.95 * 60, (got, missed)
+
+
+def test_curves_stay_curves():
+    """Circles, ellipses and free closed curves with 1–3 % jitter are not taken for polygons now that corner
+    excursions are forgiven. Measured on these 60 strokes: 57 keep their class (one ellipse and two free curves
+    read as polygons), 56 before the change; the bound leaves room for that known weakness of the classifier on
+    jittery ellipses and blobs, which this change did not set out to fix."""
+    rng = np.random.default_rng(34)
+    got, missed = 0, []
+    for kind in ("circle", "ellipse", "blob"):
+        for _ in range(20):
+            V, _ = _outline(kind, rng)
+            p = _sample(np.vstack([V, V[:1]]), int(rng.integers(120, 320)), False, rng)
+            size = float(np.max(np.ptp(V, axis=0)))
+            p = p + rng.normal(0, rng.uniform(0.01, 0.03) * size, p.shape)
+            kind_got = fit_stroke(p * rng.uniform(0.3, 4.0) / size).kind
+            got += kind_got == KINDS[kind]
+            if kind_got != KINDS[kind]:
+                missed.append(f"{kind}: {kind_got}")
+    assert got >= 0.9 * 60, (got, missed)

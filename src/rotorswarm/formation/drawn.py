@@ -24,7 +24,9 @@ unevenly, overshooting its corners, with hooks where the pen went down and up �
    (robustly, by least squares) to the stroke's points nearest it away from its ends and the corners
    put where adjacent lines meet, so that a rounded or overshot corner gets its true vertex. A polygon
    of up to eight corners is taken, the fewest corners first, if the stroke is within 0.6 % of its size
-   of it beyond the jitter, much nearer to it than to the best circle, and its sides do not bend (no
+   of it beyond the jitter (not counting the stroke outside the polygon within 15 % of a side of a corner:
+   the pen running past a corner by up to a tenth of a side and turning back onto the next, in a spike, a
+   straight return or a rounded turn, issue #33), much nearer to it than to the best circle, and its sides do not bend (no
    side's middle stands out from its ends by more than 2 % of its length beyond three standard errors):
    three corners → triangle; four with right angles → rectangle; otherwise polygon. Else a least-squares
    circle within 3.5 % of its radius → circle; otherwise a free closed curve. Each class comes with its
@@ -50,6 +52,7 @@ _SPIKE_RATIO, _SPIKE_NEAR = 0.3, 0.06  # a spike: points this close (per stroke 
 _BEND_SE = 3.0  # a side bends if its middle stands out by more than this many standard errors
 _POLY_MISFIT, _POLY_BEND = 0.006, 0.02  # a polygon: RMS off it beyond the jitter (per size), sides' bend
 _CIRCLE_MISFIT = 0.035  # a circle: RMS off it beyond the jitter, per radius
+_OVERSHOOT = 0.15  # a corner's overshoot not counted against a polygon: outside it, this near (per side)
 _SMOOTH_LEFT, _SMOOTH_MAX = 0.005, 0.03  # jitter left after smoothing (per size); widest smoothing (per length)
 
 
@@ -299,14 +302,36 @@ def _refine(V: np.ndarray, p: np.ndarray, ps: np.ndarray, rounds: int = 4) -> tu
     return V, bend
 
 
-def _polyline_rms(p: np.ndarray, corners: np.ndarray, trim: float = 0.0) -> float:
+def _inside(p: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """Whether each point of ``p`` lies inside the closed polygon ``V`` (even–odd rule, a ray along +x)."""
+    a, b = V, np.roll(V, -1, axis=0)
+    px, py = p[:, 0:1], p[:, 1:2]
+    crosses = (a[None, :, 1] > py) != (b[None, :, 1] > py)
+    dy = np.where(b[:, 1] != a[:, 1], b[:, 1] - a[:, 1], 1e-300)
+    x_at = a[None, :, 0] + (py - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / dy[None, :]
+    return (np.sum(crosses & (px < x_at), axis=1) % 2) == 1
+
+
+def _polyline_rms(p: np.ndarray, corners: np.ndarray, trim: float = 0.0, overshoot: float = 0.0) -> float:
     """RMS distance of the stroke's points to the closed polygon through ``corners`` (without the farthest
-    ``trim`` of them)."""
+    ``trim`` of them).
+
+    ``overshoot``: points outside the polygon within this fraction of the adjacent sides' mean length of a
+    corner are not counted: a hand that draws a corner runs past it and turns back (spiked, rounded or
+    looped back onto the next side), and that excursion is how the corner was drawn, not evidence against it.
+    Points inside (a corner cut or rounded off) always count."""
     a = corners
     b = np.roll(corners, -1, axis=0)
     ab = b - a
     t = np.clip(np.einsum("pkd,kd->pk", p[:, None, :] - a[None], ab) / np.maximum(np.sum(ab * ab, axis=1), 1e-12), 0, 1)
     d = np.linalg.norm(p[:, None, :] - (a[None] + t[..., None] * ab[None]), axis=2).min(axis=1)
+    if overshoot > 0:
+        sides = np.linalg.norm(ab, axis=1)
+        reach = overshoot * 0.5 * (sides + np.roll(sides, 1))  # corner k: between sides k − 1 and k
+        near = (np.linalg.norm(p[:, None, :] - a[None], axis=2) < reach[None]).any(axis=1)
+        keep = ~(near & ~_inside(p, corners))
+        if keep.sum() >= max(8, len(p) // 2):
+            d = d[keep]
     if trim > 0:
         d = np.sort(d)[: max(1, round((1 - trim) * len(d)))]
     return float(np.sqrt(np.mean(d * d)))
@@ -415,7 +440,7 @@ def fit_stroke(points: np.ndarray, min_points: int = 12, min_size: float = 1e-3)
         V, bend = _polygon(q, q0, size, sig * len(q) / _N, eps)
         if V is None or len(V) > 8:
             continue
-        poly_misfit = misfit(_polyline_rms(q0, V, trim=0.05))
+        poly_misfit = misfit(_polyline_rms(q0, V, trim=0.05, overshoot=_OVERSHOOT))
         if poly_misfit < _POLY_MISFIT * size and poly_misfit < 0.6 * circle_misfit and bend < _POLY_BEND:
             fits.append((len(V), poly_misfit, eps, V))
     if fits:
