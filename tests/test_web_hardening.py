@@ -577,6 +577,23 @@ def test_oversized_headers_get_400_and_websocket_clients_are_bounded(live):
             assert e.value.code == 1013
 
 
+def test_a_real_websocket_client_over_the_limit_gets_close_code_1013(live):
+    """Over real HTTP (a browser, the ``websockets`` client), not only through the test client: the handshake
+    of a client past ``max_ws_clients`` succeeds and the socket is then closed with 1013 and the reason, as
+    documented (issue #32; before, the close came before the handshake's accept and the client saw HTTP 403)."""
+    from websockets.exceptions import ConnectionClosedError
+    from websockets.sync.client import connect
+
+    with served(live, ServerLimits(max_ws_clients=1)) as (host, port):
+        with connect(f"ws://{host}:{port}/ws", open_timeout=10) as first:
+            assert json.loads(first.recv(timeout=10))["seq"] == 1
+            with connect(f"ws://{host}:{port}/ws", open_timeout=10) as second:
+                with pytest.raises(ConnectionClosedError) as e:
+                    second.recv(timeout=10)
+            assert e.value.rcvd is not None and e.value.rcvd.code == 1013, e.value
+            assert "try again later" in e.value.rcvd.reason
+
+
 def test_bad_limits_are_refused_naming_the_field():
     from rotorswarm.errors import ConfigError
 

@@ -600,14 +600,20 @@ def create_app(live: LiveFormation, ws_hz: float = 30.0, limits: ServerLimits | 
     @app.websocket("/ws")
     async def ws(sock: WebSocket) -> None:
         if app.state.clients >= limits.max_ws_clients:
-            await sock.close(code=1013, reason=f"more than {limits.max_ws_clients} clients; try again later")
+            # Accepted first, then closed: a close before the handshake's accept reaches a real client as HTTP
+            # 403, not as the documented close code 1013 (try again later) it can act on.
+            try:
+                await sock.accept()
+                await sock.close(code=1013, reason=f"more than {limits.max_ws_clients} clients; try again later")
+            except (WebSocketDisconnect, RuntimeError, OSError):
+                pass
             return
-        await sock.accept()
-        app.state.clients += 1
+        app.state.clients += 1  # counted before the first await: two handshakes at once cannot both pass
         period = 1.0 / ws_hz
         seq = 0
         next_t = time.monotonic()
         try:
+            await sock.accept()
             while True:
                 msg = live.state()
                 seq += 1
