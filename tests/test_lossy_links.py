@@ -162,3 +162,37 @@ def test_a_session_that_will_not_close_is_not_waited_for():
             Fine.closed = True
 
     assert close_session(Fine(), timeout=1.0) is True and Fine.closed
+
+
+def test_a_session_waits_for_its_peers_reliable_link_before_anything_is_declared():
+    """open_session's wait (transport.await_reliable_links) on a session whose links come up one by one: a peer
+    linked on udp/ only is waited for until its tcp/ link is there (declarations then go on tcp/), a session
+    with no link at all is not held past FIRST_LINK_WAIT_S, and a tcp/ link that never comes is given up at the
+    timeout (False). The CI run of 2026-12-25 lost one direction for good in this file's first test (b heard
+    nothing in 8 s): its transport had opened on the udp/ link and its subscriber was declared there."""
+    from types import SimpleNamespace
+
+    import zenoh
+
+    from rotorswarm.swarm.transport import FIRST_LINK_WAIT_S, await_reliable_links
+
+    udp = SimpleNamespace(zid="peer-1", reliability=zenoh.Reliability.BEST_EFFORT)
+    tcp = SimpleNamespace(zid="peer-1", reliability=zenoh.Reliability.RELIABLE)
+
+    class Session:
+        def __init__(self, plan):
+            self.plan, self.calls = plan, 0
+            self.info = SimpleNamespace(links=self.links)
+
+        def links(self):
+            self.calls += 1
+            return self.plan(self.calls)
+
+    late_tcp = Session(lambda k: [udp] if k < 20 else [udp, tcp])
+    assert await_reliable_links(late_tcp, timeout=5.0) and late_tcp.calls == 20
+    t0 = time.monotonic()
+    assert await_reliable_links(Session(lambda k: []), timeout=5.0)  # nobody up: not held
+    assert time.monotonic() - t0 < FIRST_LINK_WAIT_S + 0.5
+    t0 = time.monotonic()
+    assert not await_reliable_links(Session(lambda k: [udp]), timeout=0.3)
+    assert 0.3 <= time.monotonic() - t0 < 1.0

@@ -83,7 +83,40 @@ def open_session(listen: str | Iterable[str] | None, connect: Iterable[str], tls
     conf.insert_json5("listen/exit_on_failure", "true")
     for item, value in tls.zenoh_items() if tls is not None else ():
         conf.insert_json5(item, value)
-    return zenoh.open(conf)
+    session = zenoh.open(conf)
+    if any(e.startswith("udp/") for e in connect) and any(e.startswith("tcp/") for e in connect):
+        await_reliable_links(session)
+    return session
+
+
+RELIABLE_LINK_WAIT_S = 1.0  # s: how long open_session waits for a linked peer's tcp/ link beside its udp/ one
+FIRST_LINK_WAIT_S = 0.3  # s: ... and for a first link at all (peers that are not up are not waited for)
+
+
+def await_reliable_links(session, timeout: float = RELIABLE_LINK_WAIT_S) -> bool:
+    """Wait until every peer ``session`` has a link to also has a reliable (``tcp/``) one, at most ``timeout``.
+
+    A peer's transport opens on whichever of its links comes up first, and what is declared while the
+    ``udp/`` link is its only one goes out on it: sent once, and through a lossy link sometimes never
+    delivered (a subscriber its publisher never hears of, so one direction stays deaf for good: one trial in
+    about thirty through 5 % loss, tests/test_lossy_links.py). The caller declares its subscribers right after
+    :func:`open_session`; waiting here for the ``tcp/`` link puts those declarations on it. With no link at
+    all after ``FIRST_LINK_WAIT_S`` nothing more is waited for (the peers may not be up yet); True if every
+    linked peer had its reliable link in time."""
+    import zenoh
+
+    start = time.monotonic()
+    while True:
+        peers: dict[str, bool] = {}
+        for link in session.info.links():
+            key = str(link.zid)
+            peers[key] = peers.get(key, False) or link.reliability == zenoh.Reliability.RELIABLE
+        if peers and all(peers.values()):
+            return True
+        waited = time.monotonic() - start
+        if waited >= timeout or (not peers and waited >= min(timeout, FIRST_LINK_WAIT_S)):
+            return not peers
+        time.sleep(0.01)
 
 
 CLOSE_TIMEOUT_S = 1.5  # s: a process does not wait longer than this for its Zenoh session to close
