@@ -279,3 +279,43 @@ def test_swarm_up_exits_with_the_most_serious_outcome_of_its_run():
         "agent-1 exited with code 1 (see logs/agent-1.out)",
         "vehicle 1 was landed at t = 9.00 s: no command for 0.50 s (failsafe)",
     ]
+
+
+def test_waiting_for_the_world_follows_its_pace_and_catches_a_stall(tmp_path):
+    """``SwarmProcesses.wait_world(timeout, stall_s=)``: a world whose record (world.json's logged_until_s)
+    keeps advancing is waited for past ``timeout`` (a loaded machine's slow but healthy run), and one whose
+    record stops is given up ``stall_s`` after its last advance (issue #32, the integration tests' budgets)."""
+    import json as _json
+    import subprocess as _subprocess
+    import sys as _sys
+    import threading
+    import time as _time
+
+    from rotorswarm.swarm.launch import SwarmProcesses
+
+    def world(seconds: float, advancing_for: float) -> tuple[SwarmProcesses, threading.Thread]:
+        sw = SwarmProcesses(_cfg(), tmp_path / f"run-{seconds}")
+        sw.procs["world"] = _subprocess.Popen([_sys.executable, "-c", f"import time; time.sleep({seconds})"])
+
+        def record() -> None:
+            t0 = _time.monotonic()
+            while _time.monotonic() - t0 < advancing_for:
+                (sw.run / "world.json").write_text(_json.dumps({"logged_until_s": _time.monotonic() - t0}))
+                _time.sleep(0.3)
+
+        thread = threading.Thread(target=record, daemon=True)
+        thread.start()
+        return sw, thread
+
+    sw, thread = world(4.0, 4.5)  # slow but advancing: past its 1 s budget
+    t0 = _time.monotonic()
+    assert sw.wait_world(1.0, stall_s=1.5) == 0
+    assert 3.5 < _time.monotonic() - t0 < 7.0
+    thread.join()
+    sw, thread = world(30.0, 1.0)  # stuck after 1 s
+    t0 = _time.monotonic()
+    assert sw.wait_world(60.0, stall_s=1.5) is None
+    assert 2.0 < _time.monotonic() - t0 < 6.0
+    sw.procs["world"].kill()
+    sw.procs["world"].wait()
+    thread.join()

@@ -68,9 +68,15 @@ def _wait_logged(sw: SwarmProcesses, name: str, text: str, timeout: float = 60.0
         time.sleep(0.05)
 
 
+# A world whose record has not advanced for this long is stuck (longer than the roll call, ROLL_CALL_S = 60 s).
+STALL_S = 90.0
+
+
 def _finish(sw: SwarmProcesses, timeout: float) -> tuple[dict, dict]:
-    """Wait for the world to end the run, stop every process, and read what they wrote."""
-    assert sw.wait_world(timeout) == 0
+    """Wait for the world to end the run, stop every process, and read what they wrote. ``timeout`` is the
+    budget of an idle machine: a world that is still advancing is waited for past it (``wait_world``'s
+    ``stall_s``), so the budget follows the measured pace of the run, not a guess of the machine's load."""
+    assert sw.wait_world(timeout, stall_s=STALL_S) == 0
     sw.stop()
     res = sw.results()
     return res, res["world"]

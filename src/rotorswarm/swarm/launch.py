@@ -137,12 +137,39 @@ class SwarmProcesses:
             p.wait(10)
         self._write_pids()
 
-    def wait_world(self, timeout: float | None = None) -> int | None:
-        """Wait for the ground process (:attr:`ground`) to end; its exit code, or None on ``timeout``."""
-        try:  # the firmware rig: its world (the physics) ends last
-            return self.procs["world" if self.cfg.firmware else self.ground].wait(timeout)
-        except subprocess.TimeoutExpired:
-            return None
+    def wait_world(self, timeout: float | None = None, stall_s: float | None = None) -> int | None:
+        """Wait for the ground process (:attr:`ground`) to end; its exit code, or None on ``timeout``.
+
+        ``stall_s``: the budget follows the world's own pace instead. The wait ends with None only once the
+        world's record (``world.json``'s ``logged_until_s``, written every second of wall time) has not
+        advanced for ``stall_s`` seconds, or after ``10 × timeout`` in all. So a machine loaded to a third of
+        real time still finishes a run whose budget was set for an idle one, and a stuck world is still
+        caught (issue #32: a fixed wall budget failed the 16-agent test at ~8× load)."""
+        proc = self.procs["world" if self.cfg.firmware else self.ground]  # the rig: its world ends last
+        if stall_s is None:
+            try:
+                return proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                return None
+        start = last_change = time.monotonic()
+        seen: float | None = None
+        record = self.run / "world.json"
+        while True:
+            try:
+                return proc.wait(1.0)
+            except subprocess.TimeoutExpired:
+                pass
+            now = time.monotonic()
+            try:
+                logged = json.loads(record.read_text()).get("logged_until_s")
+            except (OSError, ValueError, AttributeError):
+                logged = None
+            if logged is not None and logged != seen:
+                seen, last_change = logged, now
+            if now - last_change > stall_s:
+                return None
+            if timeout is not None and now - start > 10.0 * timeout:
+                return None
 
     def alive(self) -> list[str]:
         return [k for k, p in self.procs.items() if p.poll() is None]
