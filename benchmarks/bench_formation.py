@@ -166,7 +166,7 @@ def main() -> dict:
     sph = Sphere(np.zeros(3), 10.0)
     for n in (100, 1000):
         x = rng.normal(size=(n, 3)) * 5
-        ts = timed(lambda x=x: swarm_velocity(sph, x), 7)
+        ts = timed(lambda x=x: swarm_velocity(sph, x, spacing="thesis"), 7)  # (5.4): the figure in benchmarks.md
         out[f"sphere_complete_{n}"] = {"ms_p50": 1e3 * pct(ts, 50), "ms_p99": 1e3 * pct(ts, 99)}
     out.update(kernel_rows())
     out.update(swarm_rows())
