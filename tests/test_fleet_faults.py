@@ -146,7 +146,12 @@ def test_a_rigid_body_lost_for_a_second_its_agent_holds_and_rejoins_and_the_ring
     holding = first(tmp_path, "agent-2", "holding: no sensor data", after=left)
     rejoined = first(tmp_path, "agent-2", "rejoined", after=left)
     found = first(tmp_path, "mocap", "found rigid body")
-    assert cfg.sensor_timeout - 0.05 <= holding - left < cfg.sensor_timeout + 1.0
+    # The agent's failsafe counts on the wall clock from its last sample (the rig's known gap, docs/fleet.md), and
+    # on a loaded machine that sample can come well before the fault's instant: in a CI run of 2026-12-25 the
+    # last pose reached agent 2 0.22 s before the instant, so it held 0.29 s after it. So the hold is judged by
+    # its cause (the sensor timeout, in its log line) and bounded above; it cannot come before the fault.
+    assert log_lines(tmp_path, "agent-2", f"no sensor data for {cfg.sensor_timeout:.2f} s"), "held for another cause"
+    assert 0.0 <= holding - left < cfg.sensor_timeout + 1.0
     assert found - 0.05 <= rejoined < found + 1.0  # (the mocap logs its event after it published the pose)
     assert agent["vehicle"]["fused"].get("held level", 0) > 0 and agent["mode"] == "flying"
     assert agent["reason"] == "the world ended the run"
