@@ -144,10 +144,7 @@ class WrenchObserver:
         tau = float(self.model.motor_time_constant) if self.motor_model else 0.0
         if tau <= 0.0:
             return command
-        y = command if self.produced is None else self.produced
-        decay = np.exp(-dt / tau)
-        mean = command + (y - command) * (tau / dt) * (1.0 - decay)
-        self.produced = command + (y - command) * decay
+        mean, self.produced = motor_response(command, self.produced, dt, tau)
         return mean
 
     def applied(self, t: float, est: StateEstimate, wrench: np.ndarray, measured: np.ndarray | None = None) -> None:
@@ -164,3 +161,14 @@ class WrenchObserver:
         if measured is not None and self.motor_model:
             self.produced = np.array(measured, dtype=float)
         self._last = (t, est.attitude.copy(), np.asarray(wrench, float).copy(), est.angular_velocity.copy())
+
+
+def motor_response(
+    command: np.ndarray, produced: np.ndarray | None, dt: float, tau: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The first-order motor model over ``dt`` with ``command`` held, from ``produced`` (None: the command):
+    the mean output over the interval, ``u + (y − u)(τ/dt)(1 − e^(−dt/τ))``, and the output at its end,
+    ``u + (y − u) e^(−dt/τ)`` (module docstring; also the state predictor's, :mod:`.prediction`)."""
+    y = command if produced is None else produced
+    decay = np.exp(-dt / tau)
+    return command + (y - command) * (tau / dt) * (1.0 - decay), command + (y - command) * decay

@@ -33,6 +33,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from rotorswarm.control.base import StateEstimate, VehicleModel
+from rotorswarm.control.observer import motor_response
 from rotorswarm.geometry import E3, cross, expm_so3
 
 SUBSTEPS = 4  # integration steps per held command
@@ -99,13 +100,7 @@ def predict(
     for u in wrenches:
         u = np.asarray(u, float)
         for _ in range(SUBSTEPS):
-            if tau > 0.0:
-                y0 = u if y is None else y
-                decay = np.exp(-h / tau)
-                mean = u + (y0 - u) * (tau / h) * (1.0 - decay)
-                y = u + (y0 - u) * decay
-            else:
-                mean = u
+            mean, y = motor_response(u, y, h, tau) if tau > 0.0 else (u, y)
             dw1 = _angular_acceleration(model, w, mean[:, 1:] + tq)
             w_half = w + 0.5 * h * dw1
             dw = _angular_acceleration(model, w_half, mean[:, 1:] + tq)  # the midpoint rule (second order)

@@ -166,6 +166,13 @@ def spread_ratio(shape: Shape, x: np.ndarray) -> float | None:
     return min_angle(shape, x) / best_known_angle(len(x))
 
 
+def _soft_min_weights(c2: np.ndarray, s: float) -> np.ndarray:
+    """w_ij = c_ij^(−s) / Σ_k c_ik^(−s) from the squared chords ``c2`` ``(M, K)``, scaled by the nearest
+    first: every power ≤ 1, no overflow at any s."""
+    w = (c2.min(axis=1, keepdims=True) / c2) ** (0.5 * s)
+    return w / w.sum(axis=1, keepdims=True)
+
+
 def riesz_push(
     ui: np.ndarray,
     uj: np.ndarray,
@@ -184,9 +191,7 @@ def riesz_push(
     descent of E_s are those of the unscaled term."""
     D = ui[:, None, :] - uj
     c2 = np.maximum(np.einsum("mkd,mkd->mk", D, D), 1e-12)
-    rho2 = c2.min(axis=1, keepdims=True)
-    w = (rho2 / c2) ** (0.5 * s)  # ≤ 1: no overflow at any s
-    w /= w.sum(axis=1, keepdims=True)
+    w = _soft_min_weights(c2, s)
     f = np.einsum("mk,mkd->md", w / c2, D)
     n = ui if normals is None else normals
     push = f - np.sum(f * n, axis=1, keepdims=True) * n
@@ -230,8 +235,7 @@ def riesz_stiffness(shape: Shape, x: np.ndarray, s: float = DEFAULT_SPACING_S) -
         gain = 1.0
     D = pts[:, None, :] - pts[others]
     c2 = np.maximum(np.einsum("mkd,mkd->mk", D, D), 1e-12)
-    w = (c2.min(axis=1, keepdims=True) / c2) ** (0.5 * s)
-    w /= w.sum(axis=1, keepdims=True)
+    w = _soft_min_weights(c2, s)
     f = np.einsum("mk,mkd->md", w / c2, D)
     return gain * _stiffness(D, c2, w, f, normals, s)
 
@@ -308,8 +312,7 @@ def riesz_balance_error(shape: Shape, x: np.ndarray, s: float = DEFAULT_SPACING_
     k = np.arange(n - 1)[None, :]
     others = r[k + (k >= np.arange(n)[:, None])]
     c = np.maximum(np.linalg.norm(r[:, None, :] - others, axis=2), 1e-12)
-    w = (c.min(axis=1, keepdims=True) / c) ** s
-    w /= w.sum(axis=1, keepdims=True)
+    w = _soft_min_weights(c * c, s)
     push = swarm_push(shape, r, s)
     size = np.linalg.norm(push, axis=1) / np.sum(w / c, axis=1)
     sph = sphere_of(shape)
